@@ -1,0 +1,27 @@
+"""ogc-ref: a NumPy + autograd reference implementation of OGC.
+
+Song & Yang, "OGC: Unsupervised 3D Object Segmentation from Rigid Dynamics of Point Clouds",
+NeurIPS 2022. Submodules are imported on first use (`from ogc_ref import kabsch, losses`).
+
+Floors (each imports only from below):
+1. ops, kabsch, matching, metrics, data, viz
+2. nn, losses, icp
+3. segnet, flow
+4. train, baselines, golden
+5. cli
+"""
+
+import importlib
+
+__version__ = "0.1.0"
+
+_SUBMODULES = {
+    "ops", "kabsch", "matching", "metrics", "data", "viz", "nn", "losses", "icp",
+    "segnet", "flow", "train", "baselines", "golden", "paths",
+}
+
+
+def __getattr__(name):
+    if name in _SUBMODULES:
+        return importlib.import_module(f"ogc_ref.{name}")
+    raise AttributeError(f"module 'ogc_ref' has no attribute {name!r}")

@@ -1,0 +1,50 @@
+"""The `ogc-ref` command: a thin layer over the library.
+
+Each subcommand lives in its own module here with two functions:
+`add_parser(subparsers)` declares it, and the parser's `func` default runs it and returns an
+exit code. `main` wires the modules listed in COMMANDS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# Module names under ogc_ref.cli, in the order `ogc-ref --help` lists them.
+COMMANDS = ["golden", "data", "show", "flow", "train", "icp", "eval", "baselines", "demo"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="ogc-ref",
+        description="OGC (Song & Yang, NeurIPS 2022) in NumPy: unsupervised 3D object segmentation "
+        "from the rigid dynamics of point clouds, on a CPU.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        try:
+            mod = importlib.import_module(f"ogc_ref.cli.{name}")
+        except ModuleNotFoundError as e:
+            if e.name == f"ogc_ref.cli.{name}":
+                continue  # command not built yet
+            raise
+        mod.add_parser(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError, PermissionError) as e:
+        print(f"ogc-ref {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

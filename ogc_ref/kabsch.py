@@ -1,0 +1,198 @@
+"""Weighted Kabsch fit (rigid motion between weighted point sets) with an analytic gradient.
+
+Paper Section 3.1 (dynamic loss) and Appendix A.2 fit one rigid motion per object by weighted
+Kabsch/SVD. Semantics follow the official ``fit_motion_svd_batch``:
+
+    mu1 = sum_n m_n x1_n / sum_n m_n,     mu2 likewise          (plain means without weights)
+    S   = X1c^T diag(m) X2c                                   (3 x 3, un-normalised)
+    S   = U Sigma V^T,   d = det(V U^T),   R = V diag(1, 1, d) U^T,   t = mu2 - R mu1
+
+A row whose weights sum to exactly 0 gets R = I, t = 0 (the official code does the same, via a
+NaN test on S) and, unlike the official code, a finite (zero) gradient.
+
+Gradient (docs/kabsch_icp.md has the derivation). Differentiating through U and V separately
+blows up when singular values repeat (an isotropic cloud), although R itself is smooth there.
+We differentiate the signed polar factor instead: R S = V Lambda V^T is symmetric with
+Lambda = diag(s1, s2, d s3). Writing dR = Omega R (Omega skew) and Omega~ = V^T Omega V,
+
+    Omega~_ij = (A_ji - A_ij) / (lambda_i + lambda_j),     A = V^T R dS V,
+
+so the VJP for a cotangent G_R is
+
+    M = V^T G_R U D,    G~ = (M^T - M) / (lambda_i + lambda_j),    G_S = U D G~ V^T.
+
+The denominators s1+s2, s1+d s3, s2+d s3 stay positive unless R is genuinely not unique
+(rank S <= 1, or a reflection with s2 = s3); there a safe denominator gives a zero derivative
+for the undetermined rotation. The centring drops out of dS (sum_n m_n X1c_n = 0), so the
+means only contribute through t and through dS/dm via the centred coordinates.
+"""
+
+from __future__ import annotations
+
+import autograd.numpy as np
+import numpy as onp
+from autograd.extend import defvjp_argnums, primitive
+
+from ._validate import check_array
+
+__all__ = ["weighted_kabsch", "apply_transform", "kabsch_forward"]
+
+# Relative threshold on lambda_i + lambda_j (in units of s1) below which the rotation about the
+# corresponding axis is treated as undetermined (zero derivative instead of a division by ~0).
+_DEGENERATE_REL = 1e-12
+
+
+def _centre(pc1, pc2, m):
+    """Weighted means and centred clouds, float64. m: (B, N) or None. Returns w (B,) too."""
+    if m is None:
+        w = onp.full(pc1.shape[0], float(pc1.shape[1]))
+        mu1 = pc1.mean(axis=1)
+        mu2 = pc2.mean(axis=1)
+    else:
+        w = m.sum(axis=1)
+        # Rows with w == 0 are invalid; divide by 1 there to keep everything finite.
+        ws = onp.where(w == 0, 1.0, w)[:, None]
+        mu1 = onp.einsum("bnd,bn->bd", pc1, m) / ws
+        mu2 = onp.einsum("bnd,bn->bd", pc2, m) / ws
+    return w, mu1, mu2, pc1 - mu1[:, None, :], pc2 - mu2[:, None, :]
+
+
+def _rotation_from_S(S):
+    """R = V diag(1,1,d) U^T from S = U Sigma V^T, batched (B,3,3) float64. Also returns factors."""
+    U, sig, Vt = onp.linalg.svd(S)
+    V = onp.swapaxes(Vt, 1, 2)
+    d = onp.sign(onp.linalg.det(V @ onp.swapaxes(U, 1, 2)))
+    d = onp.where(d == 0, 1.0, d)
+    VD = V.copy()
+    VD[:, :, 2] *= d[:, None]
+    R = VD @ onp.swapaxes(U, 1, 2)
+    return R, U, sig, V, d
+
+
+def kabsch_forward(pc1, pc2, weights=None):
+    """Forward pass without autograd (plain float64 arrays in, float64 out).
+
+    pc1, pc2: (B, N, 3); weights: (B, N) or None. Returns R (B,3,3), t (B,3) and a cache
+    for the VJP. Used directly by the (non-differentiated) object-aware ICP.
+    """
+    w, mu1, mu2, x1c, x2c = _centre(pc1, pc2, weights)
+    if weights is None:
+        S = onp.swapaxes(x1c, 1, 2) @ x2c
+    else:
+        S = onp.swapaxes(x1c, 1, 2) @ (weights[:, :, None] * x2c)
+    valid = w != 0
+    R, U, sig, V, d = _rotation_from_S(S)
+    R[~valid] = onp.eye(3)
+    t = mu2 - onp.einsum("bij,bj->bi", R, mu1)
+    t[~valid] = 0.0
+    cache = (w, mu1, mu2, x1c, x2c, R, U, sig, V, d, valid)
+    return R, t, cache
+
+
+def _vjp_S(G_R, U, sig, V, d):
+    """Cotangent of S given the cotangent of R = polar factor (see module docstring)."""
+    lam = sig.copy()
+    lam[:, 2] *= d
+    den = lam[:, :, None] + lam[:, None, :]
+    tol = _DEGENERATE_REL * sig[:, :1, None] + onp.finfo(onp.float64).tiny
+    inv = onp.where(den > tol, 1.0 / onp.where(den > tol, den, 1.0), 0.0)
+    UD = U.copy()
+    UD[:, :, 2] *= d[:, None]
+    M = onp.swapaxes(V, 1, 2) @ G_R @ UD
+    Gt = (onp.swapaxes(M, 1, 2) - M) * inv
+    return UD @ Gt @ onp.swapaxes(V, 1, 2)
+
+
+def _backward(g_R, g_t, cache, weights):
+    """Cotangents of pc1, pc2 and weights (float64) for cotangents g_R (B,3,3), g_t (B,3)."""
+    w, mu1, mu2, x1c, x2c, R, U, sig, V, d, valid = cache
+    g_R = onp.asarray(g_R, dtype=onp.float64)
+    g_t = onp.asarray(g_t, dtype=onp.float64)
+    # t = mu2 - R mu1
+    G_R = g_R - g_t[:, :, None] * mu1[:, None, :]
+    g_mu2 = g_t
+    g_mu1 = -onp.einsum("bij,bi->bj", R, g_t)
+    G_S = _vjp_S(G_R, U, sig, V, d)
+    ws = onp.where(w == 0, 1.0, w)[:, None]
+    g_mu1 = g_mu1 / ws
+    g_mu2 = g_mu2 / ws
+    # S = sum_n m_n x1c_n x2c_n^T
+    a1 = x2c @ onp.swapaxes(G_S, 1, 2) + g_mu1[:, None, :]  # G_S x2c_n + g_mu1 / w
+    a2 = x1c @ G_S + g_mu2[:, None, :]  # G_S^T x1c_n + g_mu2 / w
+    if weights is None:
+        g1, g2, gm = a1, a2, None
+    else:
+        g1 = weights[:, :, None] * a1
+        g2 = weights[:, :, None] * a2
+        # dS/dm_n = x1c_n x2c_n^T, dmu/dm_n = (x_n - mu) / w; the two x1c terms share a1
+        gm = onp.einsum("bni,bni->bn", x1c, a1) + onp.einsum("bni,bi->bn", x2c, g_mu2)
+        gm[~valid] = 0.0
+    g1[~valid] = 0.0
+    g2[~valid] = 0.0
+    return g1, g2, gm
+
+
+@primitive
+def _kabsch_p(pc1, pc2, weights):
+    R, t, _ = kabsch_forward(
+        onp.asarray(pc1, onp.float64), onp.asarray(pc2, onp.float64), onp.asarray(weights, onp.float64)
+    )
+    return onp.concatenate([R.reshape(-1, 9), t], axis=1).astype(pc1.dtype)
+
+
+@primitive
+def _kabsch_nomask_p(pc1, pc2):
+    R, t, _ = kabsch_forward(onp.asarray(pc1, onp.float64), onp.asarray(pc2, onp.float64), None)
+    return onp.concatenate([R.reshape(-1, 9), t], axis=1).astype(pc1.dtype)
+
+
+def _vjp_argnums(masked):
+    # One forward recomputation serves every requested argument (defvjp_argnums).
+    def vjp_maker(argnums, ans, args, kwargs):
+        p1 = onp.asarray(args[0], onp.float64)
+        p2 = onp.asarray(args[1], onp.float64)
+        m = onp.asarray(args[2], onp.float64) if masked else None
+        _, _, cache = kabsch_forward(p1, p2, m)
+        dtypes = [onp.asarray(a).dtype for a in args]
+
+        def vjp(g):
+            g = onp.asarray(g, onp.float64)
+            grads = _backward(g[:, :9].reshape(-1, 3, 3), g[:, 9:], cache, m)
+            return tuple(grads[i].astype(dtypes[i]) for i in argnums)
+
+        return vjp
+
+    return vjp_maker
+
+
+defvjp_argnums(_kabsch_p, _vjp_argnums(True))
+defvjp_argnums(_kabsch_nomask_p, _vjp_argnums(False))
+
+
+def weighted_kabsch(pc1, pc2, weights=None):
+    """Weighted rigid fit pc2 ~ R pc1 + t (official ``fit_motion_svd_batch``; paper eq. 1).
+
+    pc1, pc2: (B, N, 3) float32/float64; weights: (B, N) or None (uniform weights, the official
+    ``mask=None`` branch). Returns R (B, 3, 3), t (B, 3) in the input dtype (computed in
+    float64). Differentiable wrt pc1, pc2 and weights (analytic VJP, finite for repeated
+    singular values). Rows whose weights sum to 0 give R = I, t = 0 and a zero gradient
+    (the official code gives NaN gradients there).
+    """
+    dims: dict = {}
+    check_array("pc1", pc1, ("B", "N", 3), dims)
+    check_array("pc2", pc2, ("B", "N", 3), dims)
+    if weights is None:
+        out = _kabsch_nomask_p(pc1, pc2)
+    else:
+        check_array("weights", weights, ("B", "N"), dims)
+        out = _kabsch_p(pc1, pc2, weights)
+    return np.reshape(out[:, :9], (-1, 3, 3)), out[:, 9:]
+
+
+def apply_transform(R, t, pc):
+    """Rigidly move points: R @ p + t.  R: (B,3,3), t: (B,3), pc: (B,N,3) -> (B,N,3). Differentiable."""
+    dims: dict = {}
+    check_array("R", R, ("B", 3, 3), dims)
+    check_array("t", t, ("B", 3), dims)
+    check_array("pc", pc, ("B", "N", 3), dims)
+    return np.matmul(pc, np.swapaxes(R, 1, 2)) + t[:, None, :]

@@ -1,0 +1,508 @@
+"""Point operations of PointNet++ as used by OGC, with the official CUDA kernels' semantics.
+
+All point arrays are channels-last and batched: ``xyz: (B, N, 3)``, ``features: (B, N, C)``.
+Float32 by default; float64 is accepted and the output dtype follows the input. Index outputs
+are int64.
+
+The exact rules (tie-breaking, padding, strictness) follow the official CUDA kernels of
+``pointnet2/src/*.cu`` as documented in ``tiny_data/golden/official/README.md``, "Point
+operations" and "QueryAndGroup". Squared distances are always evaluated in the input dtype as
+``((dx*dx + dy*dy) + dz*dz)``, in that order, never with the ``|a|^2 + |b|^2 - 2 a.b`` form,
+so that ties and threshold decisions land exactly where the kernels put them.
+
+Search ops (`furthest_point_sample`, `knn`, `three_nn`, `ball_query`, `knn_within_radius`)
+return plain arrays: like the official ``backward`` methods, no gradient flows through them.
+`gather` and `three_interpolate` are autograd primitives whose VJPs scatter-add (repeated
+indices accumulate) through a sparse matrix, never ``np.add.at``. `query_and_group`,
+`group_all` and `interpolate_features` are compositions of those and differentiate through
+autograd.
+
+Paper: Appendix A.1 (the PointNet++ backbone: SA layers with FPS + grouping, FP layers with
+three-NN interpolation) and the smoothness loss of eq. 2 (kNN and ball-query neighbourhoods).
+"""
+
+from __future__ import annotations
+
+import math
+
+import autograd.numpy as np
+import numpy as onp
+import scipy.sparse as sp
+from autograd.extend import defvjp, primitive
+from autograd.tracer import getval
+
+from ._validate import check_array, check_positive
+
+__all__ = [
+    "furthest_point_sample",
+    "knn",
+    "three_nn",
+    "ball_query",
+    "knn_within_radius",
+    "gather",
+    "three_interpolate",
+    "interpolate_features",
+    "query_and_group",
+    "group_all",
+]
+
+# Rows of a pairwise-distance block computed at once: bounds the temporaries to ~16 MB (float32).
+_BLOCK_ELEMS = 1 << 22
+# The kNN kernel's initial "best" value; a slot whose d^2 is not below it stays unfilled.
+_KNN_INIT = 1e40
+
+
+# ----------------------------------------------------------------------------------------------
+# helpers
+# ----------------------------------------------------------------------------------------------
+def _common_float(*arrays) -> onp.dtype:
+    return onp.result_type(*[getval(a).dtype for a in arrays])
+
+
+def _sqdist(a, b, out=None):
+    """d^2 between rows of a (n, 3) and b (m, 3) -> (n, m), as ((dx^2 + dy^2) + dz^2)."""
+    d = onp.subtract.outer(a[:, 0], b[:, 0], out=out)
+    onp.multiply(d, d, out=d)
+    t = onp.subtract.outer(a[:, 1], b[:, 1])
+    onp.multiply(t, t, out=t)
+    onp.add(d, t, out=d)
+    onp.subtract.outer(a[:, 2], b[:, 2], out=t)
+    onp.multiply(t, t, out=t)
+    onp.add(d, t, out=d)
+    return d
+
+
+def _row_blocks(n: int, m: int):
+    step = max(1, _BLOCK_ELEMS // max(m, 1))
+    for s in range(0, n, step):
+        yield s, min(n, s + step)
+
+
+def _smallest_k(d, k: int):
+    """The k smallest entries of each row of d (n, m), ascending, ties in ascending index order.
+
+    Returns (d2 (n, kk), idx (n, kk)) with kk = min(k, m). argpartition may split a run of equal
+    values at the k-th position arbitrarily; such rows are detected and redone with a stable sort.
+    """
+    n, m = d.shape
+    kk = min(k, m)
+    if kk == m or kk * 8 >= m:
+        idx = onp.argsort(d, axis=1, kind="stable")[:, :kk]
+        return onp.take_along_axis(d, idx, axis=1), idx
+    part = onp.argpartition(d, kk - 1, axis=1)[:, :kk]
+    vals = onp.take_along_axis(d, part, axis=1)
+    kth = vals.max(axis=1)
+    n_le = onp.count_nonzero(d <= kth[:, None], axis=1)
+    bad = onp.nonzero(n_le > kk)[0]
+    if bad.size:  # equal values straddle the boundary: keep the lowest indices among them
+        part[bad] = onp.argsort(d[bad], axis=1, kind="stable")[:, :kk]
+    # order the kept candidates by (value, index): index sort first, then a stable value sort
+    part.sort(axis=1)
+    vals = onp.take_along_axis(d, part, axis=1)
+    o = onp.argsort(vals, axis=1, kind="stable")
+    return onp.take_along_axis(vals, o, axis=1), onp.take_along_axis(part, o, axis=1)
+
+
+def _check_points(name, x, n_sym, dims):
+    return check_array(name, x, ("B", n_sym, 3), dims)
+
+
+def _as_raw(x, dtype):
+    return onp.ascontiguousarray(onp.asarray(getval(x)), dtype=dtype)
+
+
+# ----------------------------------------------------------------------------------------------
+# furthest point sampling
+# ----------------------------------------------------------------------------------------------
+def _fps_threads(n: int) -> int:
+    # The launcher's opt_n_threads: 2^floor(log2 n) computed through doubles, capped at 1024.
+    pow_2 = int(math.log(float(n)) / math.log(2.0)) if n > 0 else 0
+    return max(min(1 << pow_2, 1024), 1)
+
+
+def _bitrev(v, bits: int):
+    r = onp.zeros_like(v)
+    for i in range(bits):
+        r |= ((v >> i) & 1) << (bits - 1 - i)
+    return r
+
+
+def _fps_priority(n: int):
+    """Permutation of 0..n-1 in the kernel's tie-break order (first = preferred among equal maxima).
+
+    Point k belongs to thread k mod T and each thread keeps its smallest k among its maxima; the
+    shared-memory tree reduction (strides T/2, ..., 1, lower slot wins unless the upper is strictly
+    larger) then prefers the thread whose id has the smallest bit-reversed value over log2 T bits.
+    So ties rank by (bitrev(k mod T), k).
+    """
+    t = _fps_threads(n)
+    bits = t.bit_length() - 1
+    k = onp.arange(n, dtype=onp.int64)
+    key = _bitrev(k % t, bits) * n + k
+    return onp.argsort(key, kind="stable")
+
+
+def furthest_point_sample(xyz, npoint: int):
+    """Iterative furthest point sampling (official CUDA ``furthest_point_sampling_kernel``).
+
+    xyz: (B, N, 3) float32/float64.  npoint: number of samples (may exceed N).
+    Returns idx: (B, npoint) int64.
+
+    * The first index is always 0 (the upstream "skip points near the origin" test is disabled).
+    * temp[k] = min over selected s of d^2(k, s) (initialised to 1e10); the next pick is the
+      arg-max of temp.
+    * Ties are NOT "first maximum": the kernel's block reduction over T = min(2^floor(log2 N),
+      1024) threads picks, among equal maxima, the point whose thread id k mod T has the smallest
+      bit-reversed value, then the smallest k (e.g. a 4x4x4 lattice gives 0, 63, 56, 14, ...).
+    * Once every distinct location is taken all temp are 0 and the kernel returns index 0 for
+      every remaining sample (not a repeat of some other point).
+
+    Not differentiable (returns a plain array).
+    """
+    check_array("xyz", xyz, ("B", "N", 3))
+    check_positive("npoint", npoint, integer=True)
+    x = onp.asarray(getval(xyz))
+    dt = x.dtype
+    b, n, _ = x.shape
+    out = onp.zeros((b, npoint), dtype=onp.int64)
+    if n == 0 or npoint == 1:
+        return out
+    perm = _fps_priority(n)
+    # Coordinates in priority order: np.argmax's "first maximum" then equals the kernel's winner.
+    xp = onp.ascontiguousarray(x[:, perm, :].transpose(2, 0, 1))  # (3, B, N)
+    cx, cy, cz = xp[0], xp[1], xp[2]
+    temp = onp.full((b, n), 1e10, dtype=dt)
+    d = onp.empty((b, n), dtype=dt)
+    t = onp.empty((b, n), dtype=dt)
+    rows = onp.arange(b)
+    pos0 = int(onp.nonzero(perm == 0)[0][0])
+    pos = onp.full(b, pos0, dtype=onp.int64)
+    sel_pos = onp.empty((b, npoint), dtype=onp.int64)
+    sel_pos[:, 0] = pos0
+    for j in range(1, npoint):
+        x0 = cx[rows, pos][:, None]
+        y0 = cy[rows, pos][:, None]
+        z0 = cz[rows, pos][:, None]
+        onp.subtract(cx, x0, out=d)
+        onp.multiply(d, d, out=d)
+        onp.subtract(cy, y0, out=t)
+        onp.multiply(t, t, out=t)
+        onp.add(d, t, out=d)
+        onp.subtract(cz, z0, out=t)
+        onp.multiply(t, t, out=t)
+        onp.add(d, t, out=d)
+        onp.minimum(temp, d, out=temp)
+        pos = onp.argmax(temp, axis=1)
+        sel_pos[:, j] = pos
+    out[:] = perm[sel_pos]
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# neighbour searches
+# ----------------------------------------------------------------------------------------------
+def _knn_raw(k: int, u, kn):
+    """kNN on raw arrays u (B, N, 3), kn (B, M, 3) of one dtype -> (dist2, idx) as the kernel."""
+    b, n, _ = u.shape
+    m = kn.shape[1]
+    dt = u.dtype
+    d2 = onp.full((b, n, k), onp.inf, dtype=dt)
+    idx = onp.zeros((b, n, k), dtype=onp.int64)
+    if m == 0:
+        return d2, idx
+    kk = min(k, m)
+    for bi in range(b):
+        for s, e in _row_blocks(n, m):
+            d = _sqdist(u[bi, s:e], kn[bi])
+            v, i = _smallest_k(d, kk)
+            d2[bi, s:e, :kk] = v
+            idx[bi, s:e, :kk] = i
+    # A d^2 not below the kernel's initial 1e40 (inf, NaN) is never inserted: +inf, index 0.
+    # (In float32 every finite d^2 is below 1e40, so there the test is just "finite".)
+    lim = dt.type(_KNN_INIT) if float(onp.finfo(dt).max) > _KNN_INIT else dt.type(onp.inf)
+    unfilled = ~(d2 < lim)
+    if unfilled.any():
+        d2[unfilled] = onp.inf
+        idx[unfilled] = 0
+    return d2, idx
+
+
+def knn(k: int, unknown, known):
+    """k nearest neighbours in `known` of each point of `unknown` (official ``knn``).
+
+    k: number of neighbours.  unknown: (B, N, 3) queries.  known: (B, M, 3) searched points.
+    Returns (dist (B, N, k) Euclidean sqrt(d^2) in the input dtype, idx (B, N, k) int64).
+
+    Ascending d^2; equal d^2 keep ascending index order (the kernel inserts with a strict <).
+    If k > M the unfilled slots hold dist = +inf and index 0 (the kernel's initial value 1e40,
+    +inf in float32). A query that is itself in `known` is its own first neighbour (dist 0).
+    No gradient (the official backward returns None).
+    """
+    check_positive("k", k, integer=True)
+    dims: dict = {}
+    _check_points("unknown", unknown, "N", dims)
+    _check_points("known", known, "M", dims)
+    dt = _common_float(unknown, known)
+    d2, idx = _knn_raw(int(k), _as_raw(unknown, dt), _as_raw(known, dt))
+    return onp.sqrt(d2), idx
+
+
+def three_nn(unknown, known):
+    """Three nearest neighbours (official ``three_nn``): `knn` with k = 3, same tie and fill rules.
+
+    unknown: (B, N, 3).  known: (B, M, 3).  Returns (dist (B, N, 3) Euclidean, idx (B, N, 3) int64).
+    """
+    dims: dict = {}
+    _check_points("unknown", unknown, "N", dims)
+    _check_points("known", known, "M", dims)
+    return knn(3, unknown, known)
+
+
+def knn_within_radius(k: int, radius: float, query, ref):
+    """kNN indices with the QueryAndGroup radius rule (official ``QueryAndGroup`` / ``KnnLoss``).
+
+    k: neighbours.  radius: > 0.  query: (B, N, 3).  ref: (B, M, 3).  Returns idx (B, N, k) int64.
+
+    Takes ``knn(k, query, ref)`` and replaces every neighbour whose Euclidean distance is
+    strictly greater than `radius` (compared in the input dtype) by neighbour 0, the nearest one.
+    So the result never pads with the query itself unless the query is its own nearest point.
+    Unfilled slots (k > M, dist = +inf) are replaced too.
+    """
+    check_positive("radius", radius)
+    dist, idx = knn(k, query, ref)
+    return _replace_far(dist, idx, radius)
+
+
+def _replace_far(dist, idx, radius):
+    r = onp.asarray(radius, dtype=dist.dtype)
+    far = dist > r
+    return onp.where(far, idx[..., :1], idx)
+
+
+def ball_query(radius: float, nsample: int, xyz, new_xyz):
+    """Ball query (official ``ball_query``): the first `nsample` points of xyz within `radius`.
+
+    radius: > 0.  nsample: hits per centre.  xyz: (B, N, 3) searched.  new_xyz: (B, M, 3) centres.
+    Returns idx (B, M, nsample) int64.
+
+    For each centre, xyz is scanned in index order 0..N-1 and point k is accepted when
+    d^2 < radius^2, strictly, with radius^2 the product in the input dtype; the scan stops after
+    `nsample` hits. Padding is surprising: every slot is first filled with the FIRST hit (the
+    smallest accepted index, not the nearest point, not the centre), so with c < nsample hits
+    slots c.. hold the first hit. A centre with no hit gets all zeros.
+    """
+    check_positive("radius", radius)
+    check_positive("nsample", nsample, integer=True)
+    dims: dict = {}
+    _check_points("xyz", xyz, "N", dims)
+    _check_points("new_xyz", new_xyz, "M", dims)
+    dt = _common_float(xyz, new_xyz)
+    x = _as_raw(xyz, dt)
+    c = _as_raw(new_xyz, dt)
+    b, n, _ = x.shape
+    m = c.shape[1]
+    r = onp.asarray(radius, dtype=dt)
+    r2 = r * r
+    out = onp.zeros((b, m, nsample), dtype=onp.int64)
+    if n == 0:
+        return out
+    for bi in range(b):
+        for s, e in _row_blocks(m, n):
+            hit = _sqdist(c[bi, s:e], x[bi]) < r2
+            rank = onp.cumsum(hit, axis=1, dtype=onp.int32)
+            block = out[bi, s:e]
+            block[:] = onp.argmax(hit, axis=1)[:, None]  # first hit, 0 when there is none
+            rr, cc = onp.nonzero(hit & (rank <= nsample))
+            block[rr, rank[rr, cc] - 1] = cc
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# differentiable gathers (autograd primitives)
+# ----------------------------------------------------------------------------------------------
+def _scatter_matrix(flat, weights, n_rows: int, dtype):
+    """Sparse (n_rows, L) matrix S with S[flat[l, j], l] += weights[l, j] (weights None -> 1).
+
+    S @ g scatter-adds the rows of g (L, C) into n_rows rows; repeated indices accumulate.
+    """
+    flat = onp.asarray(flat)
+    n_out = flat.shape[0]
+    per = 1 if flat.ndim == 1 else flat.shape[1]
+    data = onp.ones(flat.size, dtype=dtype) if weights is None else onp.asarray(weights, dtype).ravel()
+    # Built as the CSR of S^T (one row per output row, `per` entries each), then transposed (CSC).
+    st = sp.csr_matrix(
+        (data, flat.ravel(), onp.arange(0, n_out * per + 1, per)), shape=(n_out, n_rows)
+    )
+    return st.T
+
+
+@primitive
+def _take_rows(table, flat):
+    """table (R, C), flat (L,) int -> (L, C) rows table[flat]."""
+    return onp.take(table, flat, axis=0)
+
+
+@primitive
+def _scatter_rows(g, flat, n_rows: int):
+    """g (L, C) -> (n_rows, C) with out[flat[l]] += g[l]: the transpose of `_take_rows`."""
+    return onp.asarray(_scatter_matrix(flat, None, n_rows, g.dtype) @ g, dtype=g.dtype)
+
+
+# Each is the other's transpose, so the VJPs are themselves differentiable (higher order works).
+defvjp(_take_rows, lambda ans, table, flat: lambda g: _scatter_rows(g, flat, table.shape[0]), None)
+defvjp(_scatter_rows, lambda ans, g, flat, n_rows: lambda gg: _take_rows(gg, flat), None, None)
+
+
+@primitive
+def _weighted_rows(table, flat3, w3):
+    """table (R, C), flat3 (L, 3) int, w3 (L, 3) -> (w0 t[i0] + w1 t[i1]) + w2 t[i2], (L, C)."""
+    w3 = onp.asarray(w3, dtype=table.dtype)
+    out = onp.take(table, flat3[:, 0], axis=0) * w3[:, 0:1]
+    out += onp.take(table, flat3[:, 1], axis=0) * w3[:, 1:2]
+    out += onp.take(table, flat3[:, 2], axis=0) * w3[:, 2:3]
+    return out
+
+
+@primitive
+def _weighted_scatter(g, flat3, w3, n_rows: int):
+    """g (L, C) -> (n_rows, C) with out[flat3[l, j]] += w3[l, j] g[l]: transpose of `_weighted_rows`."""
+    return onp.asarray(_scatter_matrix(flat3, w3, n_rows, g.dtype) @ g, dtype=g.dtype)
+
+
+defvjp(
+    _weighted_rows,
+    lambda ans, table, flat3, w3: lambda g: _weighted_scatter(g, flat3, w3, table.shape[0]),
+    None,
+    None,
+)
+defvjp(
+    _weighted_scatter,
+    lambda ans, g, flat3, w3, n_rows: lambda gg: _weighted_rows(gg, flat3, w3),
+    None,
+    None,
+    None,
+)
+
+
+def _flat_index(idx, n: int):
+    """idx (B, *S) with entries in [0, n) -> (B * prod(S),) row numbers of a (B * n, ...) table."""
+    b = idx.shape[0]
+    off = (onp.arange(b, dtype=onp.int64) * n).reshape((b,) + (1,) * (idx.ndim - 1))
+    return (idx.astype(onp.int64, copy=False) + off).reshape(-1)
+
+
+def _check_index(name, idx, n):
+    raw = onp.asarray(getval(idx))
+    if raw.size and (raw.min() < 0 or raw.max() >= n):
+        raise ValueError(f"{name} must hold indices in [0, {n}), got range [{raw.min()}, {raw.max()}]")
+    return raw
+
+
+def gather(features, idx):
+    """out[b, s..., :] = features[b, idx[b, s...], :] (official ``grouping_operation`` and
+    ``gather_operation``, channels-last).
+
+    features: (B, N, C) float32/float64.  idx: (B, *S) integer in [0, N), e.g. (B, M) or (B, M, K).
+    Returns (B, *S, C) in the dtype of features.
+
+    Autograd primitive, differentiable wrt `features`: the VJP scatter-adds the output gradient
+    into the source rows (repeated indices accumulate) through a sparse matrix.
+    """
+    dims: dict = {}
+    check_array("features", features, ("B", "N", "C"), dims)
+    if getval(idx).ndim < 1:
+        raise ValueError(f"idx must be (B, ...), got {getval(idx).shape}")
+    check_array("idx", idx, ("B",) + tuple(f"S{i}" for i in range(getval(idx).ndim - 1)), dims, kind="int")
+    b, n, c = getval(features).shape
+    raw = _check_index("idx", idx, n)
+    flat = _flat_index(raw, n)
+    rows = _take_rows(np.reshape(features, (b * n, c)), flat)
+    return np.reshape(rows, raw.shape + (c,))
+
+
+def three_interpolate(features, idx, weight):
+    """Weighted three-point interpolation (official ``three_interpolate``, channels-last).
+
+    features: (B, M, C).  idx: (B, N, 3) integer in [0, M).  weight: (B, N, 3).
+    Returns (B, N, C): ``(w0 f[i0] + w1 f[i1]) + w2 f[i2]`` in the dtype of features.
+
+    Autograd primitive, differentiable wrt `features` only (VJP: scatter-add of w_j * grad);
+    as in the official kernel the weights get no gradient (they come from three_nn distances,
+    which have none).
+    """
+    dims: dict = {}
+    check_array("features", features, ("B", "M", "C"), dims)
+    check_array("idx", idx, ("B", "N", 3), dims, kind="int")
+    check_array("weight", weight, ("B", "N", 3), dims)
+    b, m, c = getval(features).shape
+    raw = _check_index("idx", idx, m)
+    n = raw.shape[1]
+    flat3 = _flat_index(raw, m).reshape(b * n, 3)
+    w3 = onp.asarray(getval(weight)).reshape(b * n, 3)
+    rows = _weighted_rows(np.reshape(features, (b * m, c)), flat3, w3)
+    return np.reshape(rows, (b, n, c))
+
+
+def interpolate_features(unknown, known, known_feats):
+    """Feature propagation of the FP layers (official ``PointnetFPModule`` interpolation).
+
+    unknown: (B, N, 3) points to interpolate at.  known: (B, M, 3).  known_feats: (B, M, C).
+    Returns (B, N, C): three_nn(unknown, known), weights 1 / (dist + 1e-8) with `dist` the
+    Euclidean (not squared) distance, normalised to sum 1, then `three_interpolate`.
+    Differentiable wrt `known_feats` (the neighbour search and weights are constants, as in
+    the official code). With M < 3 the missing neighbours have dist +inf, hence weight 0.
+    """
+    dims: dict = {}
+    _check_points("unknown", unknown, "N", dims)
+    _check_points("known", known, "M", dims)
+    check_array("known_feats", known_feats, ("B", "M", "C"), dims)
+    dist, idx = three_nn(unknown, known)
+    recip = 1.0 / (dist + dist.dtype.type(1e-8))
+    weight = recip / onp.sum(recip, axis=2, keepdims=True)
+    return three_interpolate(known_feats, idx, weight.astype(getval(known_feats).dtype, copy=False))
+
+
+def query_and_group(radius: float, nsample: int, xyz, new_xyz, features=None):
+    """Grouping of the set-abstraction layers (official ``QueryAndGroup``, use_xyz=True).
+
+    radius: > 0.  nsample: neighbours per centre.  xyz: (B, N, 3).  new_xyz: (B, M, 3) centres.
+    features: (B, N, C) or None.
+    Returns (B, M, nsample, 3 + C) (or (B, M, nsample, 3) without features): the relative
+    coordinates ``xyz[idx] - new_xyz`` first, then ``features[idx]``.
+
+    Surprising but official: it does NOT use `ball_query`. The neighbours are
+    ``knn(nsample, new_xyz, xyz)``, and every neighbour whose Euclidean distance is > radius
+    (strict) is replaced by neighbour 0, the nearest one (see `knn_within_radius`).
+    Differentiable wrt xyz, new_xyz and features (the indices are constants).
+    """
+    check_positive("radius", radius)
+    check_positive("nsample", nsample, integer=True)
+    dims: dict = {}
+    _check_points("xyz", xyz, "N", dims)
+    _check_points("new_xyz", new_xyz, "M", dims)
+    if features is not None:
+        check_array("features", features, ("B", "N", "C"), dims)
+    idx = knn_within_radius(nsample, radius, new_xyz, xyz)
+    # one gather for coordinates and features together (mixed dtypes promote as in numpy)
+    table = xyz if features is None else np.concatenate([xyz, features], axis=2)
+    grouped = gather(table, idx)
+    centre = new_xyz
+    if features is not None:
+        b, m, _ = getval(new_xyz).shape
+        zeros = onp.zeros((b, m, dims["C"]), dtype=getval(new_xyz).dtype)
+        centre = np.concatenate([new_xyz, zeros], axis=2)
+    return grouped - centre[:, :, None, :]
+
+
+def group_all(xyz, features=None):
+    """Group every point into one set (official ``GroupAll``, use_xyz=True; not used by OGC's nets).
+
+    xyz: (B, N, 3).  features: (B, N, C) or None.
+    Returns (B, 1, N, 3 + C) (or (B, 1, N, 3)): absolute coordinates first, then the features.
+    """
+    dims: dict = {}
+    _check_points("xyz", xyz, "N", dims)
+    if features is None:
+        return xyz[:, None, :, :]
+    check_array("features", features, ("B", "N", "C"), dims)
+    return np.concatenate([xyz, features], axis=2)[:, None, :, :]

@@ -1,0 +1,755 @@
+"""Training OGC: the segmentation network from scene flow (paper Section 3, Algorithm 1, Appendix A.4).
+
+* `TrainConfig` — one training run (official train_seg.py / train_seg_sup.py semantics);
+  `ExperimentConfig` — Algorithm 1 (R rounds, object-aware ICP between rounds) plus OGC_sup.
+  Presets in `PRESETS`: "paper-sapien" (config/seg/sapien/*.yaml) and "tiny" (the CPU demo).
+  Configs round-trip through JSON/TOML (`save_config`/`load_config`) and take dotted overrides
+  (`apply_overrides(cfg, ["train.epochs=3"])`).
+* `train_model(train_pairs, val_pairs, cfg, out_dir=...)` — Adam with the official step schedule
+  (lr x0.7 every `decay_step` samples, floor `lr_clip`), the loss weights, the smoothness loss off for
+  the first `start_steps[1]` samples, two augmented views + invariance loss from epoch
+  `aug_transform_epoch + 1` on, steps with a non-finite gradient skipped and counted, validation
+  each epoch, best checkpoint by validation loss. Checkpoints are atomic and `resume=True` continues
+  an interrupted run bit for bit (the RNG state is in the checkpoint).
+* `segment(params, net_cfg, pcs)` and `evaluate_segmentation(...)` — inference and the official
+  pooled metrics.
+
+Quirks of the official loop that are kept (and why):
+* the loss's step counter is *samples* (`it * batch_size`), as `it=(it*b)` in train_seg.py, so
+  `start_steps` and `decay_step` are sample counts;
+* the invariance views replace the original pair (augment_transform returns 2 views x 2 frames);
+* when the invariance loss switches on, the best validation loss is reset (the loss changes scale).
+Difference: the official validation loss divides by (number of batches + 1); we take the plain
+mean, which selects the same best epoch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import autograd
+import numpy
+
+from .optim import adam_init, adam_update, lr_at, tree_all_finite, tree_flatten, tree_unflatten
+from .progress import Progress
+
+__all__ = [
+    "TrainConfig",
+    "ExperimentConfig",
+    "PRESETS",
+    "preset",
+    "config_to_dict",
+    "config_from_dict",
+    "save_config",
+    "load_config",
+    "apply_overrides",
+    "net_config",
+    "stack_pairs",
+    "refine_flows",
+    "flow_quality",
+    "run_ogc",
+    "train_model",
+    "TrainResult",
+    "save_checkpoint",
+    "load_checkpoint",
+    "load_model",
+    "segment",
+    "evaluate_segmentation",
+]
+
+
+# --------------------------------------------------------------------------------------------- configs
+@dataclass
+class TrainConfig:
+    """One training run of the segmentation network (defaults: config/seg/sapien/sapien_unsup.yaml)."""
+
+    objective: str = "unsup"  # "unsup" (OGC, flow-supervised losses) | "sup" (OGC_sup, ground-truth masks)
+    segnet: str = "sapien"  # network preset name in ogc_ref.segnet.CONFIGS ("sapien", "lite", ...)
+    n_slot: int = 8  # K, number of object slots (segnet n_slot)
+    seed: int = 10  # random_seed: network init, shuffling, augmentation
+    epochs: int = 40  # training epochs E per round
+    batch_size: int = 32  # pairs per step (official 32 unsup, 128 sup)
+    lr: float = 1e-3  # Adam learning rate (Appendix A.4)
+    lr_decay: float = 0.7  # lr multiplied by this every `decay_step` samples
+    lr_clip: float = 1e-5  # lr floor
+    decay_step: int = 200000  # samples between lr decays
+    weight_decay: float = 0.0  # Adam L2 weight decay (torch semantics)
+    n_points: int = 0  # subsample each frame to this many points for training (0 = keep all)
+    view_sels: list = field(default_factory=lambda: [[0, 1], [1, 2], [2, 3]])  # frame pairs per object
+    # Losses (paper eqs. 1-3; official UnsupervisedOGCLoss): [dynamic, smooth, invariance]
+    weights: list = field(default_factory=lambda: [10.0, 0.1, 0.1])  # sup: [ce, dice] = [2.0, 0.0]
+    start_steps: list = field(default_factory=lambda: [0, 1000, 0])  # samples before each loss switches on
+    aug_transform_epoch: int = 20  # invariance views + loss from epoch aug_transform_epoch + 1 on
+    aug_scale_low: float = 0.95  # augmentation: per-axis scale range
+    aug_scale_high: float = 1.05
+    aug_degree_range: list = field(default_factory=lambda: [0.0, 180.0, 0.0])  # rotation range (zyx, deg)
+    aug_shift_range: list = field(default_factory=lambda: [0.0, 0.0, 0.0])  # translation range
+    dynamic_loss_norm: int = 2  # dynamic loss: L2 of the rigid-fit residual
+    smooth_w_knn: float = 3.0  # smooth loss: weight of the kNN term
+    smooth_w_ball_q: float = 1.0  # smooth loss: weight of the ball-query term
+    knn_k: int = 8
+    knn_radius: float = 0.1
+    knn_loss_norm: int = 1
+    ball_q_k: int = 16
+    ball_q_radius: float = 0.2
+    ball_q_loss_norm: int = 1
+    invariance_loss_norm: int = 2
+    sup_ce: str = "bce"  # OGC_sup cross-entropy: "bce" | "focal" (use_focal: False)
+    val_batch_size: int = 32  # batch size for validation / inference (no effect on results)
+
+
+@dataclass
+class ExperimentConfig:
+    """Algorithm 1 (R rounds of training + object-aware ICP) and the supervised counterpart."""
+
+    train: TrainConfig = field(default_factory=TrainConfig)  # OGC, every round
+    sup: TrainConfig = field(
+        default_factory=lambda: TrainConfig(objective="sup", batch_size=128, weights=[2.0, 0.0])
+    )  # OGC_sup (config/seg/sapien/sapien_sup.yaml)
+    rounds: int = 2  # R, iterative optimisation rounds; rounds before the last skip the invariance loss
+    icp_iters: list = field(default_factory=lambda: [20, 10, 5, 3])  # OA-ICP iterations after round r
+    icp_temperature: float = 0.01  # OA-ICP soft-correspondence temperature (Appendix A.2)
+    flow: str = "estimated"  # training flow: "estimated" | "gt" | "gt+noise:STD" | "zero" | flow_preds name
+    flow_name: str = "flowstep3d"  # name of the estimated flow predictions; refinements add "_R{r}"
+    icp_view_sels: list = field(
+        default_factory=lambda: [[0, 1], [1, 0], [1, 2], [2, 1], [2, 3], [3, 2]]
+    )  # pairs whose flow OA-ICP refines (official oa_icp.py)
+
+
+def _paper_sapien() -> ExperimentConfig:
+    return ExperimentConfig()
+
+
+def _tiny() -> ExperimentConfig:
+    """The CPU demo: measured on tiny_data/sapien_tiny (docs/train.md has the measurements)."""
+    tr = TrainConfig(
+        segnet="lite",
+        n_slot=8,
+        seed=0,
+        epochs=12,
+        batch_size=8,
+        lr=3e-3,
+        decay_step=4000,
+        lr_clip=1e-5,
+        start_steps=[0, 200, 0],
+        aug_transform_epoch=8,
+        n_points=256,
+        val_batch_size=32,
+    )
+    sup = dataclasses.replace(tr, objective="sup", weights=[2.0, 0.0], epochs=12)
+    return ExperimentConfig(train=tr, sup=sup, rounds=2)
+
+
+PRESETS = {"paper-sapien": _paper_sapien, "tiny": _tiny}
+
+
+def preset(name: str) -> ExperimentConfig:
+    """A fresh copy of a named preset ("paper-sapien" | "tiny")."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+    return PRESETS[name]()
+
+
+def config_to_dict(cfg) -> dict:
+    """Nested plain dict (lists, numbers, strings) of a config dataclass."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def config_from_dict(cls, d: dict):
+    """Build `cls` (TrainConfig | ExperimentConfig) from a dict, refusing unknown keys."""
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(d) - set(names)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s) {sorted(unknown)}; known: {sorted(names)}")
+    kw = {}
+    for k, v in d.items():
+        sub = _dataclass_type(cls, k)
+        kw[k] = config_from_dict(sub, v) if sub is not None else v
+    return cls(**kw)
+
+
+def _dataclass_type(cls, name):
+    hint = {"train": TrainConfig, "sup": TrainConfig}
+    return hint.get(name) if cls is ExperimentConfig else None
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise ValueError(f"cannot write {v!r} to TOML")
+
+
+def _to_toml(d: dict, prefix="") -> str:
+    lines = [f"{k} = {_toml_value(v)}" for k, v in d.items() if not isinstance(v, dict)]
+    for k, v in d.items():
+        if isinstance(v, dict):
+            lines += ["", f"[{prefix}{k}]", _to_toml(v, prefix=f"{prefix}{k}.")]
+    return "\n".join(lines)
+
+
+def save_config(path, cfg) -> None:
+    """Write a config as .json or .toml (by suffix)."""
+    path = Path(path)
+    d = config_to_dict(cfg)
+    text = _to_toml(d) + "\n" if path.suffix == ".toml" else json.dumps(d, indent=2) + "\n"
+    _atomic_write_bytes(path, text.encode())
+
+
+def load_config(path, cls=ExperimentConfig):
+    """Read a .json or .toml config written by save_config (or by hand: missing fields keep defaults)."""
+    path = Path(path)
+    if path.suffix == ".toml":
+        import tomllib
+
+        d = tomllib.loads(path.read_text())
+    else:
+        d = json.loads(path.read_text())
+    return config_from_dict(cls, d)
+
+
+def _parse_value(text: str, old):
+    try:
+        v = json.loads(text)
+    except json.JSONDecodeError:
+        v = text  # bare strings: --set train.segnet=lite
+    if isinstance(old, float) and isinstance(v, int) and not isinstance(v, bool):
+        v = float(v)
+    if isinstance(old, bool) and not isinstance(v, bool):
+        raise ValueError(f"expected true/false, got {text!r}")
+    if isinstance(old, int | float) and not isinstance(old, bool) and not isinstance(v, int | float):
+        raise ValueError(f"expected a number, got {text!r}")
+    if isinstance(old, list) and not isinstance(v, list):
+        raise ValueError(f"expected a JSON list like [1, 2], got {text!r}")
+    return v
+
+
+def apply_overrides(cfg, overrides):
+    """Return a copy of `cfg` with "dotted.field=value" overrides (values parsed as JSON, else strings).
+
+    `apply_overrides(ExperimentConfig(), ["rounds=1", "train.epochs=3", "train.weights=[10,0.1,0]"])`
+    """
+    d = config_to_dict(cfg)
+    for ov in overrides or []:
+        if "=" not in ov:
+            raise ValueError(f"override {ov!r} must look like field=value (e.g. train.epochs=3)")
+        key, text = ov.split("=", 1)
+        node, parts = d, key.strip().split(".")
+        for p in parts[:-1]:
+            if not isinstance(node.get(p), dict):
+                raise ValueError(f"unknown config section {p!r} in {key!r}")
+            node = node[p]
+        if parts[-1] not in node or isinstance(node[parts[-1]], dict):
+            raise ValueError(f"unknown config field {key!r}; known here: {sorted(node)}")
+        try:
+            node[parts[-1]] = _parse_value(text, node[parts[-1]])
+        except ValueError as e:
+            raise ValueError(f"--set {key}: {e}") from None
+    return config_from_dict(type(cfg), d)
+
+
+def net_config(cfg: TrainConfig):
+    """The ogc_ref.segnet config for a TrainConfig (preset `cfg.segnet` with K = `cfg.n_slot`)."""
+    from . import segnet
+
+    if cfg.segnet not in segnet.CONFIGS:
+        raise ValueError(f"unknown segnet config {cfg.segnet!r}; choose from {sorted(segnet.CONFIGS)}")
+    base = segnet.CONFIGS[cfg.segnet]
+    return dataclasses.replace(base, n_slot=cfg.n_slot) if hasattr(base, "n_slot") else base
+
+
+# ------------------------------------------------------------------------------------------------ data
+def stack_pairs(pairs, n_points=0, seed=0):
+    """Materialise pairs into arrays: pcs (S, 2, N, 3), flows (S, 2, N, 3), segms (S, 2, N) int64.
+
+    With n_points > 0 each frame keeps a fixed random subset of n_points points (drawn once per pair
+    from `seed`, so every epoch and every rerun sees the same points; the flow of a point stays with it).
+    """
+    rng = numpy.random.default_rng(seed)
+    pcs, flows, segms = [], [], []
+    for p in pairs:
+        f1, f2 = p["pc1"], p["pc2"]
+        fl1, fl2 = p["flow1"], p["flow2"]
+        s1, s2 = p["segm1"], p["segm2"]
+        if n_points and n_points < len(f1):
+            i1 = numpy.sort(rng.choice(len(f1), n_points, replace=False))
+            i2 = numpy.sort(rng.choice(len(f2), n_points, replace=False))
+            f1, fl1, s1, f2, fl2, s2 = f1[i1], fl1[i1], s1[i1], f2[i2], fl2[i2], s2[i2]
+        pcs.append(numpy.stack([f1, f2]))
+        flows.append(numpy.stack([fl1, fl2]))
+        segms.append(numpy.stack([s1, s2]))
+    if not pcs:
+        raise ValueError("no training pairs (empty split or subset)")
+    return (
+        numpy.asarray(pcs, numpy.float32),
+        numpy.asarray(flows, numpy.float32),
+        numpy.asarray(segms, numpy.int64),
+    )
+
+
+# ------------------------------------------------------------------------------------------ objectives
+def _unsup_kwargs(cfg: TrainConfig) -> dict:
+    return dict(
+        weights=tuple(cfg.weights),
+        start_steps=tuple(cfg.start_steps),
+        dynamic_loss_params=dict(loss_norm=cfg.dynamic_loss_norm),
+        smooth_loss_params=dict(
+            w_knn=cfg.smooth_w_knn,
+            w_ball_q=cfg.smooth_w_ball_q,
+            knn=dict(k=cfg.knn_k, radius=cfg.knn_radius, loss_norm=cfg.knn_loss_norm),
+            ball_q=dict(k=cfg.ball_q_k, radius=cfg.ball_q_radius, loss_norm=cfg.ball_q_loss_norm),
+        ),
+        invariance_loss_params=dict(loss_norm=cfg.invariance_loss_norm),
+    )
+
+
+def _call_unsup_loss(pcs, masks, flows, it, cfg, step_w):
+    """ogc_unsup_loss with this config; `step_w=False` (validation) ignores the start steps."""
+    import inspect
+
+    from . import losses
+
+    kw = _unsup_kwargs(cfg)
+    if not step_w:
+        kw["start_steps"] = (0, 0, 0)
+    accepted = inspect.signature(losses.ogc_unsup_loss).parameters
+    if not any(p.kind == p.VAR_KEYWORD for p in accepted.values()):
+        kw = {k: v for k, v in kw.items() if k in accepted}
+    T = pcs.shape[1]
+    frames = lambda a: [a[:, t] for t in range(T)]  # noqa: E731
+    return losses.ogc_unsup_loss(frames(pcs), frames(masks), frames(flows), it, **kw)
+
+
+def _objective(params, batch, it, net_cfg, cfg: TrainConfig, step_w, terms_out):
+    """Scalar training loss for one batch; the loss terms (floats) are written to `terms_out`."""
+    from . import segnet
+
+    pcs = batch["pcs"]
+    B, T, N, _ = pcs.shape
+    masks = segnet.apply(params, pcs.reshape(B * T, N, 3), net_cfg)
+    masks = masks.reshape(B, T, N, masks.shape[-1])
+    if cfg.objective == "sup":
+        from . import losses
+        from .data.labels import batch_segm_to_mask
+
+        K = masks.shape[-1]
+        # official train_seg_sup.py: one-hot of each frame's own labels (max_n_object = K)
+        gt, _ = batch_segm_to_mask(numpy.minimum(batch["segms"].reshape(B * T, N), K - 1), K)
+        loss = losses.supervised_mask_loss(
+            masks.reshape(B * T, N, K), gt, None, ce=cfg.sup_ce, weights=tuple(cfg.weights)
+        )
+        terms = {"sup": loss}
+    else:
+        loss, terms = _call_unsup_loss(pcs, masks, batch["flows"], it, cfg, step_w)
+    for k, v in terms.items():
+        terms_out[k] = float(autograd.tracer.getval(v))
+    return loss
+
+
+def _augment_batch(pcs, flows, rng, cfg):
+    """Two augmented views of every pair: (B, 2, N, 3) -> (B, 4, N, 3) (official augment_transform)."""
+    from .data import augment_transform
+
+    out_p, out_f = [], []
+    for b in range(pcs.shape[0]):
+        ap, af = augment_transform(
+            pcs[b],
+            flows[b],
+            rng,
+            scale_low=cfg.aug_scale_low,
+            scale_high=cfg.aug_scale_high,
+            degree_range=tuple(cfg.aug_degree_range),
+            shift_range=tuple(cfg.aug_shift_range),
+            n_view=2,
+        )
+        out_p.append(ap)
+        out_f.append(af)
+    return numpy.asarray(out_p, numpy.float32), numpy.asarray(out_f, numpy.float32)
+
+
+# ----------------------------------------------------------------------------------------- checkpoints
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_checkpoint(path, params, cfg: TrainConfig, *, opt_state=None, state=None) -> Path:
+    """Write `path` (.npz: params/*, opt/m/*, opt/v/* arrays + the JSON metadata) and `path`.json.
+
+    The .npz is complete on its own (the JSON inside it is authoritative; the .json next to it is a
+    readable copy). Written to a temporary file and renamed, so a crash never leaves a torn file.
+    """
+    import io
+
+    path = Path(path)
+    arrays = {f"params/{k}": numpy.asarray(v) for k, v in tree_flatten(params).items()}
+    meta = {"format": "ogc-ref-checkpoint/1", "config": config_to_dict(cfg), "state": state or {}}
+    if opt_state is not None:
+        arrays.update({f"opt/m/{k}": v for k, v in tree_flatten(opt_state["m"]).items()})
+        arrays.update({f"opt/v/{k}": v for k, v in tree_flatten(opt_state["v"]).items()})
+        meta["opt_step"] = int(opt_state["step"])
+    meta_text = json.dumps(meta, indent=1)
+    arrays["__meta__"] = numpy.frombuffer(meta_text.encode(), dtype=numpy.uint8)
+    buf = io.BytesIO()
+    numpy.savez(buf, **arrays)
+    _atomic_write_bytes(path, buf.getvalue())
+    _atomic_write_bytes(path.with_suffix(".json"), (meta_text + "\n").encode())
+    return path
+
+
+def load_checkpoint(path):
+    """Read a checkpoint: (params, cfg: TrainConfig, opt_state | None, state dict)."""
+    from . import segnet
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / "best.npz"
+    if not path.exists():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    with numpy.load(path, allow_pickle=False) as z:
+        flat = {k: z[k] for k in z.files}
+    if "__meta__" not in flat:
+        raise ValueError(f"{path} is not an ogc-ref training checkpoint (no __meta__ entry)")
+    meta = json.loads(bytes(flat.pop("__meta__")).decode())
+    cfg = config_from_dict(TrainConfig, meta["config"])
+    like = segnet.init(numpy.random.default_rng(0), net_config(cfg))
+    params = tree_unflatten(like, {k[7:]: v for k, v in flat.items() if k.startswith("params/")})
+    opt_state = None
+    if "opt_step" in meta:
+        opt_state = {
+            "step": meta["opt_step"],
+            "m": tree_unflatten(like, {k[6:]: v for k, v in flat.items() if k.startswith("opt/m/")}),
+            "v": tree_unflatten(like, {k[6:]: v for k, v in flat.items() if k.startswith("opt/v/")}),
+        }
+    return params, cfg, opt_state, meta.get("state", {})
+
+
+def load_model(path):
+    """(params, net_cfg) from a training checkpoint (.npz or a run directory -> its best.npz)."""
+    params, cfg, _, _ = load_checkpoint(path)
+    return params, net_config(cfg)
+
+
+# ------------------------------------------------------------------------------------------- training
+@dataclass
+class TrainResult:
+    params: dict  # parameters of the best epoch (by validation loss)
+    net_cfg: object  # the segnet config
+    history: list  # one dict per epoch: train/val loss terms, lr, seconds, skipped steps
+    best_path: Path | None  # best checkpoint
+    skipped_steps: int  # steps whose gradient was not finite (not applied)
+    seconds: float
+
+
+def _batches(order, bs):
+    return [order[i : i + bs] for i in range(0, len(order), bs)]
+
+
+def validation_loss(params, net_cfg, cfg: TrainConfig, pcs, flows, segms):
+    """Mean loss over the validation pairs (no augmentation, all loss terms on); (loss, terms)."""
+    tot, terms_sum, n = 0.0, {}, 0
+    for idx in _batches(numpy.arange(len(pcs)), cfg.val_batch_size):
+        terms = {}
+        batch = {"pcs": pcs[idx], "flows": flows[idx], "segms": segms[idx]}
+        loss = float(_objective(params, batch, 10**12, net_cfg, cfg, False, terms))
+        tot += loss
+        for k, v in terms.items():
+            terms_sum[k] = terms_sum.get(k, 0.0) + v
+        n += 1
+    return tot / n, {k: v / n for k, v in terms_sum.items()}
+
+
+def train_model(
+    train_pairs,
+    val_pairs,
+    cfg: TrainConfig,
+    *,
+    out_dir=None,
+    invariance: bool = True,
+    resume: bool = False,
+    desc: str = "train",
+    show_progress: bool = True,
+    log=None,
+) -> TrainResult:
+    """Train the segmentation network (official Trainer.train); checkpoints in `out_dir` if given.
+
+    train_pairs / val_pairs: sequences of pair dicts (ogc_ref.data), or the (pcs, flows, segms) arrays
+    from stack_pairs. `invariance=False` never adds the augmented views (rounds before the last).
+    out_dir gets current.npz (after every epoch, for --resume) and best.npz (lowest validation loss).
+    """
+    from . import segnet
+
+    t_start = time.perf_counter()
+    log = log or (lambda *a: None)
+    tr = train_pairs if isinstance(train_pairs, tuple) else stack_pairs(train_pairs, cfg.n_points, cfg.seed)
+    va = None
+    if val_pairs is not None:
+        va = val_pairs if isinstance(val_pairs, tuple) else stack_pairs(val_pairs, cfg.n_points, cfg.seed + 1)
+    net_cfg = net_config(cfg)
+    use_inv = invariance and cfg.objective == "unsup" and cfg.weights[2] > 0
+    out_dir = Path(out_dir) if out_dir is not None else None
+
+    rng = numpy.random.default_rng(cfg.seed)
+    params = segnet.init(rng, net_cfg)
+    opt = adam_init(params)
+    st = {"epoch": 0, "it": 0, "samples": 0, "skipped": 0, "best_val": math.inf, "history": []}
+    best_params = params
+    if resume and out_dir is not None and (out_dir / "current.npz").exists():
+        params, saved_cfg, opt, st = load_checkpoint(out_dir / "current.npz")
+        if config_to_dict(saved_cfg) != config_to_dict(cfg):
+            raise ValueError(f"cannot resume {out_dir}: its checkpoint was trained with a different config")
+        rng.bit_generator.state = st["rng"]
+        st["best_val"] = st["best_val"] if st["best_val"] is not None else math.inf
+        best_params = load_checkpoint(out_dir / "best.npz")[0] if (out_dir / "best.npz").exists() else params
+        log(f"{desc}: resumed after epoch {st['epoch']}")
+
+    vg = autograd.value_and_grad(_objective)
+    n_train = len(tr[0])
+    n_batches = -(-n_train // cfg.batch_size)
+    for epoch in range(st["epoch"] + 1, cfg.epochs + 1):
+        t0 = time.perf_counter()
+        aug = use_inv and epoch >= cfg.aug_transform_epoch + 1
+        if use_inv and epoch == cfg.aug_transform_epoch + 1:
+            st["best_val"] = math.inf  # the loss changes with the invariance term (official reset)
+        sums, nb, skipped0 = {}, 0, st["skipped"]
+        bar = Progress(n_batches, f"{desc} epoch {epoch}/{cfg.epochs}", enabled=show_progress)
+        for idx in _batches(rng.permutation(n_train), cfg.batch_size):
+            pcs, flows, segms = tr[0][idx], tr[1][idx], tr[2][idx]
+            if aug:
+                pcs, flows = _augment_batch(pcs, flows, rng, cfg)
+                segms = numpy.concatenate([segms, segms], axis=1)
+            batch = {"pcs": pcs, "flows": flows, "segms": segms}
+            lr = lr_at(st["samples"], lr=cfg.lr, lr_decay=cfg.lr_decay, decay_step=cfg.decay_step,
+                       lr_clip=cfg.lr_clip)
+            terms = {}
+            loss, grads = vg(params, batch, st["samples"], net_cfg, cfg, True, terms)
+            if numpy.isfinite(loss) and tree_all_finite(grads):
+                params, opt = adam_update(params, grads, opt, lr, weight_decay=cfg.weight_decay)
+            else:
+                st["skipped"] += 1
+            st["it"] += 1
+            st["samples"] += len(idx)
+            terms["loss"] = float(loss)
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + v
+            nb += 1
+            bar.update(loss=float(loss))
+        bar.close()
+        rec = {"epoch": epoch, "lr": lr, "invariance": aug, "skipped": st["skipped"] - skipped0}
+        rec.update({f"train_{k}": v / nb for k, v in sums.items()})
+        is_best = True
+        if va is not None:
+            vloss, vterms = validation_loss(params, net_cfg, cfg, *va)
+            rec["val_loss"] = vloss
+            rec.update({f"val_{k}": v for k, v in vterms.items()})
+            is_best = vloss < st["best_val"]
+            st["best_val"] = min(st["best_val"], vloss)
+        if is_best:
+            best_params = params
+        rec["seconds"] = time.perf_counter() - t0
+        st["history"].append(rec)
+        st["epoch"] = epoch
+        log(
+            f"{desc} epoch {epoch}: train loss {rec['train_loss']:.4f}"
+            + (f", val loss {rec['val_loss']:.4f}" if "val_loss" in rec else "")
+            + (" (best)" if is_best else "")
+            + (f", {rec['skipped']} non-finite steps skipped" if rec["skipped"] else "")
+        )
+        if out_dir is not None:
+            st_json = dict(st, rng=rng.bit_generator.state)
+            st_json["best_val"] = None if math.isinf(st["best_val"]) else st["best_val"]
+            if is_best:
+                save_checkpoint(out_dir / "best.npz", params, cfg, state=st_json)
+            save_checkpoint(out_dir / "current.npz", params, cfg, opt_state=opt, state=st_json)
+    return TrainResult(
+        params=best_params,
+        net_cfg=net_cfg,
+        history=st["history"],
+        best_path=(out_dir / "best.npz") if out_dir is not None else None,
+        skipped_steps=st["skipped"],
+        seconds=time.perf_counter() - t_start,
+    )
+
+
+# ------------------------------------------------------------------------------------------ inference
+def segment(params, net_cfg, pcs, batch_size=32):
+    """Soft masks for point clouds: pcs (S, N, 3) float32 -> (S, N, K) float32 (rows sum to 1)."""
+    from . import segnet
+
+    out = [
+        numpy.asarray(segnet.apply(params, pcs[i : i + batch_size], net_cfg))
+        for i in range(0, len(pcs), batch_size)
+    ]
+    return numpy.concatenate(out, 0).astype(numpy.float32)
+
+
+def evaluate_segmentation(masks, segms):
+    """Official pooled metrics in percent: masks (S, N, K) soft, segms (S, N) int (S test frames).
+
+    AP/PQ/F1/Pre/Rec pooled over all frames; mIoU/RI averaged per frame (ogc_ref.metrics).
+    """
+    from .metrics import SegmentationEvaluator
+
+    ev = SegmentationEvaluator(ignore_npoint_thresh=0)
+    ev.add(numpy.asarray(masks), numpy.asarray(segms))
+    return {k: 100.0 * float(v) for k, v in ev.result().items()}
+
+
+def evaluate_model(params, net_cfg, frames, batch_size=32):
+    """Segment test frames (sequence of frame dicts) and score them: {AP, ..., RI} in percent."""
+    pcs = numpy.asarray([f["pc"] for f in frames], numpy.float32)
+    segms = numpy.asarray([f["segm"] for f in frames], numpy.int64)
+    return evaluate_segmentation(segment(params, net_cfg, pcs, batch_size), segms)
+
+
+# ------------------------------------------------------------------------- Algorithm 1: rounds + ICP
+def subset(ds, split, max_objects=None, ids=None) -> dict:
+    """Selection kwargs for ds.pairs/frames: `ids` (names across splits) restricted to this split."""
+    kw = {"max_objects": max_objects}
+    if ids is not None:
+        have = set(ds.names(split))
+        kw["ids"] = [i for i in (str(x) for x in ids) if i in have]
+    return kw
+
+
+def flow_quality(pairs) -> dict:
+    """Flow metrics (official eval_flow, pooled over points) of pairs that carry gt_flow1 and flow1."""
+    from .metrics import eval_flow
+
+    gt = numpy.concatenate([p["gt_flow1"] for p in pairs])[None]
+    pred = numpy.concatenate([p["flow1"] for p in pairs])[None]
+    return eval_flow(gt, pred, epe_norm_thresh=0.01)
+
+
+def _flow_pairs(ds, split, flow, flow_root, sel, view_sel=None):
+    """Pairs with `flow` attached as flow1/flow2 and the ground truth as gt_flow1 (for metrics)."""
+    pf = ds.pairs(split, view_sel=view_sel, flow=flow, flow_root=flow_root, **sel)
+    pg = ds.pairs(split, view_sel=view_sel, flow="gt", flow_root=flow_root, **sel)
+    out = []
+    for a, g in zip(pf, pg):
+        a = dict(a)
+        a["gt_flow1"] = g["flow1"]
+        out.append(a)
+    return out
+
+
+def refine_flows(params, net_cfg, ds, split, flow_in, flow_out, *, n_iter, temperature=0.01, flow_root=None,
+                 view_sel=None, sel=None, batch_size=16, show_progress=True):
+    """Object-aware ICP (Appendix A.2, official oa_icp.py) on every pair of a split; writes `flow_out`.
+
+    For each object and each of its flow rows (i, j) (official 6 rows), the masks of views i and j
+    from the trained network align the objects, and OA-ICP refines the flow i -> j. The refined
+    flows go to FLOW_ROOT/<flow_out> in the official flow_preds layout. Returns
+    {"before": eval_flow, "after": eval_flow} against the ground truth (EPE3D etc.).
+    """
+    from .icp import object_aware_icp
+    from .metrics import eval_flow
+
+    sel = sel or {}
+    rows = [list(r) for r in (view_sel or ds.flow_pred_view_sel)]
+    pairs = _flow_pairs(ds, split, flow_in, flow_root, sel, view_sel=rows)
+    if not pairs:
+        return {"before": {}, "after": {}}
+    pc1 = numpy.asarray([p["pc1"] for p in pairs], numpy.float32)
+    pc2 = numpy.asarray([p["pc2"] for p in pairs], numpy.float32)
+    fl = numpy.asarray([p["flow1"] for p in pairs], numpy.float32)
+    gt = numpy.asarray([p["gt_flow1"] for p in pairs], numpy.float32)
+    new = numpy.empty_like(fl)
+    bar = Progress(len(pairs), f"OA-ICP {split} ({n_iter} it)", enabled=show_progress)
+    for i in range(0, len(pairs), batch_size):
+        j = slice(i, i + batch_size)
+        m1 = segment(params, net_cfg, pc1[j], batch_size)
+        m2 = segment(params, net_cfg, pc2[j], batch_size)
+        new[j] = numpy.asarray(object_aware_icp(pc1[j], pc2[j], fl[j], m1, m2, n_iter=n_iter,
+                                                temperature=temperature), numpy.float32)
+        bar.update(len(pc1[j]))
+    bar.close()
+    by_item = {}
+    for k, p in enumerate(pairs):
+        by_item.setdefault(p["name"], []).append(new[k])
+    ds.write_flow_preds(flow_out, split, {n: numpy.stack(v) for n, v in by_item.items()}, view_sel=rows,
+                        flow_root=flow_root)
+    return {"before": eval_flow(gt, fl), "after": eval_flow(gt, new)}
+
+
+def round_config(cfg: ExperimentConfig, r: int) -> tuple[TrainConfig, bool]:
+    """(TrainConfig, use invariance) for round r (1-based): rounds before the last skip the invariance
+    loss (Section 3.3) and use their own seed offset so the rounds are independent draws."""
+    tr = dataclasses.replace(cfg.train, seed=cfg.train.seed + 1000 * (r - 1))
+    return tr, r == cfg.rounds
+
+
+def run_ogc(ds, cfg: ExperimentConfig, out_dir, *, flow, flow_root=None, max_objects=None, ids=None,
+            resume=False, show_progress=True, log=None, test_frames=None,
+            icp_splits=("train", "val", "test")):
+    """Algorithm 1: R rounds of training, object-aware ICP refining every split's flow between rounds.
+
+    flow: the training flow of round 1 (a data flow spec: a flow_preds name such as "flowstep3d",
+    "gt", "gt+noise:STD", "zero"). Round r > 1 learns from the flow_preds "<flow_name>_R{r-1}"
+    written to `flow_root` (never into the dataset unless flow_root is the dataset's).
+    Checkpoints in out_dir/R{r}/. Returns a list of per-round dicts: flow (quality of the training
+    flow), icp ({split: {before, after}}), history, seconds, best (checkpoint path), OGC (test metrics
+    if test_frames is given), and the final TrainResult under "result".
+    """
+    log = log or (lambda *a: None)
+    out_dir = Path(out_dir)
+    rounds, spec, res = [], flow, None
+    for r in range(1, cfg.rounds + 1):
+        t0 = time.perf_counter()
+        tr_cfg, inv = round_config(cfg, r)
+        sel_tr, sel_va = subset(ds, "train", max_objects, ids), subset(ds, "val", max_objects, ids)
+        train_pairs = _flow_pairs(ds, "train", spec, flow_root, sel_tr, view_sel=tr_cfg.view_sels)
+        val_pairs = _flow_pairs(ds, "val", spec, flow_root, sel_va, view_sel=tr_cfg.view_sels)
+        info = {"round": r, "train_flow": spec, "invariance": inv, "flow": flow_quality(train_pairs)}
+        log(f"round {r}/{cfg.rounds}: training on flow {spec!r} (EPE3D {info['flow']['EPE3D']:.4f}), "
+            f"invariance {'on' if inv else 'off'}")
+        res = train_model(train_pairs, val_pairs or None, tr_cfg, out_dir=out_dir / f"R{r}", invariance=inv,
+                          resume=resume, desc=f"R{r}", show_progress=show_progress, log=log)
+        info.update(history=res.history, best=str(res.best_path), skipped_steps=res.skipped_steps)
+        info["train_seconds"] = time.perf_counter() - t0
+        if test_frames is not None:
+            info["OGC"] = evaluate_model(res.params, res.net_cfg, test_frames, tr_cfg.val_batch_size)
+            log(f"round {r}: test F1 {info['OGC']['F1']:.1f}  AP {info['OGC']['AP']:.1f}")
+        if r < cfg.rounds:
+            t1 = time.perf_counter()
+            n_iter = cfg.icp_iters[min(r, len(cfg.icp_iters)) - 1]
+            new = f"{cfg.flow_name}_R{r}"
+            info["icp"] = {}
+            for split in icp_splits:
+                sel = subset(ds, split, max_objects, ids)
+                if not ds.names(split, **sel):
+                    continue
+                q = refine_flows(res.params, res.net_cfg, ds, split, spec, new, n_iter=n_iter,
+                                 temperature=cfg.icp_temperature, flow_root=flow_root,
+                                 view_sel=cfg.icp_view_sels, sel=sel, batch_size=tr_cfg.val_batch_size,
+                                 show_progress=show_progress)
+                info["icp"][split] = q
+                log(f"OA-ICP {split}: EPE3D {q['before']['EPE3D']:.4f} -> {q['after']['EPE3D']:.4f}, "
+                    f"AccS {100 * q['before']['AccS']:.1f} -> {100 * q['after']['AccS']:.1f}")
+            info["icp_seconds"] = time.perf_counter() - t1
+            spec = new
+        info["seconds"] = time.perf_counter() - t0
+        rounds.append(info)
+    if rounds:
+        rounds[-1]["result"] = res
+    return rounds

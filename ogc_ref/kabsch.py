@@ -52,8 +52,8 @@ def _centre(pc1, pc2, m):
         w = m.sum(axis=1)
         # Rows with w == 0 are invalid; divide by 1 there to keep everything finite.
         ws = onp.where(w == 0, 1.0, w)[:, None]
-        mu1 = onp.einsum("bnd,bn->bd", pc1, m) / ws
-        mu2 = onp.einsum("bnd,bn->bd", pc2, m) / ws
+        mu1 = (m[:, None, :] @ pc1)[:, 0] / ws
+        mu2 = (m[:, None, :] @ pc2)[:, 0] / ws
     return w, mu1, mu2, pc1 - mu1[:, None, :], pc2 - mu2[:, None, :]
 
 
@@ -125,7 +125,7 @@ def _backward(g_R, g_t, cache, weights):
         g1 = weights[:, :, None] * a1
         g2 = weights[:, :, None] * a2
         # dS/dm_n = x1c_n x2c_n^T, dmu/dm_n = (x_n - mu) / w; the two x1c terms share a1
-        gm = onp.einsum("bni,bni->bn", x1c, a1) + onp.einsum("bni,bi->bn", x2c, g_mu2)
+        gm = (x1c * a1).sum(-1) + (x2c @ g_mu2[:, :, None])[..., 0]
         gm[~valid] = 0.0
     g1[~valid] = 0.0
     g2[~valid] = 0.0

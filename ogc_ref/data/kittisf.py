@@ -1,0 +1,52 @@
+"""Reader of the downsampled KITTI-SF layout used by the official code (stretch goal).
+
+ROOT/data/%06d/{pc1,pc2,segm1,segm2,flow1,flow2}.npy, 8192 points, background id 0.
+Splits (official mapping files): 000000-000099 train, 000100-000199 val; 'test' = val.
+Two frames per item: view 0 = pc1, view 1 = pc2; the ground-truth flows are stored.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import fileio
+from .base import Dataset
+
+
+class KittiSFDataset(Dataset):
+    kind = "kittisf"
+    n_views = 2
+    train_view_sel = [[0, 1]]
+    test_view_sel = [[0, 1], [1, 0]]
+    flow_pred_view_sel = [[0, 1], [1, 0]]
+
+    def split_items(self, split):
+        ranges = {"train": range(0, 100), "val": range(100, 200), "test": range(100, 200)}
+        if split not in ranges:
+            raise ValueError(f"KITTI-SF split must be train/val/test, got {split!r}")
+        return [f"{k:06d}" for k in ranges[split] if (self.root / "data" / f"{k:06d}").is_dir()]
+
+    def _norm_id(self, x):
+        return f"{int(x):06d}" if str(x).isdigit() else str(x)
+
+    def load_item(self, item):
+        d = self.root / "data" / item
+        a = {
+            k: fileio.read_npy(d / f"{k}.npy", what=k)
+            for k in ("pc1", "pc2", "segm1", "segm2", "flow1", "flow2")
+        }
+        for v in "12":
+            fileio.expect_shape(d / f"pc{v}.npy", "pc", a["pc" + v], (None, 3))
+            n = a["pc" + v].shape[0]
+            fileio.expect_shape(d / f"segm{v}.npy", "segm", a["segm" + v], (n,))
+            fileio.expect_shape(d / f"flow{v}.npy", "flow", a["flow" + v], (n, 3))
+        if a["pc1"].shape != a["pc2"].shape:
+            raise fileio.DataError(f"{d}: pc1 {a['pc1'].shape} and pc2 {a['pc2'].shape} differ")
+        return {
+            "pc": np.stack([a["pc1"], a["pc2"]]).astype(np.float32),
+            "segm": np.stack([a["segm1"], a["segm2"]]).astype(np.int64),
+            "flow": np.stack([a["flow1"], a["flow2"]]).astype(np.float32),
+        }
+
+    def gt_flow(self, data, i, j):
+        return data["flow"][i]

@@ -539,8 +539,13 @@ def train_model(
                 pcs, flows = _augment_batch(pcs, flows, rng, cfg)
                 segms = numpy.concatenate([segms, segms], axis=1)
             batch = {"pcs": pcs, "flows": flows, "segms": segms}
-            lr = lr_at(st["samples"], lr=cfg.lr, lr_decay=cfg.lr_decay, decay_step=cfg.decay_step,
-                       lr_clip=cfg.lr_clip)
+            lr = lr_at(
+                st["samples"],
+                lr=cfg.lr,
+                lr_decay=cfg.lr_decay,
+                decay_step=cfg.decay_step,
+                lr_clip=cfg.lr_clip,
+            )
             terms = {}
             loss, grads = vg(params, batch, st["samples"], net_cfg, cfg, True, terms)
             if numpy.isfinite(loss) and tree_all_finite(grads):
@@ -653,8 +658,22 @@ def _flow_pairs(ds, split, flow, flow_root, sel, view_sel=None):
     return out
 
 
-def refine_flows(params, net_cfg, ds, split, flow_in, flow_out, *, n_iter, temperature=0.01, flow_root=None,
-                 view_sel=None, sel=None, batch_size=16, show_progress=True):
+def refine_flows(
+    params,
+    net_cfg,
+    ds,
+    split,
+    flow_in,
+    flow_out,
+    *,
+    n_iter,
+    temperature=0.01,
+    flow_root=None,
+    view_sel=None,
+    sel=None,
+    batch_size=16,
+    show_progress=True,
+):
     """Object-aware ICP (Appendix A.2, official oa_icp.py) on every pair of a split; writes `flow_out`.
 
     For each object and each of its flow rows (i, j) (official 6 rows), the masks of views i and j
@@ -680,15 +699,18 @@ def refine_flows(params, net_cfg, ds, split, flow_in, flow_out, *, n_iter, tempe
         j = slice(i, i + batch_size)
         m1 = segment(params, net_cfg, pc1[j], batch_size)
         m2 = segment(params, net_cfg, pc2[j], batch_size)
-        new[j] = numpy.asarray(object_aware_icp(pc1[j], pc2[j], fl[j], m1, m2, n_iter=n_iter,
-                                                temperature=temperature), numpy.float32)
+        new[j] = numpy.asarray(
+            object_aware_icp(pc1[j], pc2[j], fl[j], m1, m2, n_iter=n_iter, temperature=temperature),
+            numpy.float32,
+        )
         bar.update(len(pc1[j]))
     bar.close()
     by_item = {}
     for k, p in enumerate(pairs):
         by_item.setdefault(p["name"], []).append(new[k])
-    ds.write_flow_preds(flow_out, split, {n: numpy.stack(v) for n, v in by_item.items()}, view_sel=rows,
-                        flow_root=flow_root)
+    ds.write_flow_preds(
+        flow_out, split, {n: numpy.stack(v) for n, v in by_item.items()}, view_sel=rows, flow_root=flow_root
+    )
     return {"before": eval_flow(gt, fl), "after": eval_flow(gt, new)}
 
 
@@ -699,9 +721,21 @@ def round_config(cfg: ExperimentConfig, r: int) -> tuple[TrainConfig, bool]:
     return tr, r == cfg.rounds
 
 
-def run_ogc(ds, cfg: ExperimentConfig, out_dir, *, flow, flow_root=None, max_objects=None, ids=None,
-            resume=False, show_progress=True, log=None, test_frames=None,
-            icp_splits=("train", "val", "test")):
+def run_ogc(
+    ds,
+    cfg: ExperimentConfig,
+    out_dir,
+    *,
+    flow,
+    flow_root=None,
+    max_objects=None,
+    ids=None,
+    resume=False,
+    show_progress=True,
+    log=None,
+    test_frames=None,
+    icp_splits=("train", "val", "test"),
+):
     """Algorithm 1: R rounds of training, object-aware ICP refining every split's flow between rounds.
 
     flow: the training flow of round 1 (a data flow spec: a flow_preds name such as "flowstep3d",
@@ -721,10 +755,21 @@ def run_ogc(ds, cfg: ExperimentConfig, out_dir, *, flow, flow_root=None, max_obj
         train_pairs = _flow_pairs(ds, "train", spec, flow_root, sel_tr, view_sel=tr_cfg.view_sels)
         val_pairs = _flow_pairs(ds, "val", spec, flow_root, sel_va, view_sel=tr_cfg.view_sels)
         info = {"round": r, "train_flow": spec, "invariance": inv, "flow": flow_quality(train_pairs)}
-        log(f"round {r}/{cfg.rounds}: training on flow {spec!r} (EPE3D {info['flow']['EPE3D']:.4f}), "
-            f"invariance {'on' if inv else 'off'}")
-        res = train_model(train_pairs, val_pairs or None, tr_cfg, out_dir=out_dir / f"R{r}", invariance=inv,
-                          resume=resume, desc=f"R{r}", show_progress=show_progress, log=log)
+        log(
+            f"round {r}/{cfg.rounds}: training on flow {spec!r} (EPE3D {info['flow']['EPE3D']:.4f}), "
+            f"invariance {'on' if inv else 'off'}"
+        )
+        res = train_model(
+            train_pairs,
+            val_pairs or None,
+            tr_cfg,
+            out_dir=out_dir / f"R{r}",
+            invariance=inv,
+            resume=resume,
+            desc=f"R{r}",
+            show_progress=show_progress,
+            log=log,
+        )
         info.update(history=res.history, best=str(res.best_path), skipped_steps=res.skipped_steps)
         info["train_seconds"] = time.perf_counter() - t0
         if test_frames is not None:
@@ -739,13 +784,26 @@ def run_ogc(ds, cfg: ExperimentConfig, out_dir, *, flow, flow_root=None, max_obj
                 sel = subset(ds, split, max_objects, ids)
                 if not ds.names(split, **sel):
                     continue
-                q = refine_flows(res.params, res.net_cfg, ds, split, spec, new, n_iter=n_iter,
-                                 temperature=cfg.icp_temperature, flow_root=flow_root,
-                                 view_sel=cfg.icp_view_sels, sel=sel, batch_size=tr_cfg.val_batch_size,
-                                 show_progress=show_progress)
+                q = refine_flows(
+                    res.params,
+                    res.net_cfg,
+                    ds,
+                    split,
+                    spec,
+                    new,
+                    n_iter=n_iter,
+                    temperature=cfg.icp_temperature,
+                    flow_root=flow_root,
+                    view_sel=cfg.icp_view_sels,
+                    sel=sel,
+                    batch_size=tr_cfg.val_batch_size,
+                    show_progress=show_progress,
+                )
                 info["icp"][split] = q
-                log(f"OA-ICP {split}: EPE3D {q['before']['EPE3D']:.4f} -> {q['after']['EPE3D']:.4f}, "
-                    f"AccS {100 * q['before']['AccS']:.1f} -> {100 * q['after']['AccS']:.1f}")
+                log(
+                    f"OA-ICP {split}: EPE3D {q['before']['EPE3D']:.4f} -> {q['after']['EPE3D']:.4f}, "
+                    f"AccS {100 * q['before']['AccS']:.1f} -> {100 * q['after']['AccS']:.1f}"
+                )
             info["icp_seconds"] = time.perf_counter() - t1
             spec = new
         info["seconds"] = time.perf_counter() - t0

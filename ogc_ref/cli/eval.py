@@ -1,0 +1,62 @@
+"""`ogc-ref eval`: score a trained checkpoint on a split (the official test_seg.py metrics)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from .train import add_data_args, open_data, read_ids
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "eval",
+        help="evaluate a trained checkpoint (AP, PQ, F1, Pre, Rec, mIoU, RI in percent)",
+        description="Segment every test frame of a split with a trained network and score it against "
+        "the ground truth like the official test_seg.py: AP, PQ, F1, precision and recall at IoU 0.5 "
+        "pooled over all frames; mIoU and Rand index averaged per frame. Numbers are percentages.",
+        epilog="example:\n  ogc-ref eval --checkpoint runs/ogc/R2/best.npz --data sapien_tiny --split test "
+        "--json runs/ogc/test.json",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--checkpoint",
+        required=True,
+        metavar="CKPT",
+        help="a checkpoint .npz written by `ogc-ref train` (or its run folder: uses best.npz)",
+    )
+    p.add_argument("--split", default="test", choices=["train", "val", "test"], help="split (default: test)")
+    p.add_argument("--json", default=None, metavar="OUT", help="also write the metrics to this JSON file")
+    p.add_argument(
+        "--batch-size", type=int, default=32, help="frames per forward pass (no effect on results)"
+    )
+    add_data_args(p)
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args) -> int:
+    from ogc_ref import train as T
+
+    params, net_cfg = T.load_model(args.checkpoint)
+    ds = open_data(args)
+    frames = ds.frames(args.split, **T.subset(ds, args.split, args.max_objects, read_ids(args.ids)))
+    if not len(frames):
+        raise ValueError(f"no frames in split {args.split!r} of {ds.root} (after --max-objects/--ids)")
+    m = T.evaluate_model(params, net_cfg, frames, args.batch_size)
+    print(
+        " ".join(f"{k} {m[k]:.1f}" for k in ("AP", "PQ", "F1", "Pre", "Rec", "mIoU", "RI"))
+        + f"   ({len(frames)} frames)"
+    )
+    if args.json:
+        out = {
+            "checkpoint": str(args.checkpoint),
+            "dataset": str(ds.root),
+            "split": args.split,
+            "n_frames": len(frames),
+            "metrics": m,
+        }
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+    return 0

@@ -1,0 +1,91 @@
+"""`ogc-ref icp`: refine scene flows with object-aware ICP and a trained segmentation network."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from .train import add_data_args, log, open_data, read_ids
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "icp",
+        help="refine flows with object-aware ICP using a trained network (one step of Algorithm 1)",
+        description="Object-aware ICP (paper Appendix A.2, official oa_icp.py): the trained network "
+        "segments both frames of every pair, the objects are matched across the frames, and each "
+        "point's flow is re-estimated from soft correspondences restricted to its own object, then made "
+        "rigid per object. The refined flows are written as a new flow_preds set (official layout) and "
+        "the flow quality before and after is printed (EPE3D, AccS, AccR, Outlier).",
+        epilog="example:\n  ogc-ref icp --checkpoint runs/ogc/R1/best.npz --flow flowstep3d --flow-root "
+        "runs/ogc/flow_preds --out-name flowstep3d_R1 --iters 20",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--checkpoint", required=True, metavar="CKPT", help="checkpoint .npz from `ogc-ref train`")
+    p.add_argument(
+        "--flow",
+        required=True,
+        metavar="SPEC",
+        help="input flow: a flow_preds name (e.g. flowstep3d), gt, gt+noise:STD or zero",
+    )
+    p.add_argument("--out-name", required=True, metavar="NAME", help="name of the refined flow_preds set")
+    p.add_argument(
+        "--iters", type=int, default=20, help="ICP iterations (official: 20/10/5 after round 1/2/3)"
+    )
+    p.add_argument("--temperature", type=float, default=0.01, help="soft-correspondence temperature")
+    p.add_argument(
+        "--split",
+        default="all",
+        choices=["all", "train", "val", "test"],
+        help="split(s) to refine (default: all)",
+    )
+    p.add_argument("--json", default=None, metavar="OUT", help="write the before/after flow metrics here")
+    add_data_args(p)
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args) -> int:
+    from ogc_ref import train as T
+
+    if args.iters < 1:
+        raise ValueError(f"--iters must be >= 1, got {args.iters}")
+    params, net_cfg = T.load_model(args.checkpoint)
+    ds = open_data(args)
+    ids = read_ids(args.ids)
+    flow_root = Path(args.flow_root) if args.flow_root else None
+    if flow_root is None:
+        raise ValueError(
+            "--flow-root DIR is required (refined flows are never written into the dataset "
+            "folder unless you pass it explicitly)"
+        )
+    splits = ["train", "val", "test"] if args.split == "all" else [args.split]
+    res = {}
+    for split in splits:
+        sel = T.subset(ds, split, args.max_objects, ids)
+        if not ds.names(split, **sel):
+            continue
+        q = T.refine_flows(
+            params,
+            net_cfg,
+            ds,
+            split,
+            args.flow,
+            args.out_name,
+            n_iter=args.iters,
+            temperature=args.temperature,
+            flow_root=flow_root,
+            sel=sel,
+        )
+        res[split] = q
+        b, a = q["before"], q["after"]
+        log(
+            f"{split}: EPE3D {b['EPE3D']:.4f} -> {a['EPE3D']:.4f}  AccS {100 * b['AccS']:.1f} -> "
+            f"{100 * a['AccS']:.1f}  AccR {100 * b['AccR']:.1f} -> {100 * a['AccR']:.1f}  "
+            f"Outlier {100 * b['Outlier']:.1f} -> {100 * a['Outlier']:.1f}"
+        )
+    print(f"refined flows written to {flow_root / args.out_name}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
+    return 0

@@ -1,0 +1,278 @@
+"""`ogc-ref train`: train OGC (or OGC_sup) with the iterative optimisation of Algorithm 1.
+
+Also holds the argument helpers the other training-side commands share (icp, eval, baselines, demo).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+DEFAULT_DATA = "sapien_tiny"
+
+
+# ------------------------------------------------------------------------------------ shared helpers
+def add_data_args(p: argparse.ArgumentParser, *, default_data=DEFAULT_DATA):
+    g = p.add_argument_group("data")
+    g.add_argument(
+        "--data",
+        default=default_data,
+        metavar="DIR",
+        help=f"dataset folder in an official layout, or a bundled set name (default: {default_data})",
+    )
+    g.add_argument(
+        "--allow-pickle",
+        action="store_true",
+        help="allow reading official .npz files that store Python objects (only for data you trust)",
+    )
+    g.add_argument(
+        "--max-objects",
+        type=int,
+        default=None,
+        metavar="N",
+        help="use only the first N objects of each split (quick experiments)",
+    )
+    g.add_argument(
+        "--ids",
+        default=None,
+        metavar="FILE",
+        help="text file with one object id per line: use only these objects (in every split)",
+    )
+    g.add_argument(
+        "--flow-root",
+        default=None,
+        metavar="DIR",
+        help="where estimated/refined flows are written and read (default: OUT/flow_preds)",
+    )
+
+
+def add_config_args(p: argparse.ArgumentParser, *, default_preset="tiny"):
+    g = p.add_argument_group("configuration")
+    g.add_argument(
+        "--preset",
+        default=default_preset,
+        choices=["tiny", "paper-sapien"],
+        help=f"starting configuration (default: {default_preset}; paper-sapien = official settings, "
+        "hours on a CPU)",
+    )
+    g.add_argument(
+        "--config",
+        default=None,
+        metavar="FILE",
+        help="a .json/.toml configuration (e.g. OUT/config.json of an earlier run); replaces --preset",
+    )
+    g.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=VALUE",
+        dest="overrides",
+        help="override any config field, repeatable: --set train.epochs=5 --set "
+        "train.weights=[10,0.1,0] --set rounds=1 (see --print-config for all fields)",
+    )
+    g.add_argument("--print-config", action="store_true", help="print the resulting configuration and exit")
+    g.add_argument("--seed", type=int, default=None, help="random seed of OGC and OGC_sup training")
+    g.add_argument("--epochs", type=int, default=None, help="training epochs per round (OGC and OGC_sup)")
+    g.add_argument(
+        "--rounds",
+        type=int,
+        default=None,
+        metavar="R",
+        help="rounds of the iterative optimisation (Algorithm 1; default 2)",
+    )
+    g.add_argument(
+        "--flow",
+        default=None,
+        metavar="SPEC",
+        help="training flow: estimated (default: scene-flow estimator, no labels), gt, gt+noise:STD, "
+        "zero, or the name of a flow_preds set",
+    )
+    g.add_argument("--no-dynamic", action="store_true", help="ablation: drop the dynamic (rigid motion) loss")
+    g.add_argument("--no-smooth", action="store_true", help="ablation: drop the smoothness loss")
+    g.add_argument("--no-invariance", action="store_true", help="ablation: drop the invariance loss")
+
+
+def build_config(args):
+    """ExperimentConfig from --preset/--config, then --set, then the per-field flags."""
+    from ogc_ref import train as T
+
+    cfg = T.load_config(args.config) if args.config else T.preset(args.preset)
+    cfg = T.apply_overrides(cfg, args.overrides)
+    ov = []
+    if args.seed is not None:
+        ov += [f"train.seed={args.seed}", f"sup.seed={args.seed}"]
+    if args.epochs is not None:
+        ov += [f"train.epochs={args.epochs}", f"sup.epochs={args.epochs}"]
+    if args.rounds is not None:
+        ov.append(f"rounds={args.rounds}")
+    if args.flow is not None:
+        ov.append(f"flow={json.dumps(args.flow)}")
+    w = list(cfg.train.weights)
+    for flag, i in (("no_dynamic", 0), ("no_smooth", 1), ("no_invariance", 2)):
+        if getattr(args, flag, False):
+            w[i] = 0.0
+    ov.append(f"train.weights={json.dumps(w)}")
+    cfg = T.apply_overrides(cfg, ov)
+    if cfg.rounds < 1:
+        raise ValueError(f"--rounds must be >= 1, got {cfg.rounds}")
+    return cfg
+
+
+def read_ids(path):
+    if path is None:
+        return None
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"--ids: no file {p}")
+    ids = [ln.strip() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    if not ids:
+        raise ValueError(f"--ids: {p} lists no ids")
+    return ids
+
+
+def open_data(args):
+    from ogc_ref.data import open_dataset
+    from ogc_ref.paths import resolve_data
+
+    return open_dataset(resolve_data(args.data), allow_pickle=args.allow_pickle)
+
+
+def log(msg):
+    print(msg, file=sys.stderr, flush=True)
+
+
+def prepare_flow(ds, cfg, flow_root, *, max_objects=None, ids=None, show_progress=True, splits=None):
+    """The round-1 training flow spec. `estimated` -> the scene-flow estimator's predictions, named
+    cfg.flow_name, reused from flow_root or the dataset's own flow_preds/ if present, otherwise
+    estimated now into flow_root. Returns (spec, flow_root, metrics per split or None, seconds)."""
+    import time
+
+    from ogc_ref import train as T
+
+    if cfg.flow != "estimated":
+        return cfg.flow, flow_root, None, 0.0
+    name = cfg.flow_name
+    for root in (flow_root, ds.root / "flow_preds"):
+        if (Path(root) / f"{name}.json").is_file():
+            log(f"flow: using existing {name!r} predictions in {root}")
+            return name, Path(root), None, 0.0
+    from ogc_ref import flow as F
+
+    t0 = time.perf_counter()
+    metrics = {}
+    for split in splits or ("train", "val", "test"):
+        sel = T.subset(ds, split, max_objects, ids)
+        if not ds.names(split, **sel):
+            continue
+        log(f"flow: estimating scene flow for the {split} split (no labels used)")
+        metrics[split] = F.estimate_dataset(
+            ds, split, name, flow_root=flow_root, show_progress=show_progress, **sel
+        )
+    return name, Path(flow_root), metrics, time.perf_counter() - t0
+
+
+# ------------------------------------------------------------------------------------------ command
+def add_parser(sub):
+    p = sub.add_parser(
+        "train",
+        help="train OGC (Algorithm 1: R rounds + object-aware ICP) or OGC_sup",
+        description="Train the OGC segmentation network from scene flow, without labels: R rounds "
+        "(default 2) of training with the dynamic, smoothness and invariance losses, the flows of every "
+        "split refined by object-aware ICP between rounds. With --supervised, train OGC_sup on the "
+        "ground-truth masks instead. Writes OUT/config.json, OUT/R{r}/best.npz (checkpoints), "
+        "OUT/flow_preds/ (estimated and refined flows) and OUT/summary.json.",
+        epilog="examples:\n  ogc-ref train --out runs/ogc\n"
+        "  ogc-ref train --out runs/gt --flow gt --rounds 1 --no-invariance\n"
+        "  ogc-ref train --out runs/paper --data /data/MBS_SAPIEN/mbs-shapepart --allow-pickle "
+        "--preset paper-sapien\n  ogc-ref train --out runs/ogc --resume      # continue an interrupted run",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument(
+        "--supervised", action="store_true", help="train OGC_sup (ground-truth masks) instead of OGC"
+    )
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from OUT's last checkpoints (same result as an uninterrupted run)",
+    )
+    p.add_argument("--no-test", action="store_true", help="skip the test-split evaluation after each round")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_data_args(p)
+    add_config_args(p)
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args) -> int:
+    import time
+
+    from ogc_ref import train as T
+
+    cfg = build_config(args)
+    if args.print_config:
+        print(json.dumps(T.config_to_dict(cfg), indent=2))
+        return 0
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    T.save_config(out / "config.json", cfg)
+    ds = open_data(args)
+    ids = read_ids(args.ids)
+    show = not args.quiet
+    test = None if args.no_test else ds.frames("test", **T.subset(ds, "test", args.max_objects, ids))
+    t0 = time.perf_counter()
+    if args.supervised:
+        sel_tr, sel_va = (
+            T.subset(ds, "train", args.max_objects, ids),
+            T.subset(ds, "val", args.max_objects, ids),
+        )
+        res = T.train_model(
+            ds.pairs("train", view_sel=cfg.sup.view_sels, **sel_tr),
+            ds.pairs("val", view_sel=cfg.sup.view_sels, **sel_va) or None,
+            cfg.sup,
+            out_dir=out / "sup",
+            resume=args.resume,
+            desc="OGC_sup",
+            show_progress=show,
+            log=log,
+        )
+        summary = {
+            "method": "OGC_sup",
+            "best": str(res.best_path),
+            "history": res.history,
+            "skipped_steps": res.skipped_steps,
+        }
+        if test is not None:
+            summary["test"] = T.evaluate_model(res.params, res.net_cfg, test)
+    else:
+        flow_root = Path(args.flow_root) if args.flow_root else out / "flow_preds"
+        spec, flow_root, fm, _ = prepare_flow(
+            ds, cfg, flow_root, max_objects=args.max_objects, ids=ids, show_progress=show
+        )
+        rounds = T.run_ogc(
+            ds,
+            cfg,
+            out,
+            flow=spec,
+            flow_root=flow_root,
+            max_objects=args.max_objects,
+            ids=ids,
+            resume=args.resume,
+            show_progress=show,
+            log=log,
+            test_frames=test,
+        )
+        for r in rounds:
+            r.pop("result", None)
+        summary = {"method": "OGC", "flow_estimation": fm, "rounds": rounds, "best": rounds[-1]["best"]}
+        if test is not None:
+            summary["test"] = rounds[-1].get("OGC")
+    summary["seconds"] = time.perf_counter() - t0
+    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str) + "\n")
+    if summary.get("test"):
+        m = summary["test"]
+        print(" ".join(f"{k} {m[k]:.1f}" for k in ("AP", "PQ", "F1", "Pre", "Rec", "mIoU", "RI")))
+    print(f"best checkpoint: {summary['best']}")
+    return 0

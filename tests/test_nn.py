@@ -1,0 +1,155 @@
+"""ogc_ref.nn: float64 gradient checks of every primitive, torch parity of forward and VJP."""
+
+import numpy as np
+import pytest
+from autograd import grad
+from autograd.test_util import check_grads
+
+from ogc_ref import nn
+
+
+def _rng():
+    return np.random.default_rng(0)
+
+
+def _away_from_zero(x, margin=0.05):
+    # keep finite differences off the ReLU kink
+    return np.where(np.abs(x) < margin, x + 2 * margin * np.sign(x + 1e-12), x)
+
+
+def test_relu_grad():
+    x = _away_from_zero(_rng().normal(size=(4, 5)))
+    check_grads(nn.relu, modes=["rev"], order=1)(x)
+
+
+def test_linear_grad():
+    r = _rng()
+    x, W, b = r.normal(size=(2, 5, 4)), r.normal(size=(3, 4)), r.normal(size=3)
+    check_grads(lambda x, W, b: nn.linear(x, W, b), modes=["rev"], order=1)(x, W, b)
+    check_grads(lambda x, W: nn.linear(x, W), modes=["rev"], order=1)(x, W)
+
+
+@pytest.mark.parametrize("relu", [False, True])
+def test_group_norm_grad(relu):
+    r = _rng()
+    x = r.normal(size=(2, 6, 8)) + 0.3
+    gamma, beta = r.normal(size=8), r.normal(size=8)
+    f = lambda x, g, b: nn.group_norm(x, g, b, groups=4, relu=relu)  # noqa: E731
+    if relu:  # move pre-activations off the kink
+        y = nn.group_norm(x, gamma, beta, groups=4)
+        beta = beta + np.where(np.abs(y) < 0.05, 0.1, 0).max(axis=(0, 1))
+    check_grads(f, modes=["rev"], order=1)(x, gamma, beta)
+
+
+def test_conv_gn_grad():
+    r = _rng()
+    x, W = r.normal(size=(2, 5, 3)), r.normal(size=(8, 3))
+    check_grads(lambda x, W: nn.conv_gn(x, W, np.ones(8), np.zeros(8), relu=False), modes=["rev"], order=1)(
+        x, W
+    )
+
+
+def test_max_pool_grad_and_ties():
+    x = _rng().normal(size=(3, 5, 4))
+    check_grads(nn.max_pool, modes=["rev"], order=1)(x)
+    t = np.zeros((1, 3, 2))  # exact ties: all gradient to the first neighbour (torch)
+    g = grad(lambda x: nn.max_pool(x).sum())(t)
+    np.testing.assert_array_equal(g[0], [[1, 1], [0, 0], [0, 0]])
+
+
+def test_layer_norm_softmax_normalize_grad():
+    r = _rng()
+    x, gamma, beta = r.normal(size=(2, 3, 6)), r.normal(size=6), r.normal(size=6)
+    check_grads(lambda x, g, b: nn.layer_norm(x, g, b), modes=["rev"], order=1)(x, gamma, beta)
+    check_grads(lambda x: nn.softmax(x, axis=-1), modes=["rev"], order=1)(x)
+    check_grads(lambda x: nn.softmax(x, axis=1), modes=["rev"], order=1)(x)
+    check_grads(lambda x: nn.l2_normalize(x, axis=-1), modes=["rev"], order=1)(x)
+
+
+def test_l2_normalize_zero_vector_finite():
+    g = grad(lambda x: nn.l2_normalize(x).sum())(np.zeros((2, 3)))
+    assert np.all(np.isfinite(g))
+
+
+def _mha_params(r, E):
+    return {
+        "in_proj_weight": r.normal(size=(3 * E, E)) * 0.3,
+        "in_proj_bias": r.normal(size=3 * E) * 0.1,
+        "out_proj.weight": r.normal(size=(E, E)) * 0.3,
+        "out_proj.bias": r.normal(size=E) * 0.1,
+    }
+
+
+def test_mha_grad():
+    r = _rng()
+    E = 8
+    q, kv = r.normal(size=(2, 3, E)), r.normal(size=(2, 5, E))
+    p = _mha_params(r, E)
+    check_grads(lambda q, kv, p: nn.multi_head_attention(q, kv, kv, p, n_head=2), modes=["rev"], order=1)(
+        q, kv, p
+    )
+    check_grads(lambda q, p: nn.multi_head_attention(q, q, q, p, n_head=4), modes=["rev"], order=1)(q, p)
+
+
+def test_float32_stays_float32():
+    r = _rng()
+    x = r.normal(size=(2, 16, 8)).astype(np.float32)
+    W = r.normal(size=(8, 8)).astype(np.float32)
+    g1 = np.ones(8, np.float32)
+    y = nn.conv_gn(x, W, g1, np.zeros(8, np.float32))
+    assert y.dtype == np.float32
+    gW = grad(lambda W: nn.conv_gn(x, W, g1, np.zeros(8, np.float32)).sum())(W)
+    assert gW.dtype == np.float32
+
+
+# ------------------------------------------------------------------ torch parity
+def test_torch_parity():
+    torch = pytest.importorskip("torch")
+    F = torch.nn.functional
+    r = _rng()
+    x = r.normal(size=(2, 40, 8)).astype(np.float32)
+    W = r.normal(size=(12, 8)).astype(np.float32)
+    gamma, beta = r.normal(size=12).astype(np.float32), r.normal(size=12).astype(np.float32)
+    G = r.normal(size=(2, 12)).astype(np.float32)
+
+    # conv(no bias) + GroupNorm(4) + ReLU + max over positions, channels-first in torch
+    def ours(x, W, gamma, beta):
+        h = nn.conv_gn(x, W, gamma, beta, relu=True)
+        return (nn.max_pool(h.reshape(2, 40, 12)) * G).sum()
+
+    xt = torch.tensor(x.transpose(0, 2, 1), requires_grad=True)
+    Wt, gt, bt = (torch.tensor(a, requires_grad=True) for a in (W, gamma, beta))
+    h = F.relu(F.group_norm(F.conv1d(xt, Wt[:, :, None]), 4, gt, bt, eps=1e-5))
+    lt = (h.max(dim=2).values * torch.tensor(G)).sum()
+    lt.backward()
+    val = ours(x, W, gamma, beta)
+    np.testing.assert_allclose(val, lt.item(), rtol=1e-5)
+    gs = grad(ours, (0, 1, 2, 3))(x, W, gamma, beta)
+    np.testing.assert_allclose(gs[0], xt.grad.numpy().transpose(0, 2, 1), atol=1e-4, rtol=1e-4)
+    for a, t in zip(gs[1:], (Wt, gt, bt)):
+        np.testing.assert_allclose(a, t.grad.numpy(), atol=1e-4, rtol=1e-4)
+
+    # LayerNorm + MHA (packed in-projection) + softmax + normalize
+    E = 16
+    mha = torch.nn.MultiheadAttention(E, 8, batch_first=True)
+    ln = torch.nn.LayerNorm(E)
+    with torch.no_grad():
+        ln.weight.normal_()
+        ln.bias.normal_()
+    p = {k: v.detach().numpy() for k, v in mha.state_dict().items()}
+    q = r.normal(size=(2, 3, E)).astype(np.float32)
+    kv = r.normal(size=(2, 7, E)).astype(np.float32)
+    qt = torch.tensor(q)
+    kvt = torch.tensor(kv)
+    out_t = mha(ln(qt), kvt, kvt)[0]
+    ref = F.softmax(F.normalize(out_t, dim=-1), dim=1).detach().numpy()
+    ours_v = nn.softmax(
+        nn.l2_normalize(
+            nn.multi_head_attention(
+                nn.layer_norm(q, ln.weight.detach().numpy(), ln.bias.detach().numpy()), kv, kv, p
+            ),
+            axis=-1,
+        ),
+        axis=1,
+    )
+    np.testing.assert_allclose(ours_v, ref, atol=1e-6, rtol=1e-5)

@@ -1,0 +1,202 @@
+"""Object-aware ICP flow refinement (paper Appendix A.2) and its building blocks.
+
+* `interpolate_mask_by_flow`: the mask of frame 2 read off the nearest flow-warped frame-1
+  points (official ``interpolate_mask_by_flow``; also used by the invariance loss).
+* `weighted_kabsch_flow`: flow re-estimated as the mask-weighted blend of per-object rigid
+  fits (official ``weighted_kabsch`` in ``oa_icp.py``).
+* `object_aware_icp`: soft ICP whose correspondences are restricted to points of the same
+  object (official ``object_aware_icp``).
+
+The ICP functions are not differentiated: plain NumPy, float32 by default (float64 kept).
+"""
+
+from __future__ import annotations
+
+import autograd.numpy as np
+import numpy as onp
+from autograd.tracer import getval
+
+from ._validate import check_array, check_positive
+from .kabsch import _rotation_from_S
+from .matching import match_mask_by_iou
+from .ops import gather, knn
+
+__all__ = ["interpolate_mask_by_flow", "weighted_kabsch_flow", "object_aware_icp", "fit_slot_motions"]
+
+
+def interpolate_mask_by_flow(pc1, pc2, mask1, flow1, k: int = 1):
+    """Mask of frame 2 interpolated from its k nearest neighbours in the warped frame 1.
+
+    pc1: (B, N, 3), pc2: (B, M, 3), mask1: (B, N, K), flow1: (B, N, 3) float32/float64.
+    Returns mask2 (B, M, K): for k = 1 the mask of the nearest point of pc1 + flow1; for k > 1
+    the inverse-distance blend with weights 1 / max(dist, 1e-10) (Euclidean), normalised.
+    Differentiable wrt mask1. As in the official code the neighbour search (and so the
+    distances in the weights) carries no gradient: the gradient wrt flow1 is zero.
+    """
+    check_positive("k", k, integer=True)
+    dims: dict = {}
+    check_array("pc1", pc1, ("B", "N", 3), dims)
+    check_array("pc2", pc2, ("B", "M", 3), dims)
+    check_array("mask1", mask1, ("B", "N", "K"), dims)
+    check_array("flow1", flow1, ("B", "N", 3), dims)
+    warped = getval(pc1) + getval(flow1)
+    dist, idx = knn(int(k), getval(pc2), warped)
+    nbr = gather(mask1, idx)  # (B, M, k, K)
+    if k == 1:
+        return nbr[:, :, 0, :]
+    inv = 1.0 / onp.maximum(dist, dist.dtype.type(1e-10))
+    w = (inv / inv.sum(-1, keepdims=True)).astype(getval(mask1).dtype)
+    return np.sum(w[..., None] * nbr, axis=2)
+
+
+def fit_slot_motions(pc, target, mask):
+    """Per-slot weighted Kabsch sharing one cloud (no gradient).
+
+    pc, target: (B, N, 3); mask: (B, N, K) weights of each point for each slot.
+    Returns R (B, K, 3, 3), t (B, K, 3) float64 fitting target ~ R pc + t per slot, official
+    ``fit_motion_svd_batch`` semantics (slots with zero total weight: R = I, t = 0).
+    """
+    p = onp.asarray(pc, onp.float64)
+    q = onp.asarray(target, onp.float64)
+    m = onp.swapaxes(onp.asarray(mask, onp.float64), 1, 2)  # (B, K, N)
+    B, K, _ = m.shape
+    w = m.sum(-1)  # (B, K)
+    valid = w != 0
+    ws = onp.where(valid, w, 1.0)[..., None]
+    mu1 = (m @ p) / ws
+    mu2 = (m @ q) / ws
+    # Uncentred second moment in float64 (one matmul for all slots); the cancellation
+    # against w mu1 mu2^T costs ~1e-16 * (extent / size)^2, far below float32 resolution.
+    pq = (p[:, :, :, None] * q[:, :, None, :]).reshape(B, -1, 9)
+    S = (m @ pq).reshape(B, K, 3, 3) - w[..., None, None] * mu1[..., :, None] * mu2[..., None, :]
+    R = _rotation_from_S(S.reshape(-1, 3, 3))[0].reshape(B, K, 3, 3)
+    R[~valid] = onp.eye(3)
+    t = mu2 - onp.einsum("bkij,bkj->bki", R, mu1)
+    t[~valid] = 0.0
+    return R, t
+
+
+def _blend_motions(pc, mask, R, t):
+    """sum_k mask[n, k] (R_k p_n + t_k) - p_n  (B, N, 3) float64."""
+    p = onp.asarray(pc, onp.float64)
+    m = onp.asarray(mask, onp.float64)
+    B, K = t.shape[:2]
+    Rn = (m @ R.reshape(B, K, 9)).reshape(B, -1, 3, 3)  # mask-blended matrix per point
+    return (Rn @ p[..., None])[..., 0] + m @ t - p
+
+
+def _check_pc_flow_mask(pc, flow, mask, dims):
+    check_array("pc", pc, ("B", "N", 3), dims)
+    check_array("flow", flow, ("B", "N", 3), dims)
+    check_array("mask", mask, ("B", "N", "K"), dims)
+
+
+def weighted_kabsch_flow(pc, flow, mask):
+    """Flow as the mask-weighted blend of per-object rigid fits (official ``weighted_kabsch``).
+
+    pc: (B, N, 3), flow: (B, N, 3), mask: (B, N, K). Each slot k gets the weighted Kabsch fit
+    of pc -> pc + flow with weights mask[..., k]; the result is
+    sum_k mask[n, k] (R_k p_n + t_k) - p_n, (B, N, 3) in the input dtype. Not differentiated.
+    """
+    _check_pc_flow_mask(pc, flow, mask, {})
+    pc, flow, mask = (onp.asarray(getval(a)) for a in (pc, flow, mask))
+    R, t = fit_slot_motions(pc, pc + flow, mask)
+    return _blend_motions(pc, mask, R, t).astype(onp.result_type(pc, flow, mask))
+
+
+def _soft_correspondence_flow(x, y_aug, C, inv_tau, buf):
+    """Flow target of one batch element from object-aware soft correspondences.
+
+    x: (N, 3) warped frame-1 points, y_aug: (M, 4) = [pc2, 1], C: (N, M) consistency.
+    Computes the official softmax(-cdist(x, y) / tau) * C, rows renormalised with a clamp at
+    1e-10, applied to pc2 - without ever normalising the N x M matrix: with
+    E = exp(-(D - D_min) / tau) (the softmax numerator) and Z its row sum,
+    corr @ pc2 = (E C) @ pc2 / max(sum(E C), 1e-10 Z). Returns (N, 3) = corr @ pc2.
+    buf: (N, M) scratch array of the compute dtype.
+    """
+    dt = buf.dtype
+    y = y_aug[:, :3]
+    s2 = dt.type(inv_tau * inv_tau)
+    # d^2 / tau^2 by one matmul of augmented vectors (the |x|^2 + |y|^2 - 2 x.y form that
+    # torch.cdist uses for sets larger than 25 points)
+    a = onp.empty((x.shape[0], 5), dt)
+    a[:, :3] = x * dt.type(-2.0 * s2)
+    a[:, 3] = (x * x).sum(-1) * s2
+    a[:, 4] = s2
+    bt = onp.empty((5, y.shape[0]), dt)
+    bt[:3] = y.T
+    bt[3] = 1.0
+    bt[4] = (y * y).sum(-1)
+    onp.matmul(a, bt, out=buf)
+    onp.maximum(buf, 0, out=buf)
+    dmin = onp.sqrt(buf.min(axis=1, keepdims=True))
+    onp.sqrt(buf, out=buf)  # D / tau
+    onp.subtract(dmin, buf, out=buf)  # -(D - D_min) / tau <= 0
+    onp.exp(buf, out=buf)  # E, row max exactly 1
+    small = None
+    n_cols = buf.shape[1]
+    onp.multiply(buf, C, out=buf)
+    num = buf @ y_aug  # (N, 4): (E C) @ pc2 and the row sums of E C
+    s = num[:, 3]
+    # The clamp can only bite where sum(E C) < 1e-10 Z <= 1e-10 M; recompute Z for those rows.
+    small = onp.nonzero(s < 1e-10 * n_cols)[0]
+    den = s.copy()
+    if small.size:
+        xs = x[small]
+        d = onp.sqrt(onp.maximum(((xs[:, None, :] - y[None]) ** 2).sum(-1), 0)) * dt.type(inv_tau)
+        Z = onp.exp(d.min(1, keepdims=True) - d).sum(1)
+        den[small] = onp.maximum(s[small], dt.type(1e-10) * Z)
+    return num[:, :3] / den[:, None]
+
+
+def object_aware_icp(pc1, pc2, flow, mask1, mask2, n_iter: int = 10, temperature: float = 0.01,
+                     return_intermediates: bool = False):
+    """Object-aware ICP (paper Appendix A.2; official ``object_aware_icp`` in oa_icp.py).
+
+    pc1: (B, N, 3), pc2: (B, M, 3), flow: (B, N, 3) initial flow pc1 -> pc2,
+    mask1: (B, N, K), mask2: (B, M, K) soft object masks of the two frames.
+    n_iter: ICP iterations (official ``icp_iter``).  temperature: softmax temperature on
+    Euclidean distances.
+
+    mask2 is first put into mask1's slot order: interpolate mask1 to pc2 along the flow (k = 1),
+    match by IoU (`match_mask_by_iou`), permute. Consistency C = mask1 mask2^T (B, N, M). Each
+    iteration: soft correspondences softmax(-cdist(pc1 + flow, pc2) / tau) * C with rows
+    renormalised (clamp 1e-10), flow = corr @ pc2 - pc1, then per-slot weighted Kabsch
+    (weights mask1) and the mask1-weighted blend of the rigid motions.
+
+    Returns flow (B, N, 3) in the input dtype; with return_intermediates also a dict with
+    ``mask2_interpolated`` (B, M, K) and ``perm`` (B, K, K). Not differentiated.
+    """
+    check_positive("n_iter", n_iter, integer=True, allow_zero=True)
+    check_positive("temperature", temperature)
+    dims: dict = {}
+    check_array("pc1", pc1, ("B", "N", 3), dims)
+    check_array("pc2", pc2, ("B", "M", 3), dims)
+    check_array("flow", flow, ("B", "N", 3), dims)
+    check_array("mask1", mask1, ("B", "N", "K"), dims)
+    check_array("mask2", mask2, ("B", "M", "K"), dims)
+    arrs = [onp.asarray(getval(a)) for a in (pc1, pc2, flow, mask1, mask2)]
+    dt = onp.result_type(*arrs)
+    pc1, pc2, flow, mask1, mask2 = (a.astype(dt, copy=False) for a in arrs)
+
+    mask2_interp = interpolate_mask_by_flow(pc1, pc2, mask1, flow, k=1)
+    perm = match_mask_by_iou(mask2_interp, mask2)
+    mask2 = perm @ onp.swapaxes(mask2, 1, 2)  # (B, K, M): slot i of mask1 <-> row i
+    C = mask1 @ mask2  # (B, N, M) object consistency
+
+    B, N, _ = pc1.shape
+    M = pc2.shape[1]
+    y_aug = onp.concatenate([pc2, onp.ones((B, M, 1), dt)], axis=2)
+    buf = onp.empty((N, M), dt)
+    inv_tau = 1.0 / float(temperature)
+    target = onp.empty_like(pc1)
+    flow = flow.copy()
+    for _ in range(int(n_iter)):
+        for b in range(B):
+            target[b] = _soft_correspondence_flow(pc1[b] + flow[b], y_aug[b], C[b], inv_tau, buf)
+        # target = pc1 + correspondence flow; refit one rigid motion per object
+        R, t = fit_slot_motions(pc1, target, mask1)
+        flow = _blend_motions(pc1, mask1, R, t).astype(dt)
+    if return_intermediates:
+        return flow, {"mask2_interpolated": mask2_interp, "perm": perm}
+    return flow

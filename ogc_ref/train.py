@@ -304,32 +304,25 @@ def _unsup_kwargs(cfg: TrainConfig) -> dict:
     return dict(
         weights=tuple(cfg.weights),
         start_steps=tuple(cfg.start_steps),
-        dynamic_loss_params=dict(loss_norm=cfg.dynamic_loss_norm),
-        smooth_loss_params=dict(
+        dynamic=dict(loss_norm=cfg.dynamic_loss_norm),
+        smooth=dict(
             w_knn=cfg.smooth_w_knn,
             w_ball_q=cfg.smooth_w_ball_q,
             knn=dict(k=cfg.knn_k, radius=cfg.knn_radius, loss_norm=cfg.knn_loss_norm),
             ball_q=dict(k=cfg.ball_q_k, radius=cfg.ball_q_radius, loss_norm=cfg.ball_q_loss_norm),
         ),
-        invariance_loss_params=dict(loss_norm=cfg.invariance_loss_norm),
+        invariance=dict(loss_norm=cfg.invariance_loss_norm),
     )
 
 
 def _call_unsup_loss(pcs, masks, flows, it, cfg, step_w):
-    """ogc_unsup_loss with this config; `step_w=False` (validation) ignores the start steps."""
-    import inspect
-
+    """ogc_unsup_loss with this config; `step_w=False` (validation) applies every weight (it=None)."""
     from . import losses
 
-    kw = _unsup_kwargs(cfg)
-    if not step_w:
-        kw["start_steps"] = (0, 0, 0)
-    accepted = inspect.signature(losses.ogc_unsup_loss).parameters
-    if not any(p.kind == p.VAR_KEYWORD for p in accepted.values()):
-        kw = {k: v for k, v in kw.items() if k in accepted}
     T = pcs.shape[1]
     frames = lambda a: [a[:, t] for t in range(T)]  # noqa: E731
-    return losses.ogc_unsup_loss(frames(pcs), frames(masks), frames(flows), it, **kw)
+    return losses.ogc_unsup_loss(frames(pcs), frames(masks), frames(flows), it if step_w else None,
+                                 **_unsup_kwargs(cfg))
 
 
 def _objective(params, batch, it, net_cfg, cfg: TrainConfig, step_w, terms_out):
@@ -337,6 +330,8 @@ def _objective(params, batch, it, net_cfg, cfg: TrainConfig, step_w, terms_out):
     from . import segnet
 
     pcs = batch["pcs"]
+    if cfg.objective == "sup":
+        pcs = pcs[:, :1]  # official train_seg_sup.py: frame 1 of each pair only
     B, T, N, _ = pcs.shape
     masks = segnet.apply(params, pcs.reshape(B * T, N, 3), net_cfg)
     masks = masks.reshape(B, T, N, masks.shape[-1])
@@ -346,15 +341,15 @@ def _objective(params, batch, it, net_cfg, cfg: TrainConfig, step_w, terms_out):
 
         K = masks.shape[-1]
         # official train_seg_sup.py: one-hot of each frame's own labels (max_n_object = K)
-        gt, _ = batch_segm_to_mask(numpy.minimum(batch["segms"].reshape(B * T, N), K - 1), K)
-        loss = losses.supervised_mask_loss(
-            masks.reshape(B * T, N, K), gt, None, ce=cfg.sup_ce, weights=tuple(cfg.weights)
+        gt, _ = batch_segm_to_mask(numpy.minimum(batch["segms"][:, :1].reshape(B * T, N), K - 1), K)
+        loss, terms = losses.supervised_mask_loss(
+            masks.reshape(B * T, N, K), gt, None, ce=cfg.sup_ce, weights=tuple(cfg.weights), return_terms=True
         )
-        terms = {"sup": loss}
     else:
         loss, terms = _call_unsup_loss(pcs, masks, batch["flows"], it, cfg, step_w)
     for k, v in terms.items():
-        terms_out[k] = float(autograd.tracer.getval(v))
+        if k != "sum":
+            terms_out[k] = float(autograd.tracer.getval(v))
     return loss
 
 

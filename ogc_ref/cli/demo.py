@@ -1,0 +1,345 @@
+"""`ogc-ref demo`: the whole OGC pipeline on the bundled SAPIEN-like set, on a CPU, in minutes.
+
+flow estimation (no labels) -> Algorithm 1 with R = 2 rounds (training, object-aware ICP, training)
+-> OGC_sup on ground-truth masks -> the four classical baselines -> results.json, results.md
+(laid out like the paper's Table 1), segmentation.png, training.png and the checkpoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from .train import add_config_args, add_data_args, build_config, log, open_data, prepare_flow, read_ids
+
+METRICS = ("AP", "PQ", "F1", "Pre", "Rec", "mIoU", "RI")
+FLOW_METRICS = ("EPE3D", "AccS", "AccR", "Outlier")
+# Paper Table 1 (SAPIEN), for reference in results.md.
+PAPER_TABLE1 = {
+    "WardLinkage": [17.4, 26.8, 40.1, 36.9, 43.9, 46.9, 54.7],
+    "DBSCAN": [6.3, 13.4, 20.4, 13.9, 37.9, 34.7, 51.4],
+    "SSC": [9.5, 20.4, 28.2, 23.6, 35.2, 46.0, 59.3],
+    "TrajAffn": [6.2, 14.7, 22.0, 16.7, 32.1, 45.6, 56.8],
+    "OGC": [55.6, 50.6, 65.1, 65.0, 65.3, 60.5, 71.8],
+    "OGC_sup": [63.8, 58.0, 62.0, 74.3, 53.4, 63.4, 75.1],
+}
+ORDER = ["WardLinkage", "DBSCAN", "SSC", "TrajAffn", "OGC_sup", "OGC"]
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "demo",
+        help="run the whole pipeline on the bundled SAPIEN-like set and write a Table-1-style report",
+        description="Reproduce the paper's SAPIEN comparison (Table 1) in minutes on a CPU: estimate "
+        "scene flow without labels, train OGC for 2 rounds with object-aware ICP in between, train "
+        "OGC_sup on the ground truth, run WardLinkage, DBSCAN, SSC and TrajAffn, and score everything "
+        "on the same test frames. Needs no argument besides --out. Writes OUT/results.json, "
+        "OUT/results.md, OUT/segmentation.png, OUT/training.png, OUT/ogc/R{r}/best.npz (checkpoints).",
+        epilog="example:\n  ogc-ref demo --out demo_out\n"
+        "  ogc-ref demo --out quick --max-objects 4 --epochs 1      # a smoke test in seconds",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted demo from its checkpoints")
+    p.add_argument("--no-baselines", action="store_true", help="skip the classical baselines")
+    p.add_argument("--no-sup", action="store_true", help="skip OGC_sup")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_data_args(p)
+    add_config_args(p)
+    p.set_defaults(func=run)
+    return p
+
+
+def _pct(m):
+    return {k: 100.0 * float(v) for k, v in m.items()}
+
+
+def run(args) -> int:
+    from ogc_ref import train as T
+
+    cfg = build_config(args)
+    if args.print_config:
+        print(json.dumps(T.config_to_dict(cfg), indent=2))
+        return 0
+    t_all = time.perf_counter()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    T.save_config(out / "config.json", cfg)
+    ds = open_data(args)
+    ids = read_ids(args.ids)
+    show = not args.quiet
+    stages = {}
+    flow_root = Path(args.flow_root) if args.flow_root else out / "flow_preds"
+
+    # 1. scene flow, estimated without labels (Algorithm 1, stage 0)
+    t0 = time.perf_counter()
+    spec, flow_root, _, _ = prepare_flow(
+        ds, cfg, flow_root, max_objects=args.max_objects, ids=ids, show_progress=show
+    )
+    sel_tr = T.subset(ds, "train", args.max_objects, ids)
+    pairs_flow = T._flow_pairs(ds, "train", spec, flow_root, sel_tr, view_sel=cfg.train.view_sels)
+    pairs_zero = T._flow_pairs(ds, "train", "zero", flow_root, sel_tr, view_sel=cfg.train.view_sels)
+    flow_metrics = {
+        "zero": _pct_flow(T.flow_quality(pairs_zero)),
+        "estimated": _pct_flow(T.flow_quality(pairs_flow)),
+    }
+    stages["flow"] = time.perf_counter() - t0
+    log(
+        f"flow ({spec}): EPE3D {flow_metrics['estimated']['EPE3D']:.4f}, AccS {flow_metrics['estimated']['AccS']:.1f}"
+    )
+
+    test = ds.frames("test", **T.subset(ds, "test", args.max_objects, ids))
+    test = [dict(f) for f in test]
+
+    # 2. OGC: R rounds of training + object-aware ICP
+    rounds = T.run_ogc(
+        ds,
+        cfg,
+        out / "ogc",
+        flow=spec,
+        flow_root=flow_root,
+        max_objects=args.max_objects,
+        ids=ids,
+        resume=args.resume,
+        show_progress=show,
+        log=log,
+        test_frames=test,
+    )
+    res = rounds[-1].pop("result")
+    for r in rounds:
+        stages[f"ogc_round{r['round']}"] = r["train_seconds"]
+        if "icp_seconds" in r:
+            stages[f"icp_round{r['round']}"] = r["icp_seconds"]
+    methods = {"OGC": rounds[-1]["OGC"]}
+
+    # 3. OGC_sup: the same network on ground-truth masks
+    if not args.no_sup:
+        t0 = time.perf_counter()
+        sel_va = T.subset(ds, "val", args.max_objects, ids)
+        sup = T.train_model(
+            ds.pairs("train", view_sel=cfg.sup.view_sels, **sel_tr),
+            ds.pairs("val", view_sel=cfg.sup.view_sels, **sel_va) or None,
+            cfg.sup,
+            out_dir=out / "ogc_sup",
+            resume=args.resume,
+            desc="OGC_sup",
+            show_progress=show,
+            log=log,
+        )
+        methods["OGC_sup"] = T.evaluate_model(sup.params, sup.net_cfg, test, cfg.sup.val_batch_size)
+        stages["ogc_sup"] = time.perf_counter() - t0
+        sup_hist = sup.history
+    else:
+        sup, sup_hist = None, []
+
+    # 4. classical baselines on the same test frames (parameters chosen on val)
+    base = {}
+    if not args.no_baselines:
+        from .baselines import run_baselines
+
+        t0 = time.perf_counter()
+        base = run_baselines(ds, spec, flow_root, max_objects=args.max_objects, ids=ids, show_progress=show)
+        for name, b in base.items():
+            methods[name] = b["test"]
+        stages["baselines"] = time.perf_counter() - t0
+
+    # 5. report
+    t0 = time.perf_counter()
+    results = {
+        "dataset": str(args.data),
+        "split": "test",
+        "n_test_frames": len(test),
+        "train_flow": spec if cfg.flow != "estimated" else "estimated",
+        "methods": {k: methods[k] for k in ORDER if k in methods},
+        "flow": flow_metrics,
+        "rounds": [
+            {
+                "round": r["round"],
+                "train_flow": r["train_flow"],
+                "flow": _pct_flow(r["flow"]),
+                "OGC": r["OGC"],
+                **(
+                    {"icp": {s: {ba: _pct_flow(v) for ba, v in q.items()} for s, q in r["icp"].items()}}
+                    if "icp" in r
+                    else {}
+                ),
+                "skipped_steps": r["skipped_steps"],
+            }
+            for r in rounds
+        ],
+        "baseline_params": {k: b["param"] for k, b in base.items()},
+        "baseline_selection_val_F1": {k: b["selection"] for k, b in base.items()},
+        "checkpoint": str(Path(rounds[-1]["best"]).relative_to(out)) if rounds[-1]["best"] else None,
+        "config": T.config_to_dict(cfg),
+    }
+    _plot_training(out / "training.png", rounds, sup_hist)
+    _plot_segmentation(out / "segmentation.png", test, res, sup, base, ds, spec, flow_root)
+    stages["report"] = time.perf_counter() - t0
+    results["stage_seconds"] = {k: round(v, 2) for k, v in stages.items()}
+    results["seconds"] = round(time.perf_counter() - t_all, 2)
+    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    (out / "results.md").write_text(results_markdown(results))
+    print((out / "results.md").read_text())
+    return 0
+
+
+def _pct_flow(m):
+    """EPE3D stays in scene units; AccS/AccR/Outlier become percentages (like the paper's tables)."""
+    return {k: (float(v) if k == "EPE3D" else 100.0 * float(v)) for k, v in m.items()}
+
+
+def results_markdown(r) -> str:
+    """results.md: a Table-1-style comparison, flow metrics per round, stage timings."""
+    lines = []
+    flow_note = r.get("train_flow", "estimated")
+    if flow_note != "estimated":
+        lines.append(
+            f"**Note: OGC here learned from the `{flow_note}` flow, not from the estimated flow.**\n"
+        )
+    lines += [
+        f"# OGC demo on `{r['dataset']}` ({r['n_test_frames']} test frames)",
+        "",
+        "Segmentation on the test split (percent; IoU threshold 0.5 for F1/Pre/Rec, as the paper's "
+        "Table 1). Paper numbers (SAPIEN, full scale) in the last column for reference.",
+        "",
+        "| Method | " + " | ".join(METRICS) + " | paper F1 |",
+        "|---" * (len(METRICS) + 2) + "|",
+    ]
+    for name in ORDER:
+        if name in r["methods"]:
+            m = r["methods"][name]
+            bold = name == "OGC"
+            cells = [f"**{m[k]:.1f}**" if bold else f"{m[k]:.1f}" for k in METRICS]
+            lines.append(f"| {name} | " + " | ".join(cells) + f" | {PAPER_TABLE1[name][2]:.1f} |")
+    if r.get("baseline_params"):
+        lines += [
+            "",
+            "Baseline parameters (chosen by F1 on the validation split): "
+            + ", ".join(f"{k} {v}" for k, v in r["baseline_params"].items())
+            + ".",
+        ]
+    lines += [
+        "",
+        "## Scene flow and the iterative optimisation (Algorithm 1)",
+        "",
+        "Flow quality of the training split's flows (EPE3D in scene units; AccS/AccR/Outlier percent):",
+        "",
+        "| Flow | " + " | ".join(FLOW_METRICS) + " | OGC test F1 | OGC test AP |",
+        "|---" * (len(FLOW_METRICS) + 3) + "|",
+    ]
+    for name in ("zero", "estimated"):
+        f = r["flow"][name]
+        lines.append(
+            f"| {name} | "
+            + " | ".join(f"{f[k]:.4f}" if k == "EPE3D" else f"{f[k]:.1f}" for k in FLOW_METRICS)
+            + " | | |"
+        )
+    for rd in r["rounds"]:
+        f = rd["flow"]
+        what = "estimated" if rd["round"] == 1 else f"after OA-ICP of round {rd['round'] - 1}"
+        lines.append(
+            f"| round {rd['round']} training flow ({what}) | "
+            + " | ".join(f"{f[k]:.4f}" if k == "EPE3D" else f"{f[k]:.1f}" for k in FLOW_METRICS)
+            + f" | {rd['OGC']['F1']:.1f} | {rd['OGC']['AP']:.1f} |"
+        )
+    for rd in r["rounds"]:
+        for split, q in rd.get("icp", {}).items():
+            lines.append(
+                f"\nOA-ICP after round {rd['round']}, {split}: EPE3D {q['before']['EPE3D']:.4f} -> "
+                f"{q['after']['EPE3D']:.4f}, AccS {q['before']['AccS']:.1f} -> {q['after']['AccS']:.1f}, "
+                f"Outlier {q['before']['Outlier']:.1f} -> {q['after']['Outlier']:.1f}"
+            )
+    lines += [
+        "",
+        "## Time per stage (seconds, this machine)",
+        "",
+        "| " + " | ".join(r["stage_seconds"]) + " | total |",
+        "|---" * (len(r["stage_seconds"]) + 1) + "|",
+        "| " + " | ".join(f"{v:.1f}" for v in r["stage_seconds"].values()) + f" | {r['seconds']:.1f} |",
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _plot_training(path, rounds, sup_hist):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6))
+    ax = axes[0]
+    off = 0
+    for r in rounds:
+        h = r["history"]
+        ep = [off + e["epoch"] for e in h]
+        ax.plot(ep, [e["train_loss"] for e in h], "-o", ms=3, label=f"round {r['round']} train")
+        if h and "val_loss" in h[0]:
+            ax.plot(ep, [e["val_loss"] for e in h], "--", label=f"round {r['round']} val")
+        off = ep[-1] if ep else off
+    ax.set_xlabel("epoch (rounds in sequence)")
+    ax.set_ylabel("OGC loss")
+    ax.set_title("OGC (unsupervised)")
+    ax.legend(fontsize=7)
+    ax = axes[1]
+    if sup_hist:
+        ax.plot(
+            [e["epoch"] for e in sup_hist], [e["train_loss"] for e in sup_hist], "-o", ms=3, label="train"
+        )
+        if "val_loss" in sup_hist[0]:
+            ax.plot([e["epoch"] for e in sup_hist], [e["val_loss"] for e in sup_hist], "--", label="val")
+        ax.legend(fontsize=7)
+    ax.set_xlabel("epoch")
+    ax.set_title("OGC_sup (ground-truth masks)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_segmentation(path, test, ogc, sup, base, ds, spec, flow_root, n_objects=3):
+    """A few test frames: ground truth, OGC, OGC_sup, WardLinkage side by side."""
+    import numpy as np
+
+    from ogc_ref import baselines as B
+    from ogc_ref import train as T
+
+    frames = test[:: max(1, len(test) // n_objects)][:n_objects]
+    pcs = np.asarray([f["pc"] for f in frames], np.float32)
+    cols = {"ground truth": [f["segm"] for f in frames]}
+    cols["OGC"] = list(T.segment(ogc.params, ogc.net_cfg, pcs).argmax(-1))
+    if sup is not None:
+        cols["OGC_sup"] = list(T.segment(sup.params, sup.net_cfg, pcs).argmax(-1))
+    if "WardLinkage" in base:
+        k = base["WardLinkage"]["param"]["n_clusters"]
+        cols["WardLinkage"] = [B.ward_linkage(f["pc"], k) for f in frames]
+    try:
+        from ogc_ref.viz import plot_segmentations
+    except ImportError:
+        plot_segmentations = None
+    if plot_segmentations is not None:
+        try:
+            plot_segmentations(path, pcs, cols, titles=[f["name"] for f in frames])
+            return
+        except TypeError:
+            pass
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(3 * len(cols), 3 * len(frames)))
+    for i, f in enumerate(frames):
+        for j, (name, labs) in enumerate(cols.items()):
+            ax = fig.add_subplot(len(frames), len(cols), i * len(cols) + j + 1, projection="3d")
+            p = f["pc"]
+            ax.scatter(
+                p[:, 0], p[:, 2], p[:, 1], c=np.asarray(labs[i]) % 10, cmap="tab10", vmin=0, vmax=9, s=2
+            )
+            ax.set_axis_off()
+            if i == 0:
+                ax.set_title(name)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -86,9 +86,8 @@ def run(args) -> int:
         "estimated": _pct_flow(T.flow_quality(pairs_flow)),
     }
     stages["flow"] = time.perf_counter() - t0
-    log(
-        f"flow ({spec}): EPE3D {flow_metrics['estimated']['EPE3D']:.4f}, AccS {flow_metrics['estimated']['AccS']:.1f}"
-    )
+    fe = flow_metrics["estimated"]
+    log(f"flow ({spec}): EPE3D {fe['EPE3D']:.4f}, AccS {fe['AccS']:.1f}")
 
     test = ds.frames("test", **T.subset(ds, "test", args.max_objects, ids))
     test = [dict(f) for f in test]

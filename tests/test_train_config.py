@@ -1,0 +1,139 @@
+"""Optimiser, schedule, configs and checkpoints of ogc_ref.train (no network needed)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from ogc_ref import optim
+from ogc_ref import train as T
+
+
+def _tree(rng):
+    return {"a": rng.normal(size=(3, 4)).astype(np.float32), "b": [rng.normal(size=5).astype(np.float32)]}
+
+
+def test_adam_matches_formula_by_hand():
+    p = {"w": np.array([1.0, -2.0])}
+    st = optim.adam_init(p)
+    g = {"w": np.array([0.5, 0.1])}
+    p1, st1 = optim.adam_update(p, g, st, 0.1)
+    # step 1: m_hat = g, v_hat = g^2 -> update = lr * g / (|g| + eps) = lr * sign(g)
+    np.testing.assert_allclose(p1["w"], [1.0 - 0.1, -2.0 - 0.1], rtol=1e-6)
+    assert st1["step"] == 1 and st["step"] == 0  # inputs untouched
+    p2, st2 = optim.adam_update(p1, g, st1, 0.1, weight_decay=0.5)
+    gw = g["w"] + 0.5 * p1["w"]
+    m = 0.9 * (0.1 * g["w"]) + 0.1 * gw
+    v = 0.999 * (0.001 * g["w"] ** 2) + 0.001 * gw**2
+    want = p1["w"] - 0.1 / (1 - 0.9**2) * m / (np.sqrt(v) / np.sqrt(1 - 0.999**2) + 1e-8)
+    np.testing.assert_allclose(p2["w"], want, rtol=1e-12)
+
+
+def test_adam_matches_torch():
+    torch = pytest.importorskip("torch")
+    rng = np.random.default_rng(0)
+    p = _tree(rng)
+    tp = [torch.tensor(p["a"], requires_grad=True), torch.tensor(p["b"][0], requires_grad=True)]
+    opt = torch.optim.Adam(tp, lr=1e-2, weight_decay=0.01)
+    st = optim.adam_init(p)
+    for _ in range(30):
+        g = _tree(rng)
+        tp[0].grad, tp[1].grad = torch.tensor(g["a"]), torch.tensor(g["b"][0])
+        opt.step()
+        p, st = optim.adam_update(p, g, st, 1e-2, weight_decay=0.01)
+    np.testing.assert_allclose(p["a"], tp[0].detach().numpy(), atol=2e-7)
+    np.testing.assert_allclose(p["b"][0], tp[1].detach().numpy(), atol=2e-7)
+    assert p["a"].dtype == np.float32
+
+
+def test_lr_schedule_official():
+    kw = dict(lr=1e-3, lr_decay=0.7, decay_step=200000, lr_clip=1e-5)
+    assert optim.lr_at(0, **kw) == 1e-3
+    assert optim.lr_at(199999, **kw) == 1e-3
+    assert optim.lr_at(200000, **kw) == pytest.approx(7e-4)
+    assert optim.lr_at(10**9, **kw) == pytest.approx(1e-5)  # floor
+
+
+def test_tree_flatten_roundtrip_and_finite():
+    rng = np.random.default_rng(1)
+    t = _tree(rng)
+    flat = optim.tree_flatten(t)
+    assert set(flat) == {"a", "b/0"}
+    back = optim.tree_unflatten(t, flat)
+    np.testing.assert_array_equal(back["b"][0], t["b"][0])
+    assert optim.tree_all_finite(t)
+    t["b"][0][2] = np.nan
+    assert not optim.tree_all_finite(t)
+
+
+def test_presets_and_paper_values():
+    cfg = T.preset("paper-sapien")
+    tr = cfg.train
+    assert (tr.lr, tr.lr_decay, tr.lr_clip, tr.decay_step) == (1e-3, 0.7, 1e-5, 200000)
+    assert tr.weights == [10.0, 0.1, 0.1] and tr.batch_size == 32 and tr.epochs == 40
+    assert tr.aug_transform_epoch == 20 and tr.n_slot == 8
+    assert cfg.rounds == 2 and cfg.icp_iters[:3] == [20, 10, 5]
+    assert cfg.sup.objective == "sup" and cfg.sup.weights == [2.0, 0.0] and cfg.sup.batch_size == 128
+    assert T.preset("tiny").train.segnet == "lite"
+    with pytest.raises(ValueError, match="unknown preset"):
+        T.preset("nope")
+
+
+@pytest.mark.parametrize("suffix", [".json", ".toml"])
+def test_config_roundtrip(tmp_path, suffix):
+    cfg = T.apply_overrides(T.preset("tiny"), ["train.epochs=3", "rounds=3", "flow=gt+noise:0.01"])
+    path = tmp_path / f"cfg{suffix}"
+    T.save_config(path, cfg)
+    back = T.load_config(path)
+    assert T.config_to_dict(back) == T.config_to_dict(cfg)
+    assert back.train.epochs == 3 and back.rounds == 3 and back.flow == "gt+noise:0.01"
+
+
+def test_overrides_types_and_errors():
+    cfg = T.apply_overrides(
+        T.ExperimentConfig(), ["train.lr=1", "train.weights=[10, 0.1, 0]", "train.segnet=lite"]
+    )
+    assert cfg.train.lr == 1.0 and isinstance(cfg.train.lr, float)
+    assert cfg.train.weights == [10, 0.1, 0] and cfg.train.segnet == "lite"
+    with pytest.raises(ValueError, match="unknown config field"):
+        T.apply_overrides(cfg, ["train.nope=1"])
+    with pytest.raises(ValueError, match="expected a number"):
+        T.apply_overrides(cfg, ["train.lr=fast"])
+    with pytest.raises(ValueError, match="field=value"):
+        T.apply_overrides(cfg, ["train.lr"])
+    with pytest.raises(ValueError, match="unknown"):
+        T.config_from_dict(T.TrainConfig, {"bogus": 1})
+
+
+def test_cli_flags_build_config():
+    from ogc_ref.cli import build_parser
+
+    args = build_parser().parse_args(
+        [
+            "train",
+            "--out",
+            "x",
+            "--rounds",
+            "1",
+            "--no-smooth",
+            "--no-invariance",
+            "--flow",
+            "gt",
+            "--epochs",
+            "2",
+            "--set",
+            "train.batch_size=4",
+        ]
+    )
+    from ogc_ref.cli.train import build_config
+
+    cfg = build_config(args)
+    assert cfg.rounds == 1 and cfg.flow == "gt" and cfg.train.epochs == 2 and cfg.sup.epochs == 2
+    assert cfg.train.weights[1] == 0 and cfg.train.weights[2] == 0 and cfg.train.weights[0] > 0
+    assert cfg.train.batch_size == 4
+
+
+def test_atomic_write_leaves_no_temp(tmp_path):
+    T.save_config(tmp_path / "c.json", T.preset("tiny"))
+    assert [p.name for p in tmp_path.iterdir()] == ["c.json"]
+    json.loads((tmp_path / "c.json").read_text())

@@ -30,6 +30,7 @@ import numpy as onp
 import scipy.sparse as sp
 from autograd.extend import defvjp, primitive
 from autograd.tracer import getval
+from scipy.spatial import cKDTree
 
 from ._validate import check_array, check_positive
 
@@ -86,7 +87,7 @@ def _smallest_k(d, k: int):
     """
     n, m = d.shape
     kk = min(k, m)
-    if kk == m or kk * 8 >= m:
+    if kk == m:
         idx = onp.argsort(d, axis=1, kind="stable")[:, :kk]
         return onp.take_along_axis(d, idx, axis=1), idx
     part = onp.argpartition(d, kk - 1, axis=1)[:, :kk]
@@ -201,22 +202,85 @@ def furthest_point_sample(xyz, npoint: int):
 # ----------------------------------------------------------------------------------------------
 # neighbour searches
 # ----------------------------------------------------------------------------------------------
-def _knn_raw(k: int, u, kn):
+def _pair_sqdist(a, b):
+    """Row-wise d^2 of a (..., 3) and b (..., 3), as ((dx^2 + dy^2) + dz^2)."""
+    dx = a[..., 0] - b[..., 0]
+    dy = a[..., 1] - b[..., 1]
+    dz = a[..., 2] - b[..., 2]
+    return (dx * dx + dy * dy) + dz * dz
+
+
+# A float32 d^2 is within ~5 ulp (relative) of the exact one; the float64 k-d tree distance is
+# exact to ~1e-16. This margin (much larger than both) makes the tree's candidate sets provably
+# complete for the exact float32/float64 rule.
+_TREE_MARGIN = 1e-5
+
+
+def _knn_brute(u, kn, kk):
+    n, m = u.shape[0], kn.shape[0]
+    v = onp.empty((n, kk), dtype=u.dtype)
+    i = onp.empty((n, kk), dtype=onp.int64)
+    for s, e in _row_blocks(n, m):
+        v[s:e], i[s:e] = _smallest_k(_sqdist(u[s:e], kn), kk)
+    return v, i
+
+
+def _sort_by_value_then_index(d, ii, kk):
+    """Per row, the kk smallest (d, ii) pairs in lexicographic order -> (d (n, kk), ii (n, kk))."""
+    if d.dtype == onp.float32:
+        # d >= 0, so its bit pattern orders like the value: one int64 sort of (bits << 32 | index)
+        key = (d.view(onp.int32).astype(onp.int64) << 32) | ii
+        key.sort(axis=1)
+        key = key[:, :kk]
+        return (key >> 32).astype(onp.int32).view(onp.float32), key & 0xFFFFFFFF
+    o = onp.lexsort((ii, d), axis=1)[:, :kk]
+    return onp.take_along_axis(d, o, axis=1), onp.take_along_axis(ii, o, axis=1)
+
+
+def _knn_tree(u, kn, kk):
+    """Exact kNN through a k-d tree: float64 candidates, exact d^2 re-ranking, brute fallback.
+
+    The tree returns k2 > kk candidates; they are re-ranked by the exact d^2 in the input dtype
+    with ties in index order. A row is accepted only if its kk-th exact d^2 is clearly below the
+    tree distance of its last candidate (so no excluded point can reach or tie it); other rows
+    (near-ties at the boundary, duplicates) are redone by brute force.
+    """
+    n, m = u.shape[0], kn.shape[0]
+    k2 = min(m, kk + max(4, kk // 4))
+    tree = cKDTree(kn.astype(onp.float64))
+    dd, ii = tree.query(u.astype(onp.float64), k=k2)
+    dd = dd.reshape(n, k2)
+    ii = ii.reshape(n, k2).astype(onp.int64, copy=False)
+    d = _pair_sqdist(u[:, None, :], kn[ii])
+    v, i = _sort_by_value_then_index(d, ii, kk)
+    if k2 < m:
+        bad = onp.nonzero(~(v[:, -1] < dd[:, -1] ** 2 * (1.0 - _TREE_MARGIN)))[0]
+        if bad.size:
+            v[bad], i[bad] = _knn_brute(u[bad], kn, kk)
+    return v, i
+
+
+# The k-d tree wins unless k is a large fraction of M (measured, benchmarks/bench_ops.py: at
+# M = 512 the tree is ~2-3x faster for k <= 16 and slower for k = 64; at M = 2048 it is faster
+# up to k = 64).
+def _use_knn_tree(kk: int, m: int) -> bool:
+    return kk < m and kk * 16 <= m
+
+
+def _knn_raw(k: int, u, kn, method: str = "auto"):
     """kNN on raw arrays u (B, N, 3), kn (B, M, 3) of one dtype -> (dist2, idx) as the kernel."""
     b, n, _ = u.shape
     m = kn.shape[1]
     dt = u.dtype
     d2 = onp.full((b, n, k), onp.inf, dtype=dt)
     idx = onp.zeros((b, n, k), dtype=onp.int64)
-    if m == 0:
+    if m == 0 or n == 0:
         return d2, idx
     kk = min(k, m)
+    use_tree = method == "tree" or (method == "auto" and _use_knn_tree(kk, m))
     for bi in range(b):
-        for s, e in _row_blocks(n, m):
-            d = _sqdist(u[bi, s:e], kn[bi])
-            v, i = _smallest_k(d, kk)
-            d2[bi, s:e, :kk] = v
-            idx[bi, s:e, :kk] = i
+        fn = _knn_tree if use_tree else _knn_brute
+        d2[bi, :, :kk], idx[bi, :, :kk] = fn(u[bi], kn[bi], kk)
     # A d^2 not below the kernel's initial 1e40 (inf, NaN) is never inserted: +inf, index 0.
     # (In float32 every finite d^2 is below 1e40, so there the test is just "finite".)
     lim = dt.type(_KNN_INIT) if float(onp.finfo(dt).max) > _KNN_INIT else dt.type(onp.inf)
@@ -227,7 +291,7 @@ def _knn_raw(k: int, u, kn):
     return d2, idx
 
 
-def knn(k: int, unknown, known):
+def knn(k: int, unknown, known, *, method: str = "auto"):
     """k nearest neighbours in `known` of each point of `unknown` (official ``knn``).
 
     k: number of neighbours.  unknown: (B, N, 3) queries.  known: (B, M, 3) searched points.
@@ -237,13 +301,19 @@ def knn(k: int, unknown, known):
     If k > M the unfilled slots hold dist = +inf and index 0 (the kernel's initial value 1e40,
     +inf in float32). A query that is itself in `known` is its own first neighbour (dist 0).
     No gradient (the official backward returns None).
+
+    method: "brute" (the full d^2 matrix), "tree" (scipy k-d tree candidates re-ranked by the
+    exact d^2, with a brute-force fallback for rows near a tie) or "auto" (tree when k <= M/16).
+    All give identical results.
     """
+    if method not in ("auto", "brute", "tree"):
+        raise ValueError(f"method must be 'auto', 'brute' or 'tree', got {method!r}")
     check_positive("k", k, integer=True)
     dims: dict = {}
     _check_points("unknown", unknown, "N", dims)
     _check_points("known", known, "M", dims)
     dt = _common_float(unknown, known)
-    d2, idx = _knn_raw(int(k), _as_raw(unknown, dt), _as_raw(known, dt))
+    d2, idx = _knn_raw(int(k), _as_raw(unknown, dt), _as_raw(known, dt), method)
     return onp.sqrt(d2), idx
 
 

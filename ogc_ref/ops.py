@@ -349,7 +349,54 @@ def _replace_far(dist, idx, radius):
     return onp.where(far, idx[..., :1], idx)
 
 
-def ball_query(radius: float, nsample: int, xyz, new_xyz):
+def _ball_brute(x, c, r2, nsample):
+    m, n = c.shape[0], x.shape[0]
+    out = onp.empty((m, nsample), dtype=onp.int64)
+    for s, e in _row_blocks(m, n):
+        hit = _sqdist(c[s:e], x) < r2
+        rank = onp.cumsum(hit, axis=1, dtype=onp.int32)
+        block = out[s:e]
+        block[:] = onp.argmax(hit, axis=1)[:, None]  # first hit, 0 when there is none
+        rr, cc = onp.nonzero(hit & (rank <= nsample))
+        block[rr, rank[rr, cc] - 1] = cc
+    return out
+
+
+def _ball_tree(x, c, r2, nsample):
+    """Ball query through k-d trees: float64 pairs within a slightly larger radius, then the
+    exact strict test d^2 < r^2 in the input dtype, then the first `nsample` hits in index order."""
+    m, n = c.shape[0], x.shape[0]
+    r_search = float(onp.sqrt(onp.float64(r2))) * (1.0 + _TREE_MARGIN)
+    pairs = cKDTree(c.astype(onp.float64)).sparse_distance_matrix(
+        cKDTree(x.astype(onp.float64)), r_search, output_type="ndarray"
+    )
+    i = pairs["i"].astype(onp.int64)
+    j = pairs["j"].astype(onp.int64)
+    hit = _pair_sqdist(c[i], x[j]) < r2
+    key = i[hit] * n + j[hit]
+    key.sort()  # by centre, then by point index: the kernel's scan order
+    i = key // n
+    j = key - i * n
+    counts = onp.bincount(i, minlength=m)
+    start = onp.cumsum(counts) - counts
+    rank = onp.arange(key.size) - start[i]
+    out = onp.zeros((m, nsample), dtype=onp.int64)
+    has = counts > 0
+    out[has] = j[start[has]][:, None]
+    keep = rank < nsample
+    out[i[keep], rank[keep]] = j[keep]
+    return out
+
+
+def _use_ball_tree(x, c, r2) -> bool:
+    # Brute force costs ~ M N, the tree ~ (number of pairs); estimate the hit fraction on a few
+    # centres. The tree wins below ~10 % (measured at N = 512 and 2048, benchmarks/bench_ops.py).
+    probe = c[:: max(1, c.shape[0] // 32)][:32]
+    frac = float(onp.count_nonzero(_sqdist(probe, x) < r2)) / max(probe.shape[0] * x.shape[0], 1)
+    return frac < 0.1
+
+
+def ball_query(radius: float, nsample: int, xyz, new_xyz, *, method: str = "auto"):
     """Ball query (official ``ball_query``): the first `nsample` points of xyz within `radius`.
 
     radius: > 0.  nsample: hits per centre.  xyz: (B, N, 3) searched.  new_xyz: (B, M, 3) centres.
@@ -360,7 +407,12 @@ def ball_query(radius: float, nsample: int, xyz, new_xyz):
     `nsample` hits. Padding is surprising: every slot is first filled with the FIRST hit (the
     smallest accepted index, not the nearest point, not the centre), so with c < nsample hits
     slots c.. hold the first hit. A centre with no hit gets all zeros.
+
+    method: "brute" (full d^2 matrix), "tree" (k-d tree pairs re-tested exactly) or "auto"
+    (tree when a probe finds fewer than ~10 % of the pairs within the radius). Identical results.
     """
+    if method not in ("auto", "brute", "tree"):
+        raise ValueError(f"method must be 'auto', 'brute' or 'tree', got {method!r}")
     check_positive("radius", radius)
     check_positive("nsample", nsample, integer=True)
     dims: dict = {}
@@ -374,16 +426,11 @@ def ball_query(radius: float, nsample: int, xyz, new_xyz):
     r = onp.asarray(radius, dtype=dt)
     r2 = r * r
     out = onp.zeros((b, m, nsample), dtype=onp.int64)
-    if n == 0:
+    if n == 0 or m == 0:
         return out
     for bi in range(b):
-        for s, e in _row_blocks(m, n):
-            hit = _sqdist(c[bi, s:e], x[bi]) < r2
-            rank = onp.cumsum(hit, axis=1, dtype=onp.int32)
-            block = out[bi, s:e]
-            block[:] = onp.argmax(hit, axis=1)[:, None]  # first hit, 0 when there is none
-            rr, cc = onp.nonzero(hit & (rank <= nsample))
-            block[rr, rank[rr, cc] - 1] = cc
+        tree = method == "tree" or (method == "auto" and _use_ball_tree(x[bi], c[bi], r2))
+        out[bi] = (_ball_tree if tree else _ball_brute)(x[bi], c[bi], r2, nsample)
     return out
 
 

@@ -104,10 +104,10 @@ def weighted_kabsch_flow(pc, flow, mask):
     return _blend_motions(pc, mask, R, t).astype(onp.result_type(pc, flow, mask))
 
 
-def _soft_correspondence_flow(x, y_aug, C, inv_tau, buf):
+def _soft_correspondence_flow(x, y_aug_t, C, inv_tau, buf):
     """Flow target of one batch element from object-aware soft correspondences.
 
-    x: (N, 3) warped frame-1 points, y_aug: (M, 4) = [pc2, 1], C: (N, M) consistency.
+    x: (N, 3) warped frame-1 points, y_aug_t: (4, M) = [pc2, 1]^T, C: (N, M) consistency.
     Computes the official softmax(-cdist(x, y) / tau) * C, rows renormalised with a clamp at
     1e-10, applied to pc2 - without ever normalising the N x M matrix: with
     E = exp(-(D - D_min) / tau) (the softmax numerator) and Z its row sum,
@@ -115,7 +115,7 @@ def _soft_correspondence_flow(x, y_aug, C, inv_tau, buf):
     buf: (N, M) scratch array of the compute dtype.
     """
     dt = buf.dtype
-    y = y_aug[:, :3]
+    y = y_aug_t[:3].T
     s2 = dt.type(inv_tau * inv_tau)
     # d^2 / tau^2 by one matmul of augmented vectors (the |x|^2 + |y|^2 - 2 x.y form that
     # torch.cdist uses for sets larger than 25 points)
@@ -127,16 +127,17 @@ def _soft_correspondence_flow(x, y_aug, C, inv_tau, buf):
     bt[:3] = y.T
     bt[3] = 1.0
     bt[4] = (y * y).sum(-1)
-    onp.matmul(a, bt, out=buf)
+    # einsum, not matmul: multithreaded BLAS is slow for an inner dimension of 5 on 2 cores
+    onp.einsum("nc,cm->nm", a, bt, out=buf)
     onp.maximum(buf, 0, out=buf)
     dmin = onp.sqrt(buf.min(axis=1, keepdims=True))
     onp.sqrt(buf, out=buf)  # D / tau
     onp.subtract(dmin, buf, out=buf)  # -(D - D_min) / tau <= 0
     onp.exp(buf, out=buf)  # E, row max exactly 1
-    small = None
     n_cols = buf.shape[1]
     onp.multiply(buf, C, out=buf)
-    num = buf @ y_aug  # (N, 4): (E C) @ pc2 and the row sums of E C
+    # (E C) @ pc2 and the row sums of E C (einsum again: single-threaded, no BLAS overhead)
+    num = onp.einsum("nm,cm->nc", buf, y_aug_t)
     s = num[:, 3]
     # The clamp can only bite where sum(E C) < 1e-10 Z <= 1e-10 M; recompute Z for those rows.
     small = onp.nonzero(s < 1e-10 * n_cols)[0]
@@ -182,18 +183,19 @@ def object_aware_icp(pc1, pc2, flow, mask1, mask2, n_iter: int = 10, temperature
     mask2_interp = interpolate_mask_by_flow(pc1, pc2, mask1, flow, k=1)
     perm = match_mask_by_iou(mask2_interp, mask2)
     mask2 = perm @ onp.swapaxes(mask2, 1, 2)  # (B, K, M): slot i of mask1 <-> row i
-    C = mask1 @ mask2  # (B, N, M) object consistency
+    C = onp.einsum("bnk,bkm->bnm", mask1, mask2)  # (B, N, M) object consistency
 
     B, N, _ = pc1.shape
     M = pc2.shape[1]
-    y_aug = onp.concatenate([pc2, onp.ones((B, M, 1), dt)], axis=2)
+    y_aug_t = onp.ones((B, 4, M), dt)  # [pc2, 1]^T
+    y_aug_t[:, :3] = onp.swapaxes(pc2, 1, 2)
     buf = onp.empty((N, M), dt)
     inv_tau = 1.0 / float(temperature)
     target = onp.empty_like(pc1)
     flow = flow.copy()
     for _ in range(int(n_iter)):
         for b in range(B):
-            target[b] = _soft_correspondence_flow(pc1[b] + flow[b], y_aug[b], C[b], inv_tau, buf)
+            target[b] = _soft_correspondence_flow(pc1[b] + flow[b], y_aug_t[b], C[b], inv_tau, buf)
         # target = pc1 + correspondence flow; refit one rigid motion per object
         R, t = fit_slot_motions(pc1, target, mask1)
         flow = _blend_motions(pc1, mask1, R, t).astype(dt)

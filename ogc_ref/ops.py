@@ -440,17 +440,17 @@ def ball_query(radius: float, nsample: int, xyz, new_xyz, *, method: str = "auto
 def _scatter_matrix(flat, weights, n_rows: int, dtype):
     """Sparse (n_rows, L) matrix S with S[flat[l, j], l] += weights[l, j] (weights None -> 1).
 
-    S @ g scatter-adds the rows of g (L, C) into n_rows rows; repeated indices accumulate.
+    S @ g scatter-adds the rows of g (L, C) into n_rows rows in compiled code (repeated indices
+    accumulate): the gather VJP without np.add.at. Built directly in CSC form, one column per
+    output row, with int32 indices so that scipy does not re-check and copy them.
     """
     flat = onp.asarray(flat)
     n_out = flat.shape[0]
     per = 1 if flat.ndim == 1 else flat.shape[1]
+    itype = onp.int32 if max(n_rows, flat.size) < 2**31 - 1 else onp.int64
     data = onp.ones(flat.size, dtype=dtype) if weights is None else onp.asarray(weights, dtype).ravel()
-    # Built as the CSR of S^T (one row per output row, `per` entries each), then transposed (CSC).
-    st = sp.csr_matrix(
-        (data, flat.ravel(), onp.arange(0, n_out * per + 1, per)), shape=(n_out, n_rows)
-    )
-    return st.T
+    indptr = onp.arange(0, n_out * per + 1, per, dtype=itype)
+    return sp.csc_matrix((data, flat.ravel().astype(itype), indptr), shape=(n_rows, n_out))
 
 
 @primitive

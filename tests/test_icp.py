@@ -1,0 +1,156 @@
+"""Mask interpolation along the flow, per-slot Kabsch flow and object-aware ICP."""
+
+import autograd
+import autograd.numpy as anp
+import numpy as np
+import pytest
+from autograd.test_util import check_grads
+from scipy.spatial.transform import Rotation
+
+from ogc_ref.icp import interpolate_mask_by_flow, object_aware_icp, weighted_kabsch_flow
+
+
+def _box_surface(rng, n, centre, size):
+    """n points on the surface of an axis-aligned box."""
+    p = rng.uniform(-0.5, 0.5, size=(n, 3))
+    ax = rng.integers(0, 3, size=n)
+    p[np.arange(n), ax] = rng.choice([-0.5, 0.5], size=n)
+    return centre + p * size
+
+
+def _two_part_pair(rng, n=256, K=4):
+    """Two rigid boxes with their own motions; frame 2 re-sampled; flow pc1 -> pc2."""
+    centres = [np.array([-0.35, 0.0, 0.0]), np.array([0.35, 0.05, 0.0])]
+    sizes = [np.array([0.4, 0.5, 0.3]), np.array([0.3, 0.3, 0.5])]
+    motions = [
+        (Rotation.from_rotvec([0.0, 0.25, 0.0]).as_matrix(), np.array([0.03, 0.0, 0.02])),
+        (Rotation.from_rotvec([0.2, 0.0, 0.1]).as_matrix(), np.array([-0.02, 0.04, 0.0])),
+    ]
+    pc1, pc2, flow, seg1, seg2 = [], [], [], [], []
+    for i, (c, s, (R, t)) in enumerate(zip(centres, sizes, motions)):
+        a = _box_surface(rng, n // 2, c, s)
+        b = _box_surface(rng, n // 2, c, s)
+        moved_a = (a - c) @ R.T + c + t
+        pc1.append(a)
+        flow.append(moved_a - a)
+        pc2.append((b - c) @ R.T + c + t)
+        seg1 += [i] * (n // 2)
+        seg2 += [i] * (n // 2)
+    pc1, pc2, flow = (np.concatenate(x)[None].astype(np.float32) for x in (pc1, pc2, flow))
+    eye = np.eye(K, dtype=np.float32)
+    soft = lambda seg: (0.98 * eye[seg] + 0.02 / K)[None]  # noqa: E731
+    mask1 = soft(np.array(seg1))
+    mask2 = soft(np.array(seg2))[:, :, [1, 0, 3, 2]]  # another slot order in frame 2
+    return pc1, pc2, flow, mask1, mask2, motions
+
+
+def _epe(a, b):
+    return float(np.linalg.norm(a - b, axis=-1).mean())
+
+
+def test_icp_improves_systematically_wrong_flow(rng):
+    pc1, pc2, gt, mask1, mask2, _ = _two_part_pair(rng, n=512)
+    # input flow: every part rotated too little (a consistent, rigid error) plus noise
+    R_err = Rotation.from_rotvec([0.0, 0.0, 0.15]).as_matrix()
+    wrong = (pc1[0] + gt[0]) @ R_err.T - pc1[0]
+    flow0 = (wrong + 0.01 * rng.normal(size=wrong.shape))[None].astype(np.float32)
+    e_in = _epe(flow0, gt)
+    kab = weighted_kabsch_flow(pc1, flow0, mask1)
+    icp = object_aware_icp(pc1, pc2, flow0, mask1, mask2, n_iter=10)
+    assert icp.dtype == np.float32 and icp.shape == flow0.shape
+    e_kab, e_icp = _epe(kab, gt), _epe(icp, gt)
+    # measured over seeds 0-3: e_in ~0.057, e_kab ~0.055, e_icp 0.012-0.015
+    assert e_icp < 0.4 * e_in, (e_in, e_icp)
+    assert e_icp < 0.4 * e_kab, (e_kab, e_icp)
+
+
+def test_icp_intermediates_align_slots(rng):
+    pc1, pc2, gt, mask1, mask2, _ = _two_part_pair(rng)
+    _, inter = object_aware_icp(pc1, pc2, gt, mask1, mask2, n_iter=1, return_intermediates=True)
+    perm = inter["perm"]
+    np.testing.assert_array_equal(perm[0, 0, 1], 1)  # slot 0 of mask1 is slot 1 of mask2
+    np.testing.assert_array_equal(perm[0, 1, 0], 1)
+    assert inter["mask2_interpolated"].shape == mask2.shape
+
+
+def test_icp_zero_iterations_and_float64(rng):
+    pc1, pc2, gt, mask1, mask2, _ = _two_part_pair(rng, n=64)
+    flow0 = gt + 0.01
+    np.testing.assert_array_equal(object_aware_icp(pc1, pc2, flow0, mask1, mask2, n_iter=0), flow0)
+    f32 = object_aware_icp(pc1, pc2, flow0, mask1, mask2, n_iter=3)
+    f64 = object_aware_icp(*(a.astype(np.float64) for a in (pc1, pc2, flow0, mask1, mask2)), n_iter=3)
+    assert f64.dtype == np.float64
+    np.testing.assert_allclose(f32, f64, atol=1e-4)
+
+
+def test_weighted_kabsch_flow_exact_for_rigid_parts(rng):
+    pc1, _, gt, mask1, _, _ = _two_part_pair(rng)
+    hard = (mask1 > 0.5).astype(np.float32)
+    np.testing.assert_allclose(weighted_kabsch_flow(pc1, gt, hard), gt, atol=2e-6)
+    # empty slots (weights all zero) contribute nothing and stay finite
+    assert np.all(np.isfinite(weighted_kabsch_flow(pc1, gt, hard)))
+
+
+def test_weighted_kabsch_flow_matches_official(rng):
+    torch = pytest.importorskip("torch")
+    import sys
+    from pathlib import Path
+
+    oracle, src = Path("/work/shared/oracle"), Path("/work/ogc_src")
+    if not (oracle.exists() and src.exists()):
+        pytest.skip("official code not available")
+    sys.path.insert(0, str(oracle))
+    import official
+
+    O = official.load(str(src))("oa_icp")
+    pc1, pc2, gt, mask1, mask2, _ = _two_part_pair(rng, n=128)
+    flow0 = (gt + 0.02 * rng.normal(size=gt.shape)).astype(np.float32)
+    args = (pc1, pc2, flow0, mask1, mask2)
+    with torch.no_grad():
+        ref = O.weighted_kabsch(torch.from_numpy(pc1), torch.from_numpy(flow0), torch.from_numpy(mask1))
+        ref_icp = O.object_aware_icp(*(torch.from_numpy(a) for a in args), icp_iter=5)
+    np.testing.assert_allclose(weighted_kabsch_flow(pc1, flow0, mask1), ref.numpy(), atol=1e-5)
+    np.testing.assert_allclose(object_aware_icp(*args, n_iter=5), ref_icp.numpy(), atol=1e-5)
+
+
+def test_interpolate_mask_transfers_along_flow(rng):
+    pc1, _, gt, mask1, _, _ = _two_part_pair(rng, n=64)
+    order = rng.permutation(64)
+    pc2 = (pc1 + gt)[:, order]  # frame 2 = warped frame 1, shuffled
+    np.testing.assert_array_equal(interpolate_mask_by_flow(pc1, pc2, mask1, gt), mask1[:, order])
+    m3 = interpolate_mask_by_flow(pc1, pc2, mask1, gt, k=3)
+    np.testing.assert_allclose(m3, mask1[:, order], atol=1e-6)  # distance 0 -> weight ~1
+
+
+@pytest.mark.filterwarnings("ignore:Output seems independent of input")
+def test_interpolate_mask_grads(rng):
+    B, N, M, K = 2, 20, 15, 4
+    pc1 = rng.normal(size=(B, N, 3))
+    pc2 = rng.normal(size=(B, M, 3))
+    flow = 0.1 * rng.normal(size=(B, N, 3))
+    mask1 = rng.uniform(size=(B, N, K))
+    for k in (1, 3):
+        check_grads(lambda m, k=k: interpolate_mask_by_flow(pc1, pc2, m, flow, k=k), modes=["rev"])(mask1)
+        W = rng.normal(size=(B, M, K))
+        def functional(f, k=k, W=W):
+            return anp.sum(W * interpolate_mask_by_flow(pc1, pc2, mask1, f, k=k))
+
+        g = autograd.grad(functional)(flow)
+        np.testing.assert_array_equal(g, 0)
+
+
+def test_bad_inputs(rng):
+    pc = np.zeros((1, 8, 3), np.float32)
+    m = np.full((1, 8, 2), 0.5, np.float32)
+    with pytest.raises(ValueError, match="mask2 must be"):
+        object_aware_icp(pc, pc, pc, m, np.zeros((1, 8, 3), np.float32))
+    with pytest.raises(ValueError, match="temperature"):
+        object_aware_icp(pc, pc, pc, m, m, temperature=0)
+    with pytest.raises(ValueError, match="n_iter"):
+        object_aware_icp(pc, pc, pc, m, m, n_iter=1.5)
+    with pytest.raises(ValueError, match="flow1 must be"):
+        interpolate_mask_by_flow(pc, pc, m, np.zeros((1, 7, 3), np.float32))
+    with pytest.raises(ValueError, match="k must be"):
+        interpolate_mask_by_flow(pc, pc, m, pc, k=0)
+    with pytest.raises(ValueError, match="mask must be"):
+        weighted_kabsch_flow(pc, pc, np.zeros((1, 9, 2), np.float32))

@@ -1,0 +1,42 @@
+"""`ogc-ref show DATA --split test --index I --out fig.png`: look at a pair of a dataset."""
+
+from __future__ import annotations
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "show",
+        help="draw the two frames of a pair coloured by part, with flow arrows (PNG)",
+        description="Pair I of a split (pairs are item-major over the view selections, as in the official "
+        "loaders): frame 1 and frame 2 coloured by ground-truth part, and frame 1 with its flow arrows over "
+        "frame 2 in grey.",
+    )
+    p.add_argument("data", help="dataset folder or bundled set name (sapien_tiny, ogcdr_tiny)")
+    p.add_argument("--split", default="test")
+    p.add_argument("--index", type=int, default=0, help="pair index in the split")
+    p.add_argument("--view-sel", type=int, nargs=2, metavar=("I", "J"), help="only this view pair")
+    p.add_argument("--flow", default="gt", help="gt | zero | gt+noise:STD | a flow_preds name")
+    p.add_argument("--flow-root", default=None, help="folder holding flow_preds (default DATA/flow_preds)")
+    p.add_argument(
+        "--allow-pickle", action="store_true", help="allow the pickled SAPIEN 'trans' (trusted files only)"
+    )
+    p.add_argument("--out", default="pair.png", help="output PNG")
+    p.set_defaults(func=_run)
+
+
+def _run(args) -> int:
+    from ogc_ref.data import open_dataset
+    from ogc_ref.viz import plot_pair
+
+    ds = open_dataset(args.data, allow_pickle=args.allow_pickle, flow_root=args.flow_root)
+    pairs = ds.pairs(args.split, view_sel=[args.view_sel] if args.view_sel else None, flow=args.flow)
+    if not -len(pairs) <= args.index < len(pairs):
+        raise ValueError(f"--index {args.index} out of range: split {args.split!r} has {len(pairs)} pairs")
+    pair = pairs[args.index]
+    plot_pair(
+        pair,
+        args.out,
+        title=f"{ds.kind} {args.split} #{args.index}: {pair['name']} view_sel {pair['view_sel']}",
+    )
+    print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,144 @@
+"""Figures of point clouds: the two frames of a pair coloured by part with flow arrows, and
+segmentations side by side. Matplotlib 3-D scatter on the Agg backend (no display needed).
+
+Data convention: y is up, so the plots show (x, z, y) with y on the vertical axis.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# 20 well-separated colours; label k always gets PALETTE[k % 20], in every panel.
+PALETTE = np.array(
+    [
+        [0.12, 0.47, 0.71], [1.00, 0.50, 0.05], [0.17, 0.63, 0.17], [0.84, 0.15, 0.16], [0.58, 0.40, 0.74],
+        [0.55, 0.34, 0.29], [0.89, 0.47, 0.76], [0.50, 0.50, 0.50], [0.74, 0.74, 0.13], [0.09, 0.75, 0.81],
+        [0.68, 0.78, 0.91], [1.00, 0.73, 0.47], [0.60, 0.87, 0.54], [1.00, 0.60, 0.59], [0.77, 0.69, 0.84],
+        [0.77, 0.61, 0.58], [0.97, 0.71, 0.82], [0.78, 0.78, 0.78], [0.86, 0.86, 0.55], [0.62, 0.85, 0.90],
+    ]
+)  # fmt: skip
+
+
+def label_colors(labels):
+    """labels (N,) int -> (N, 3) RGB, label k -> PALETTE[k % 20]."""
+    return PALETTE[np.asarray(labels, np.int64) % len(PALETTE)]
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _xyz(pc):
+    pc = np.asarray(pc, np.float64)
+    return pc[:, 0], pc[:, 2], pc[:, 1]  # y up
+
+
+def _frame_axes(ax, clouds, elev=20, azim=-60):
+    allp = np.concatenate([np.asarray(c, np.float64) for c in clouds])
+    c, r = 0.5 * (allp.min(0) + allp.max(0)), 0.5 * (allp.max(0) - allp.min(0)).max() * 1.05 + 1e-6
+    ax.set_xlim(c[0] - r, c[0] + r)
+    ax.set_ylim(c[2] - r, c[2] + r)
+    ax.set_zlim(c[1] - r, c[1] + r)
+    ax.set_box_aspect((1, 1, 1))
+    ax.view_init(elev=elev, azim=azim)
+    ax.set_xlabel("x")
+    ax.set_ylabel("z")
+    ax.set_zlabel("y")
+    ax.tick_params(labelsize=6)
+
+
+def match_labels(ref, labels):
+    """Relabel `labels` so each predicted segment takes the id of the reference segment it overlaps
+    most (Hungarian on overlap counts); unmatched segments get ids after max(ref). (N,) -> (N,)."""
+    from scipy.optimize import linear_sum_assignment
+
+    ref, labels = np.asarray(ref, np.int64), np.asarray(labels, np.int64)
+    r_ids, l_ids = np.unique(ref), np.unique(labels)
+    C = np.array([[np.sum((labels == a) & (ref == b)) for b in r_ids] for a in l_ids])
+    rows, cols = linear_sum_assignment(-C)
+    mapping, nxt = {}, int(r_ids.max()) + 1
+    for a, b in zip(rows, cols):
+        mapping[l_ids[a]] = r_ids[b]
+    for a in l_ids:
+        if a not in mapping:
+            mapping[a], nxt = nxt, nxt + 1
+    return np.array([mapping[x] for x in labels], np.int64)
+
+
+def plot_pair(pair, out, *, max_arrows=256, title=None, seed=0, dpi=110):
+    """Three panels: frame 1 by part, frame 2 by part, frame 1 + flow arrows over frame 2 (grey).
+
+    pair: dict with pc1, pc2 (N, 3), segm1, segm2 (N,), flow1 (N, 3) (see ogc_ref.data).
+    out: PNG path. Arrows: a seeded subsample of max_arrows points of frame 1, coloured by part.
+    """
+    plt = _plt()
+    pc1, pc2 = np.asarray(pair["pc1"]), np.asarray(pair["pc2"])
+    s1, s2, f1 = np.asarray(pair["segm1"]), np.asarray(pair["segm2"]), np.asarray(pair["flow1"])
+    fig = plt.figure(figsize=(13.5, 4.8))
+    clouds = [pc1, pc2, pc1 + f1]
+    views = pair.get("view_sel", (0, 1))
+    for k, (pc, s, ttl) in enumerate(
+        [(pc1, s1, f"frame 1 (view {views[0]}) by part"), (pc2, s2, f"frame 2 (view {views[1]}) by part")]
+    ):
+        ax = fig.add_subplot(1, 3, k + 1, projection="3d")
+        ax.scatter(*_xyz(pc), c=label_colors(s), s=5, depthshade=False)
+        _frame_axes(ax, clouds)
+        ax.set_title(ttl, fontsize=9)
+    ax = fig.add_subplot(1, 3, 3, projection="3d")
+    ax.scatter(*_xyz(pc2), c=[[0.7, 0.7, 0.7]], s=3, alpha=0.5, depthshade=False)
+    sel = np.random.default_rng(seed).permutation(pc1.shape[0])[:max_arrows]
+    x, y, z = _xyz(pc1[sel])
+    u, v, w = _xyz(f1[sel])
+    ax.quiver(x, y, z, u, v, w, colors=label_colors(s1[sel]), arrow_length_ratio=0.25, linewidth=0.8)
+    ax.scatter(x, y, z, c=label_colors(s1[sel]), s=4, depthshade=False)
+    _frame_axes(ax, clouds)
+    mags = np.linalg.norm(f1, axis=1)
+    ax.set_title(
+        f"flow 1->2 (grey: frame 2); |flow| mean {mags.mean():.3f}, max {mags.max():.3f}", fontsize=9
+    )
+    fig.suptitle(title or f"{pair.get('name', '')} view_sel {tuple(views)}", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out
+
+
+def plot_segmentations(pcs, label_sets, titles, out, *, match_to=0, dpi=110, ncols=None):
+    """Segmentations side by side, one panel per label set, colours consistent across panels.
+
+    pcs: one (N, 3) array shared by all panels, or a list of (N_i, 3), one per label set.
+    label_sets: list of (N_i,) int labels (e.g. ground truth, then predictions).
+    titles: list of panel titles. match_to: index of the reference labelling (others are
+        relabelled to the reference ids they overlap most, so a matched segment gets the same
+        colour) or None to colour raw labels.
+    """
+    plt = _plt()
+    n = len(label_sets)
+    if isinstance(pcs, np.ndarray) and pcs.ndim == 2:
+        pcs = [pcs] * n
+    if len(pcs) != n or len(titles) != n:
+        raise ValueError(f"need as many pcs and titles as label sets ({n}), got {len(pcs)} and {len(titles)}")
+    labels = [np.asarray(lab, np.int64) for lab in label_sets]
+    if match_to is not None:
+        ref = labels[match_to]
+        labels = [
+            lab if k == match_to or lab.shape != ref.shape else match_labels(ref, lab)
+            for k, lab in enumerate(labels)
+        ]
+    ncols = ncols or min(n, 4)
+    nrows = int(np.ceil(n / ncols))
+    fig = plt.figure(figsize=(4.2 * ncols, 4.2 * nrows))
+    for k in range(n):
+        ax = fig.add_subplot(nrows, ncols, k + 1, projection="3d")
+        ax.scatter(*_xyz(pcs[k]), c=label_colors(labels[k]), s=5, depthshade=False)
+        _frame_axes(ax, [pcs[k]])
+        ax.set_title(titles[k], fontsize=9)
+    fig.tight_layout()
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out

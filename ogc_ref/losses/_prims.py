@@ -17,21 +17,27 @@ All work in the input dtype (float32 by default), like the official float32 code
 
 from __future__ import annotations
 
+import autograd.numpy as anp
 import numpy as onp
-from autograd.extend import defvjp, primitive
+from autograd.extend import defvjp, defvjp_argnums, primitive
 
 BCE_LOG_CLAMP = -100.0  # torch clamps log(x) and log(1 - x) at -100
 BCE_GRAD_EPS = 1e-12  # torch's backward divides by max(x (1 - x), 1e-12)
+
+
+def _sum_axis(x, axis):
+    # A matrix-vector product: numpy's reduce over a short axis (C = 3..16) is ~8x slower.
+    return onp.moveaxis(x, axis, -1) @ onp.ones(x.shape[axis], x.dtype)
 
 
 @primitive
 def pnorm(x, p):
     """p-norm over the last axis.  x: (..., C) -> (...,).  p: 1, 2 or any float >= 1."""
     if p == 1:
-        return onp.abs(x).sum(-1)
+        return _sum_axis(onp.abs(x), -1)
     if p == 2:
-        return onp.sqrt((x * x).sum(-1))
-    return (onp.abs(x) ** p).sum(-1) ** (1.0 / p)
+        return onp.sqrt(_sum_axis(x * x, -1))
+    return _sum_axis(onp.abs(x) ** p, -1) ** (1.0 / p)
 
 
 def _pnorm_vjp(ans, x, p):
@@ -56,6 +62,40 @@ def _pnorm_vjp(ans, x, p):
 
 
 defvjp(pnorm, _pnorm_vjp, None)
+
+
+@primitive
+def neighbour_diff_norm(x, nbr, p):
+    """||x[b, n] - nbr[b, n, h]||_p over the last axis.  x: (B, N, C), nbr: (B, N, H, C) -> (B, N, H).
+
+    Fused `pnorm(x[:, :, None] - nbr, p)` with one joint VJP (the centre gets the sum over H of
+    the per-neighbour gradient, the neighbours its negative), avoiding autograd's broadcast and
+    negation passes over the (B, N, H, C) array.
+    """
+    return pnorm(x[:, :, None, :] - nbr, p)
+
+
+def _neighbour_diff_norm_vjp(argnums, ans, args, kwargs):
+    x, nbr, p = args
+
+    def vjp(g):
+        # recomputed here, not kept from the forward pass; one (B, N, H, C) buffer, reused in place
+        d = onp.subtract(x[:, :, None, :], nbr)
+        if p == 1:
+            gd = onp.multiply(onp.sign(d, out=d), g[..., None], out=d)
+        else:
+            gd = _pnorm_vjp(ans, d, p)(g)
+        out = {}
+        if 0 in argnums:
+            out[0] = _sum_axis(gd, 2)
+        if 1 in argnums:
+            out[1] = onp.negative(gd, out=gd)
+        return tuple(out.get(a) for a in argnums)
+
+    return vjp
+
+
+defvjp_argnums(neighbour_diff_norm, _neighbour_diff_norm_vjp)
 
 
 @primitive
@@ -106,3 +146,15 @@ def check_norm(name: str, p):
     if not onp.isfinite(v) or v < 1:
         raise ValueError(f"{name} must be a number >= 1, got {p!r}")
     return int(v) if v in (1.0, 2.0) else v
+
+
+def unstack(seq):
+    """The frames of a sequence, or of an array stacked on axis 0 (e.g. (T, B, N, 3)).
+
+    Arrays (and autograd boxes) are split with np.split, whose VJP is a concatenate: indexing a
+    box (x[i]) would cost an np.add.at over the whole array per frame in the backward pass.
+    """
+    if isinstance(seq, list | tuple):
+        return list(seq)
+    shape = anp.shape(seq)
+    return [anp.reshape(s, shape[1:]) for s in anp.split(seq, shape[0], axis=0)]

@@ -25,8 +25,9 @@ def _check(pc, mask, flow):
 def _fit_flat(pc, mask, flow):
     """Per-(batch, slot) Kabsch in the official layout: rows b*K + k.  -> R (B*K,3,3), t (B*K,3), pc_rep."""
     B, N, K = mask.shape
-    pc_rep = np.reshape(np.repeat(pc[:, None], K, axis=1), (B * K, N, 3))
-    pc2_rep = np.reshape(np.repeat((pc + flow)[:, None], K, axis=1), (B * K, N, 3))
+    # reshape, not x[:, None]: autograd's getitem VJP is a slow np.add.at
+    pc_rep = np.reshape(np.repeat(np.reshape(pc, (B, 1, N, 3)), K, axis=1), (B * K, N, 3))
+    pc2_rep = np.reshape(np.repeat(np.reshape(pc + flow, (B, 1, N, 3)), K, axis=1), (B * K, N, 3))
     w = np.reshape(np.transpose(mask, (0, 2, 1)), (B * K, N))
     R, t = weighted_kabsch(pc_rep, pc2_rep, w)
     return R, t, pc_rep
@@ -68,5 +69,5 @@ def dynamic_loss(pc, mask, flow, *, loss_norm=2, detach=True):
         R, t, pc_rep = _fit_flat(pc, mask, flow)
     moved = np.reshape(apply_transform(R, t, pc_rep), (B, K, N, 3))
     # blend over slots: (B, N, K, 1) * (B, N, K, 3) summed over K
-    blend = np.sum(mask[..., None] * np.transpose(moved, (0, 2, 1, 3)), axis=2)
+    blend = np.sum(np.reshape(mask, (B, N, K, 1)) * np.transpose(moved, (0, 2, 1, 3)), axis=2)
     return np.mean(pnorm(blend - (pc + flow), loss_norm))

@@ -10,7 +10,7 @@ from autograd.tracer import getval
 
 from .. import ops
 from .._validate import check_array, check_positive
-from ._prims import check_norm, pnorm
+from ._prims import check_norm, neighbour_diff_norm, pnorm, unstack
 
 # SAPIEN flow configuration (config/flow/sapien/sapien_unsup.yaml).
 FLOW_KNN_DEFAULT = {"k": 4, "radius": 0.05, "loss_norm": 1}
@@ -45,7 +45,7 @@ def chamfer_loss(pc1, pc2, flow, *, loss_norm=2):
 
 def _neighbour_flow_distance(flow, idx, loss_norm):
     # Unlike the mask smoothness loss: one mean over (B, N, H) of the per-neighbour norms.
-    return np.mean(pnorm(flow[:, :, None, :] - ops.gather(flow, idx), loss_norm))
+    return np.mean(neighbour_diff_norm(flow, ops.gather(flow, idx), loss_norm))
 
 
 def _check(pc, flow, k, radius):
@@ -108,6 +108,7 @@ def flowstep3d_unsup_loss(
     Returns a scalar, or with return_terms=True (loss, dict) with "chamfer_loss_<i>",
     "smooth_loss_<i>" and "sum" as floats (official loss_dict, '#' dropped from the names).
     """
+    flow_preds = unstack(flow_preds)
     n = len(flow_preds)
     if n != len(iters_w):
         raise ValueError(f"flow_preds must have len(iters_w) = {len(iters_w)} iterations, got {n}")

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from autograd.tracer import getval
 
+from ._prims import unstack
 from .dynamic import dynamic_loss
 from .invariance import invariance_loss
 from .regularisers import entropy_loss, rank_loss
@@ -59,9 +60,7 @@ def ogc_unsup_loss(
     if n not in (2, 4):
         raise ValueError(f"pcs, masks, flows must hold 2 or 4 frames, got {n}")
     dynamic, smooth, invariance = dynamic or {}, smooth or {}, invariance or {}
-    pcs = [pcs[i] for i in range(n)]
-    masks = [masks[i] for i in range(n)]
-    flows = [flows[i] for i in range(n)]
+    pcs, masks, flows = unstack(pcs), unstack(masks), unstack(flows)
     w_dyn, w_smooth, w_inv = weights
     s_dyn, s_smooth, s_inv = start_steps
     aug = n == 4

@@ -15,7 +15,7 @@ from autograd.tracer import getval
 
 from .. import ops
 from .._validate import check_array, check_positive
-from ._prims import bce, check_norm, pnorm
+from ._prims import bce, check_norm, neighbour_diff_norm
 
 # SAPIEN configuration (config/seg/sapien/sapien_unsup.yaml, paper Table 9).
 KNN_DEFAULT = {"k": 8, "radius": 0.1, "loss_norm": 1}
@@ -43,7 +43,7 @@ def neighbour_mask_distance(mask, idx, *, loss_norm=1, cross_entropy=False):
         target = np.repeat(getval(mask)[:, :, None, :], np.shape(idx)[-1], axis=2)
         per = np.sum(bce(nn_mask, target), axis=-1)
     else:
-        per = pnorm(mask[:, :, None, :] - nn_mask, loss_norm)
+        per = neighbour_diff_norm(mask, nn_mask, loss_norm)
     return np.mean(np.mean(per, axis=-1))
 
 

@@ -91,8 +91,9 @@ def test_weighted_kabsch_flow_exact_for_rigid_parts(rng):
     assert np.all(np.isfinite(weighted_kabsch_flow(pc1, gt, hard)))
 
 
-def test_weighted_kabsch_flow_matches_official(rng):
-    torch = pytest.importorskip("torch")
+@pytest.fixture(scope="module")
+def official_icp():
+    pytest.importorskip("torch")
     import sys
     from pathlib import Path
 
@@ -102,7 +103,13 @@ def test_weighted_kabsch_flow_matches_official(rng):
     sys.path.insert(0, str(oracle))
     import official
 
-    O = official.load(str(src))("oa_icp")
+    return official.load(str(src))("oa_icp")
+
+
+def test_weighted_kabsch_flow_matches_official(rng, official_icp):
+    import torch
+
+    O = official_icp
     pc1, pc2, gt, mask1, mask2, _ = _two_part_pair(rng, n=128)
     flow0 = (gt + 0.02 * rng.normal(size=gt.shape)).astype(np.float32)
     args = (pc1, pc2, flow0, mask1, mask2)
@@ -111,6 +118,26 @@ def test_weighted_kabsch_flow_matches_official(rng):
         ref_icp = O.object_aware_icp(*(torch.from_numpy(a) for a in args), icp_iter=5)
     np.testing.assert_allclose(weighted_kabsch_flow(pc1, flow0, mask1), ref.numpy(), atol=1e-5)
     np.testing.assert_allclose(object_aware_icp(*args, n_iter=5), ref_icp.numpy(), atol=1e-5)
+
+
+def test_icp_clamped_rows_match_official(rng, official_icp):
+    """Rows whose consistency is (almost) zero hit the 1e-10 clamp of the renormalisation."""
+    import torch
+
+    B, N, K = 2, 64, 4
+    pc1 = rng.uniform(size=(B, N, 3)).astype(np.float32)
+    pc2 = (pc1 + 0.02 * rng.normal(size=pc1.shape)).astype(np.float32)
+    flow0 = np.zeros_like(pc1)
+    mask1 = np.eye(K, dtype=np.float32)[(pc1[..., 0] > 0.5).astype(int)]
+    mask2 = mask1.copy()
+    mask1[:, :5] = 0
+    mask1[:, :5, 3] = 1e-6
+    for c in (0.0, 1e-6):  # consistency of those rows exactly 0, or 1e-12
+        mask2[:, :, 3] = c
+        args = (pc1, pc2, flow0, mask1, mask2)
+        with torch.no_grad():
+            ref = official_icp.object_aware_icp(*(torch.from_numpy(a) for a in args), icp_iter=3).numpy()
+        np.testing.assert_allclose(object_aware_icp(*args, n_iter=3), ref, atol=2e-6)
 
 
 def test_interpolate_mask_transfers_along_flow(rng):

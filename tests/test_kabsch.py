@@ -120,6 +120,17 @@ def test_check_grads_reflection(rng):
     _check(pc1, pc2, w)
 
 
+def test_check_grads_planar(rng):
+    """Flat clouds (rank-2 S, sigma_3 = 0, common on box faces): R is unique and smooth."""
+    B, N = 2, 20
+    pc1 = rng.normal(size=(B, N, 3)) * np.array([1.0, 0.5, 0.0])
+    pc2 = np.einsum("bij,bnj->bni", _rot(rng, B), pc1) + 0.01 * rng.normal(size=(B, N, 3))
+    pc2 -= 0.01 * rng.normal(size=(B, N, 3)) * np.array([0.0, 0.0, 1.0])
+    _check(pc1, pc2, rng.uniform(0.2, 1, size=(B, N)))
+    flat2 = np.einsum("bij,bnj->bni", _rot(rng, B), pc1)  # exactly planar on both sides
+    _check(pc1, flat2, None)
+
+
 def _isotropic(rng, B):
     """+-e_i: S = 2 I for the identity motion (all singular values equal)."""
     E = np.concatenate([np.eye(3), -np.eye(3)])

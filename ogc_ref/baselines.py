@@ -151,11 +151,11 @@ def _trajectories(pc, flow):
     return np.concatenate([pc[None], pc[None] + np.cumsum(flow, axis=0)], axis=0)
 
 
-def traj_affinity(pc, flow, n_clusters, n_neighbors=16, lam=1.0, motion_scale=None):
-    """TrajAffn baseline (Ochs, Malik & Brox 2014), reduced to point-cloud scene flow.
+def traj_affinity_matrix(pc, flow, n_neighbors=16, lam=1.0, motion_scale=None):
+    """TrajAffn affinity (Ochs, Malik & Brox 2014), reduced to point-cloud scene flow.
 
     pc: (N, 3) float, frame 1.  flow: (N, 3) flow to frame 2, or (T, N, 3) for a T-step
-        trajectory (positions pc + cumulative flow).  n_clusters: int.
+        trajectory (positions pc + cumulative flow).
     n_neighbors: affinities are computed on the symmetric kNN graph of frame 1 (the original
         uses all trajectory pairs within a spatial window; kNN keeps it sparse and fast).
     lam: lambda of w = exp(-lam * d2).
@@ -165,15 +165,15 @@ def traj_affinity(pc, flow, n_clusters, n_neighbors=16, lam=1.0, motion_scale=No
     trajectories over time (normalised by its mean over the edges),
         d2(A, B) = rho(A, B) * max_t |v_t(A) - v_t(B)|^2 / (5 sigma_t^2),
     the maximum over time being the "strongest evidence of different motion" of the paper;
-    with a single flow step it is just that step. Returns labels (N,) int64 by size.
+    with a single flow step it is just that step.
+    Returns a symmetric sparse (N, N) scipy CSR matrix.
     """
     pc, flow = _check_pc(pc, flow)
     check_positive("n_neighbors", n_neighbors, integer=True)
     check_positive("lam", lam, allow_zero=True)
     n = len(pc)
-    k = _check_k(n_clusters, n)
-    if k == 1 or n < 3:
-        return np.zeros(n, dtype=np.int64)
+    if n < 2:
+        return csr_matrix((n, n))
     traj = _trajectories(pc, flow)
     _, nbr = _knn_graph(pc, n_neighbors)
     rows = np.repeat(np.arange(n), nbr.shape[1])
@@ -191,23 +191,33 @@ def traj_affinity(pc, flow, n_clusters, n_neighbors=16, lam=1.0, motion_scale=No
     d2 = rho * np.max(dv2 / (5.0 * sigma2), axis=0)
     w = np.exp(-lam * d2)
     aff = csr_matrix((w, (rows, cols)), shape=(n, n))
-    aff = aff.maximum(aff.T)
-    return _spectral(aff, k)
+    return aff.maximum(aff.T)
 
 
-def ssc(pc, flow, n_clusters, alpha=1e-3, n_neighbors=96, max_iter=1000, tol=1e-4):
-    """SSC baseline: sparse subspace clustering of point trajectories (Elhamifar & Vidal 2013,
+def traj_affinity(pc, flow, n_clusters, **kw):
+    """TrajAffn baseline: spectral clustering of `traj_affinity_matrix(pc, flow, **kw)`.
+
+    pc: (N, 3) float.  flow: (N, 3) or (T, N, 3).  n_clusters: int.
+    kw: n_neighbors=16, lam=1.0, motion_scale=None (see `traj_affinity_matrix`).
+    Returns labels (N,) int64 by size.
+    """
+    aff = traj_affinity_matrix(pc, flow, **kw)
+    return cluster_affinity(aff, n_clusters)
+
+
+def ssc_affinity_matrix(pc, flow, alpha=1e-3, n_neighbors=96, max_iter=1000, tol=1e-4):
+    """SSC affinity: sparse subspace clustering of point trajectories (Elhamifar & Vidal 2013,
     applied to 3D motion segmentation as in Nunes et al. 2018).
 
-    pc: (N, 3) float, frame 1.  flow: (N, 3) or (T, N, 3).  n_clusters: int.
+    pc: (N, 3) float, frame 1.  flow: (N, 3) or (T, N, 3).
     Each point's trajectory vector x_i = [p_i(0), ..., p_i(T), 1] (positions normalised to
     the scene's centre and radius; the homogeneous 1 turns a rigid motion's affine subspace
     into a linear one) is scaled to unit norm and coded by sklearn's Lasso
-        min_c 1/(2 d) |x_i - D_i c|^2 + alpha |c|_1,
+        min_c 1/(2 d) |x_i - D_i c|^2 + alpha |c|_1       (d = 3 (T+1) + 1),
     where the dictionary D_i holds the vectors of the `n_neighbors` spatially nearest other
     points (reduced scale: the full method uses all N-1 points; restricting to ~64-128
-    neighbours keeps N = 512 fast and makes codes local). The affinity |C| + |C|^T goes to
-    spectral clustering. Returns labels (N,) int64 by size.
+    neighbours keeps N = 512 fast and makes codes local). max_iter, tol: Lasso's.
+    Returns the affinity |C| + |C|^T, a symmetric sparse (N, N) CSR matrix.
     """
     from sklearn.exceptions import ConvergenceWarning
     from sklearn.linear_model import Lasso
@@ -216,9 +226,8 @@ def ssc(pc, flow, n_clusters, alpha=1e-3, n_neighbors=96, max_iter=1000, tol=1e-
     check_positive("alpha", alpha)
     check_positive("n_neighbors", n_neighbors, integer=True)
     n = len(pc)
-    k = _check_k(n_clusters, n)
-    if k == 1 or n < 3:
-        return np.zeros(n, dtype=np.int64)
+    if n < 2:
+        return csr_matrix((n, n))
     centre = pc.mean(axis=0)
     radius = max(np.linalg.norm(pc - centre, axis=1).max(), 1e-12)
     traj = (_trajectories(pc, flow) - centre) / radius                       # (T+1, N, 3)
@@ -230,14 +239,33 @@ def ssc(pc, flow, n_clusters, alpha=1e-3, n_neighbors=96, max_iter=1000, tol=1e-
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         for i in range(n):
-            # check_input=False skips sklearn's per-call validation (the dominant cost here)
+            # check_input=False skips sklearn's per-call validation (a large share of the cost)
             coef[i] = lasso.fit(np.asfortranarray(x[nbr[i]].T), x[i], check_input=False).coef_
     rows = np.repeat(np.arange(n), nbr.shape[1])
     c = csr_matrix((np.abs(coef).reshape(-1), (rows, nbr.reshape(-1))), shape=(n, n))
-    aff = c + c.T
     # A point coded by nobody and coding with nothing would be an isolated node.
-    aff = aff + csr_matrix((np.full(n, 1e-8), (np.arange(n), np.arange(n))), shape=(n, n))
-    return _spectral(aff, k)
+    return c + c.T + csr_matrix((np.full(n, 1e-8), (np.arange(n), np.arange(n))), shape=(n, n))
+
+
+def ssc(pc, flow, n_clusters, **kw):
+    """SSC baseline: spectral clustering of `ssc_affinity_matrix(pc, flow, **kw)`.
+
+    pc: (N, 3) float.  flow: (N, 3) or (T, N, 3).  n_clusters: int.
+    kw: alpha=1e-3, n_neighbors=96, max_iter=1000, tol=1e-4 (see `ssc_affinity_matrix`).
+    Returns labels (N,) int64 by size.
+    """
+    aff = ssc_affinity_matrix(pc, flow, **kw)
+    return cluster_affinity(aff, n_clusters)
+
+
+def cluster_affinity(affinity, n_clusters):
+    """Spectral clustering (sklearn, cluster_qr assignment: deterministic) of an (N, N)
+    symmetric non-negative affinity, sparse or dense. Returns labels (N,) int64 by size."""
+    n = affinity.shape[0]
+    k = _check_k(n_clusters, n)
+    if k == 1 or n < 3:
+        return np.zeros(n, dtype=np.int64)
+    return _spectral(affinity, k)
 
 
 # --------------------------------------------------------------------------- registry
@@ -251,6 +279,9 @@ BASELINES = {
 USES_FLOW = {"ward_linkage": False, "dbscan": False, "traj_affinity": True, "ssc": True}
 FREE_PARAM = {"ward_linkage": "n_clusters", "dbscan": "eps", "traj_affinity": "n_clusters",
               "ssc": "n_clusters"}
+#: Spectral methods: their affinity does not depend on n_clusters, so `select_params` builds
+#: it once per frame and only re-runs the spectral step per candidate.
+AFFINITY = {"traj_affinity": traj_affinity_matrix, "ssc": ssc_affinity_matrix}
 
 
 def run(method, pc, flow=None, **params):
@@ -285,10 +316,16 @@ def evaluate(method, frames, ignore_npoint_thresh=0, **params) -> dict:
     labelling becomes a one-hot mask with one slot per cluster (nothing merged).
     Returns the `SegmentationEvaluator` result.
     """
+    if method not in BASELINES:
+        raise ValueError(f"unknown baseline {method!r}; known: {', '.join(BASELINES)}")
+    frames = [_frame_tuple(f) for f in frames]
+    return _score(frames, [run(method, pc, flow, **params) for pc, flow, _ in frames],
+                  ignore_npoint_thresh)
+
+
+def _score(frames, labellings, ignore_npoint_thresh):
     ev = SegmentationEvaluator(ignore_npoint_thresh=ignore_npoint_thresh)
-    for f in frames:
-        pc, flow, segm = _frame_tuple(f)
-        labels = run(method, pc, flow, **params)
+    for (_, _, segm), labels in zip(frames, labellings):
         mask = labels_to_mask(labels, int(labels.max()) + 1)
         ev.add(mask[None], np.asarray(segm, dtype=np.int64)[None])
     return ev.result()
@@ -300,22 +337,37 @@ def select_params(method, frames, candidates, *, metric="F1", ignore_npoint_thre
     method: a name of `BASELINES`.  frames: list of (pc, flow, segm) or frame/pair dicts.
     candidates: values of the method's free parameter (`FREE_PARAM`: n_clusters, or eps for
         dbscan), or dicts of keyword arguments.  fixed: other keyword arguments for all runs.
+    For the spectral methods, when the candidates differ only in n_clusters, each frame's
+    affinity is built once and only the spectral step is repeated (same result, much faster).
     Returns (best, table): best is the winning candidate (the first one on ties), table a list
     of (candidate, result dict) in candidate order -- write both down with the results.
     """
     if method not in BASELINES:
         raise ValueError(f"unknown baseline {method!r}; known: {', '.join(BASELINES)}")
-    frames = list(frames)
+    frames = [_frame_tuple(f) for f in frames]
     if not frames:
         raise ValueError("frames must not be empty")
     if not candidates:
         raise ValueError("candidates must not be empty")
-    table = []
-    best, best_score = None, -np.inf
+    kws = []
     for cand in candidates:
         kw = dict(fixed)
         kw.update(cand if isinstance(cand, dict) else {FREE_PARAM[method]: cand})
-        res = evaluate(method, frames, ignore_npoint_thresh=ignore_npoint_thresh, **kw)
+        kws.append(kw)
+    rest = [{k: v for k, v in kw.items() if k != "n_clusters"} for kw in kws]
+    affs = None
+    if method in AFFINITY and all("n_clusters" in kw for kw in kws) and all(r == rest[0] for r in rest):
+        if any(f[1] is None for f in frames):
+            raise ValueError(f"{method} needs a flow (N, 3)")
+        affs = [AFFINITY[method](pc, flow, **rest[0]) for pc, flow, _ in frames]
+    table = []
+    best, best_score = None, -np.inf
+    for cand, kw in zip(candidates, kws):
+        if affs is not None:
+            labellings = [cluster_affinity(a, kw["n_clusters"]) for a in affs]
+        else:
+            labellings = [run(method, pc, flow, **kw) for pc, flow, _ in frames]
+        res = _score(frames, labellings, ignore_npoint_thresh)
         table.append((cand, res))
         if res[metric] > best_score:
             best, best_score = cand, res[metric]

@@ -135,3 +135,11 @@ def test_bad_inputs():
         B.select_params("kmeans", [scene(1.5)], [2])
     with pytest.raises(ValueError, match="needs a flow"):
         B.run("ssc", pc, None, n_clusters=2)
+
+
+def test_select_params_affinity_cache_matches_direct_runs():
+    frames = [scene(0.6, seed=s) for s in range(2)]
+    _, table = B.select_params("traj_affinity", frames, [2, 3], n_neighbors=12)
+    for cand, res in table:
+        direct = B.evaluate("traj_affinity", frames, n_clusters=cand, n_neighbors=12)
+        assert res == direct

@@ -133,6 +133,11 @@ def _soft_correspondence_flow(x, y_aug_t, C, inv_tau, buf):
     dmin = onp.sqrt(buf.min(axis=1, keepdims=True))
     onp.sqrt(buf, out=buf)  # D / tau
     onp.subtract(dmin, buf, out=buf)  # -(D - D_min) / tau <= 0
+    # Keep E out of the subnormal range (exp(-87) and below): subnormal arithmetic is ~10x
+    # slower on x86. Entries raised from below exp(-80) to exp(-80) = 1.8e-35 change no result:
+    # each row's sum is >= 1 (its maximum is exactly 1), and unless the clamp bites
+    # sum(E C) >= 1e-10, so they move it by < 512 * 1.8e-35 / 1e-10 ~ 1e-22 relative.
+    onp.maximum(buf, dt.type(-80.0), out=buf)
     onp.exp(buf, out=buf)  # E, row max exactly 1
     n_cols = buf.shape[1]
     onp.multiply(buf, C, out=buf)

@@ -1,0 +1,43 @@
+"""`ogc-ref show`, viz helpers and `ogc-ref data` commands produce what they say."""
+
+import numpy as np
+
+from ogc_ref.cli import main
+from ogc_ref.viz import match_labels, plot_segmentations
+
+
+def test_show_writes_png(tmp_path, capsys):
+    out = tmp_path / "fig.png"
+    assert main(["show", "sapien_tiny", "--split", "test", "--index", "1", "--out", str(out)]) == 0
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(out)
+    assert img.shape[0] > 300 and img.shape[1] > 900
+    # coloured (non-grey) pixels exist: parts are drawn in palette colours
+    rgb = img[..., :3]
+    assert (np.ptp(rgb, axis=2) > 0.3).mean() > 0.002
+
+
+def test_show_bad_index_is_clean_error(capsys):
+    assert main(["show", "sapien_tiny", "--index", "100000", "--out", "/dev/null"]) == 2
+    assert "out of range" in capsys.readouterr().err
+
+
+def test_pickle_flag_cli(tmp_path, capsys):
+    assert (
+        main(["data", "synth-sapien", str(tmp_path / "s"), "--n-train", "1", "--n-val", "0", "--n-test", "1"])
+        == 0
+    )
+    assert main(["show", str(tmp_path / "s"), "--out", str(tmp_path / "a.png")]) == 2
+    assert "--allow-pickle" in capsys.readouterr().err
+    assert main(["show", str(tmp_path / "s"), "--allow-pickle", "--out", str(tmp_path / "a.png")]) == 0
+
+
+def test_plot_segmentations_and_matching(tmp_path):
+    rng = np.random.default_rng(0)
+    pc = rng.normal(size=(200, 3))
+    gt = (pc[:, 0] > 0).astype(int)
+    pred = 5 - gt  # same partition, other ids
+    np.testing.assert_array_equal(match_labels(gt, pred), gt)
+    out = plot_segmentations(pc, [gt, pred], ["gt", "pred"], tmp_path / "seg.png")
+    assert (tmp_path / "seg.png").stat().st_size > 10000 and out == tmp_path / "seg.png"

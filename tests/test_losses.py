@@ -60,7 +60,7 @@ def test_pnorm_grad(rng, p):
 def test_pnorm_zero_rows_have_zero_gradient():
     x = np.zeros((2, 3))
     for p in (1, 2, 3):
-        g = autograd.grad(lambda a: anp.sum(_prims.pnorm(a, p)))(x)
+        g = autograd.grad(lambda a, p=p: anp.sum(_prims.pnorm(a, p)))(x)
         assert np.all(g == 0)
 
 
@@ -136,7 +136,9 @@ def test_dynamic_loss_detached_grad_is_blend_only(rng):
     for a, b in zip(g_ours, g_ref):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-12)
     # pc reaches the detached loss only through pc + flow
-    np.testing.assert_allclose(autograd.grad(lambda p: L.dynamic_loss(p, mask, flow))(pc), g_ours[1], rtol=1e-12)
+    np.testing.assert_allclose(
+        autograd.grad(lambda p: L.dynamic_loss(p, mask, flow))(pc), g_ours[1], rtol=1e-12
+    )
     np.testing.assert_allclose(L.dynamic_loss(pc, mask, flow), L.dynamic_loss(pc, mask, flow, detach=False))
 
 
@@ -228,7 +230,10 @@ def test_ogc_unsup_loss_grad_two_frames(rng):
     pcs = np.stack([pc, pc + flow])
     flows = np.stack([flow + rng.normal(scale=0.01, size=flow.shape), -flow])
     masks = np.stack([soft(rng, (1, 24, 3)), soft(rng, (1, 24, 3))])
-    kw = {"dynamic": {"detach": False}, "smooth": {"knn": {"k": 4, "radius": 0.3}, "ball_q": {"k": 6, "radius": 0.3}}}
+    kw = {
+        "dynamic": {"detach": False},
+        "smooth": {"knn": {"k": 4, "radius": 0.3}, "ball_q": {"k": 6, "radius": 0.3}},
+    }
     rev(lambda m: L.ogc_unsup_loss(pcs, m, flows, 5000, **kw)[0], masks)
 
 
@@ -297,7 +302,9 @@ def test_ogc_unsup_loss_terms_and_schedule(rng):
     late, tl = L.ogc_unsup_loss(pcs4, masks4, flows4, 10**6)
     assert set(te) == {"dynamic", "smooth", "invariance", "entropy", "rank", "sum"}
     np.testing.assert_allclose(early, 10 * te["dynamic"] + 0.1 * te["invariance"], rtol=1e-12)
-    np.testing.assert_allclose(late, 10 * tl["dynamic"] + 0.1 * tl["smooth"] + 0.1 * tl["invariance"], rtol=1e-12)
+    np.testing.assert_allclose(
+        late, 10 * tl["dynamic"] + 0.1 * tl["smooth"] + 0.1 * tl["invariance"], rtol=1e-12
+    )
     np.testing.assert_allclose(
         te["dynamic"],
         0.5 * sum(L.dynamic_loss(pcs4[i], masks4[i], flows4[i]) for i in range(4)),

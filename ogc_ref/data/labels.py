@@ -93,7 +93,9 @@ def fps_downsample(pc, n_sample_point=1024):
     """
     from ogc_ref.ops import furthest_point_sample
 
-    pc = np.asarray(pc, np.float32)
+    pc = np.asarray(pc)
+    if pc.dtype not in (np.float32, np.float64):
+        pc = pc.astype(np.float32)
     if pc.ndim != 2 or pc.shape[1] != 3:
         raise ValueError(f"pc must be (N, 3), got {pc.shape}")
     return np.asarray(furthest_point_sample(pc[None], int(n_sample_point))[0], np.int64)

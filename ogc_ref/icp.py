@@ -17,7 +17,7 @@ import numpy as onp
 from autograd.tracer import getval
 
 from ._validate import check_array, check_positive
-from .kabsch import _rotation_from_S
+from .kabsch import rotation_from_covariance
 from .matching import match_mask_by_iou
 from .ops import gather, knn
 
@@ -69,7 +69,7 @@ def fit_slot_motions(pc, target, mask):
     # against w mu1 mu2^T costs ~1e-16 * (extent / size)^2, far below float32 resolution.
     pq = (p[:, :, :, None] * q[:, :, None, :]).reshape(B, -1, 9)
     S = (m @ pq).reshape(B, K, 3, 3) - w[..., None, None] * mu1[..., :, None] * mu2[..., None, :]
-    R = _rotation_from_S(S.reshape(-1, 3, 3))[0].reshape(B, K, 3, 3)
+    R = rotation_from_covariance(S.reshape(-1, 3, 3)).reshape(B, K, 3, 3)
     R[~valid] = onp.eye(3)
     t = mu2 - onp.einsum("bkij,bkj->bki", R, mu1)
     t[~valid] = 0.0

@@ -35,7 +35,7 @@ from autograd.extend import defvjp_argnums, primitive
 
 from ._validate import check_array
 
-__all__ = ["weighted_kabsch", "apply_transform", "kabsch_forward"]
+__all__ = ["weighted_kabsch", "apply_transform", "kabsch_forward", "rotation_from_covariance"]
 
 # Relative threshold on lambda_i + lambda_j (in units of s1) below which the rotation about the
 # corresponding axis is treated as undetermined (zero derivative instead of a division by ~0).
@@ -69,11 +69,20 @@ def _rotation_from_S(S):
     return R, U, sig, V, d
 
 
+def rotation_from_covariance(S):
+    """The Kabsch rotation of a cross-covariance: R = V diag(1, 1, det(V U^T)) U^T.
+
+    S: (B, 3, 3) = X1c^T diag(m) X2c with S = U Sigma V^T. Returns R (B, 3, 3) float64, the
+    rotation maximising tr(R S). No gradient (plain NumPy); used by the ICP.
+    """
+    return _rotation_from_S(onp.asarray(S, onp.float64))[0]
+
+
 def kabsch_forward(pc1, pc2, weights=None):
     """Forward pass without autograd (plain float64 arrays in, float64 out).
 
     pc1, pc2: (B, N, 3); weights: (B, N) or None. Returns R (B,3,3), t (B,3) and a cache
-    for the VJP. Used directly by the (non-differentiated) object-aware ICP.
+    for the VJP.
     """
     w, mu1, mu2, x1c, x2c = _centre(pc1, pc2, weights)
     if weights is None:

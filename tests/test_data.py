@@ -269,3 +269,8 @@ def test_kittisf_minimal(tmp_path):
     p = ds.pairs("train")[0]
     np.testing.assert_array_equal(p["flow1"], flow1)
     assert len(ds.frames("train")) == 2
+    ds.write_flow_preds("fs", "train", {3: np.stack([flow1 * 2, -flow1])}, flow_root=tmp_path / "fp")
+    assert (tmp_path / "fp" / "fs" / "000003" / "flow2.npy").is_file()
+    q = ds.pairs("train", flow="fs", flow_root=tmp_path / "fp")[0]
+    np.testing.assert_array_equal(q["flow1"], flow1 * 2)
+    np.testing.assert_array_equal(q["flow2"], -flow1)

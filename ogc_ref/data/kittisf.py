@@ -7,6 +7,8 @@ Two frames per item: view 0 = pc1, view 1 = pc2; the ground-truth flows are stor
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 
 from . import fileio
@@ -50,3 +52,41 @@ class KittiSFDataset(Dataset):
 
     def gt_flow(self, data, i, j):
         return data["flow"][i]
+
+    # Official KITTI-SF flow_preds layout: FLOW_ROOT/<name>/<id>/flow1.npy, flow2.npy (no json);
+    # flow1 = view 0 -> 1, flow2 = view 1 -> 0.
+    def flow_preds_view_sel(self, name, *, flow_root=None):
+        root = self.flow_root if flow_root is None else Path(flow_root)
+        if not (root / name).is_dir():
+            raise FileNotFoundError(f"{root / name}: no flow predictions named {name!r}")
+        return [[0, 1], [1, 0]]
+
+    def flow_pred_path(self, name, item_name, flow_root=None):
+        root = self.flow_root if flow_root is None else Path(flow_root)
+        return root / name / item_name
+
+    def _read_pred_file(self, name, item_name, flow_root, n_rows):
+        d = self.flow_pred_path(name, item_name, flow_root)
+        rows = []
+        for k in (1, 2):
+            arr = fileio.read_npy(d / f"flow{k}.npy", what=f"flow predictions {name!r}")
+            fileio.expect_shape(d / f"flow{k}.npy", "flow", arr, (None, 3))
+            rows.append(arr.astype(np.float32))
+        return np.stack(rows)
+
+    def write_flow_preds(self, name, split, flows_by_item, *, view_sel=None, flow_root=None):
+        """FLOW_ROOT/<name>/<id>/flow{1,2}.npy; flows_by_item: {id: (2, N, 3)} rows (0->1, 1->0)."""
+        if view_sel is not None and [list(s) for s in view_sel] != [[0, 1], [1, 0]]:
+            raise ValueError("KITTI-SF flow predictions are stored as rows [[0, 1], [1, 0]]")
+        root = self.flow_root if flow_root is None else Path(flow_root)
+        known = set(self.names(split))
+        for key, flow in flows_by_item.items():
+            iname = self._norm_id(key)
+            if iname not in known:
+                raise ValueError(f"item {key!r} is not in split {split!r} of {self.root}")
+            flow = np.asarray(flow, np.float32)
+            if flow.ndim != 3 or flow.shape[0] != 2 or flow.shape[2] != 3:
+                raise ValueError(f"flows for {iname} must be (2, N, 3), got {flow.shape}")
+            for k in (0, 1):
+                fileio.write_npy(root / name / iname / f"flow{k + 1}.npy", flow[k])
+        return root / name

@@ -131,6 +131,30 @@ def test_check_grads_planar(rng):
     _check(pc1, flat2, None)
 
 
+def test_exact_reflection(rng):
+    """pc2 an exact mirror image of pc1: finite R and gradients; generic clouds pass check_grads."""
+    B, N = 2, 16
+    mirror = np.diag([1.0, -1.0, 1.0])
+    pc1 = rng.normal(size=(B, N, 3)) * np.array([2.0, 1.0, 0.5])
+    pc2 = np.einsum("bij,bnj->bni", _rot(rng, B) @ mirror, pc1)
+    R, t = weighted_kabsch(pc1, pc2)
+    np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-12)
+    _check(pc1, pc2, rng.uniform(0.2, 1, size=(B, N)))
+    # mirrored isotropic cloud: sigma_2 = sigma_3 with d = -1, the rotation is not unique;
+    # the safe denominator keeps value and gradient finite
+    E = _isotropic(rng, 2)
+    g = _grads(E, E @ mirror, np.ones((2, 6)))
+    assert all(np.all(np.isfinite(a)) for a in g)
+    assert np.all(np.isfinite(weighted_kabsch(E, E @ mirror)[0]))
+
+
+def test_apply_transform_grads(rng):
+    R = _rot(rng, 2)
+    t = rng.normal(size=(2, 3))
+    pc = rng.normal(size=(2, 5, 3))
+    check_grads(apply_transform, modes=["rev"])(R, t, pc)
+
+
 def _isotropic(rng, B):
     """+-e_i: S = 2 I for the identity motion (all singular values equal)."""
     E = np.concatenate([np.eye(3), -np.eye(3)])

@@ -1,0 +1,53 @@
+"""`ogc-ref flow`: estimate scene flow for every view pair of a split, write flow_preds/NAME.
+
+    ogc-ref flow --data sapien_tiny --split train --out estimated [--json metrics.json]
+
+Prints EPE3D, AccS, AccR, Outlier (official definitions, threshold 0.01) for the estimate and for
+the zero flow, and the seconds per pair. The progress bar (with ETA) is `ogc_ref.progress`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def add_parser(subparsers):
+    p = subparsers.add_parser("flow", help="self-supervised scene flow for a split -> flow_preds/NAME")
+    p.add_argument("--data", required=True, help="dataset folder or bundled set name (sapien_tiny)")
+    p.add_argument("--split", default="train", help="train | val | test")
+    p.add_argument("--out", required=True, help="flow_preds name to write")
+    p.add_argument("--flow-root", default=None, help="where flow_preds/ go (default DATA/flow_preds)")
+    p.add_argument("--json", default=None, help="write the metrics as JSON here")
+    p.add_argument("--allow-pickle", action="store_true", help="allow the pickled SAPIEN 'trans'")
+    p.add_argument("--max-objects", type=int, default=None, help="only the first N objects")
+    p.add_argument("--preset", default="default", help="FlowConfig preset (see ogc_ref.flow.PRESETS)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+    return p
+
+
+def _pct(m):
+    return {"EPE3D": m["EPE3D"], **{k: 100 * m[k] for k in ("AccS", "AccR", "Outlier")}}
+
+
+def run(args) -> int:
+    from ogc_ref import flow
+    from ogc_ref.data import open_dataset
+
+    ds = open_dataset(args.data, allow_pickle=args.allow_pickle, flow_root=args.flow_root)
+    res = flow.estimate_dataset(
+        ds, args.split, args.out, flow_root=args.flow_root, progress=not args.no_progress,
+        max_objects=args.max_objects, preset=args.preset,
+    )
+    out = {"estimated": _pct(res["estimated"]), "zero": _pct(res["zero"])}
+    out["seconds_per_pair"] = res["seconds_per_pair"]
+    print(f"{'':10s} {'EPE3D':>8s} {'AccS%':>7s} {'AccR%':>7s} {'Outl%':>7s}")
+    for k in ("estimated", "zero"):
+        m = out[k]
+        print(f"{k:10s} {m['EPE3D']:8.4f} {m['AccS']:7.2f} {m['AccR']:7.2f} {m['Outlier']:7.2f}")
+    print(f"{res['n_pairs']} pairs, {res['seconds_per_pair']:.2f} s per pair; wrote {res['path']}")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+    return 0

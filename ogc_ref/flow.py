@@ -1,0 +1,406 @@
+"""Self-supervised scene flow at reduced scale: piecewise-rigid multi-motion point-to-plane ICP.
+
+OGC learns from scene flow that no human labelled (paper Section 3.1: "any self-supervised motion
+estimator"); the paper uses FlowStep3D, a recurrent network too big to train on a CPU. This module
+estimates the flow of one pair of frames, without labels and without training, from the structure
+the data has: a few rigid parts, each moving with its own rigid motion.
+
+    flow = estimate(pc1, pc2)      # pc1 (N, 3), pc2 (M, 3) -> (N, 3) float32
+
+The algorithm (one pair, all steps vectorised over motion hypotheses):
+
+1. Surface normals of both frames from kNN covariances, made robust at box edges: each point takes
+   the plane of the most planar neighbourhood among its neighbours' that passes through it.
+2. Hypotheses: `n_seeds` regions (the `region_k` nearest neighbours of furthest-point seeds) plus the
+   whole cloud, each aligned to frame 2 by point-to-plane ICP from the identity, then re-fitted
+   once on all points it explains ("local optimisation" as in LO-RANSAC).
+3. Selection: each hypothesis h gives every point i a cost C[h, i] = truncated squared surface
+   distance of R_h p_i + t_h to frame 2 (point-to-plane, plus a small point-to-point part),
+   averaged over the kNN graph of pc1. A greedy facility-location choice keeps the motions that
+   lower sum_i min_h C[h, i] by more than `penalty` points' worth of truncated cost.
+4. EM: assign points to motions (mean-field Potts smoothing over the kNN graph when `beta` > 0),
+   re-fit each motion on its points by (symmetric) point-to-plane ICP; `n_em` rounds.
+5. flow_i = R_{l(i)} p_i + t_{l(i)} - p_i.
+
+Why point-to-plane: the two frames are sampled independently (spacing ~0.03 at 512 points, mean
+motion 0.02-0.13), so a point-to-point objective (Chamfer) snaps each point to the other frame's
+nearest *sample* and is wrong by about half the spacing everywhere; the distance to the local
+tangent plane of frame 2 is ~0 under the true motion wherever the surface is flat.
+
+Measured variants (scratch generator: 2-4 touching boxes, sides 0.2-0.6, per-part rigid motion
+<= 10 deg + 0.02-0.1 translation, 512 independently resampled points, 30 pairs; zero flow:
+EPE3D 0.062, AccS 0.0 %, AccR 0.8 %, Outlier 100 %; threshold 0.01; 2 cores):
+
+| variant                                   | EPE3D | AccS % | AccR % | Outl. % | s/pair |
+|-------------------------------------------|-------|--------|--------|---------|--------|
+| free flow, 0.75 Chamfer + 0.25 smooth [1] | worse than zero flow  |        |         |        |
+| NSFP-style MLP, squared Chamfer [1]       | ~zero | --     | 52-68  | --      | ~1     |
+| ICP with the true part labels (oracle)    | 0.009 | 75     | 92     | 53      | --     |
+| multi-motion, PCA normals, one-sided      | 0.032 | 43     | 57     | 71      | 0.5    |
+| + robust normals                          | 0.030 | 48     | 61     | 65      | 0.4    |
+| + symmetric ICP in the EM refit           | 0.029 | 53     | 63     | 58      | 0.8    |
+| + mean-field Potts assignment (beta 2)    | 0.027 | 56     | 65     | 57      | 1.1    |
+
+[1] measured before this module in PyTorch (issue 5). The table of the final presets on the
+bundled `sapien_tiny` is in docs/flow.md. Where it fails: single-part ICP itself is limited to
+~0.003-0.007 by sampling (normals at box edges); the remaining error is (a) hypotheses for small
+parts (< 80 points) whose seed regions straddle a part boundary and (b) assignment on large flat
+faces that slide in-plane, where point-to-plane cannot tell two motions apart.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+from ogc_ref._validate import check_array, check_positive
+from ogc_ref.ops import furthest_point_sample, knn
+
+__all__ = [
+    "FlowConfig",
+    "PRESETS",
+    "estimate",
+    "estimate_dataset",
+    "flow_source",
+    "surface_normals",
+]
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    normal_k: int = 6  # neighbours of the covariance that gives a normal (with its own point)
+    robust_normals: bool = True  # take the most planar neighbouring plane through the point (edges)
+    n_seeds: int = 24  # seed regions -> motion hypotheses (plus one for the whole cloud)
+    region_k: int = 64  # points per seed region (~1/8 of a 512-point object)
+    hyp_iters: int = 20  # ICP iterations of every hypothesis from the identity
+    refit_iters: int = 8  # ICP iterations of each re-fit (local optimisation, EM)
+    dmax: tuple = (0.15, 0.05)  # correspondence cut-off, annealed geometrically over hyp_iters
+    dmax_refit: tuple = (0.05, 0.03)  # the same for re-fits that start close to the answer
+    huber: float = 0.01  # point-to-plane residual beyond which a pair is down-weighted (IRLS)
+    tau: float = 0.02  # truncation of the surface distance in the selection / assignment cost
+    alpha: float = 0.1  # weight of the squared point-to-point distance inside the cost
+    smooth_k: int = 8  # kNN graph of pc1 over which costs are averaged
+    penalty: float = 10.0  # a new motion must explain this many points' worth of truncated cost
+    max_motions: int = 8  # at most this many rigid motions per pair
+    n_em: int = 3  # assign / re-fit rounds
+    symmetric: bool = True  # EM re-fits also pull frame 2 onto frame 1 (cancels edge bias)
+    beta: float = 2.0  # mean-field Potts weight of the assignment (0: independent argmin)
+    mf_iters: int = 10  # mean-field iterations
+    point_to_plane: bool = True  # False: point-to-point residuals everywhere (ablation)
+
+
+PRESETS = {
+    "default": FlowConfig(),
+    # ~2x faster: fewer hypotheses and one-sided ICP
+    "fast": FlowConfig(n_seeds=12, symmetric=False, n_em=2),
+    # ablations of the table above
+    "single_rigid": FlowConfig(n_seeds=0, max_motions=1, beta=0.0),
+    "pca_one_sided": FlowConfig(robust_normals=False, normal_k=10, symmetric=False, beta=0.0),
+    "point_to_point": FlowConfig(point_to_plane=False),
+}
+
+
+def _config(cfg) -> FlowConfig:
+    preset = cfg.pop("preset", "default")
+    if preset not in PRESETS:
+        raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+    base = PRESETS[preset]
+    unknown = set(cfg) - set(asdict(base))
+    if unknown:
+        raise ValueError(f"unknown flow config fields {sorted(unknown)}; known: {sorted(asdict(base))}")
+    return replace(base, **cfg)
+
+
+# -- geometry helpers (plain float64 NumPy; nothing here is differentiated) ----------------------
+
+
+def _nn(query, ref):
+    """Nearest point of ref (M, 3) for each row of query (..., 3) -> (dist (...), idx (...))."""
+    q = query.reshape(1, -1, 3)
+    d, i = knn(1, q, ref[None], method="tree")
+    return d[0, :, 0].reshape(query.shape[:-1]), i[0, :, 0].reshape(query.shape[:-1])
+
+
+def _knn_self(pc, k):
+    return knn(k, pc[None], pc[None], method="tree")[1][0]
+
+
+def _rotvec_to_matrix(w):
+    """Rodrigues: (H, 3) rotation vectors -> (H, 3, 3)."""
+    th = np.linalg.norm(w, axis=-1)[:, None, None]
+    k = w / np.maximum(th[:, :, 0], 1e-12)
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K = K - np.swapaxes(K, -1, -2)
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
+
+
+def surface_normals(pc, k=6, robust=True):
+    """Unit normals (N, 3) from kNN covariances of pc (N, 3) float.
+
+    robust: a point near an edge has a neighbourhood spanning two faces and a tilted normal; it
+    takes instead the normal of the most planar neighbourhood among its k neighbours' whose plane
+    passes within 0.002 of it (falls back to its own).
+    """
+    pc = np.asarray(pc, np.float64)
+    idx = _knn_self(pc, min(k, len(pc)))
+    c = pc[idx].mean(1)
+    nb = pc[idx] - c[:, None]
+    lam, vec = np.linalg.eigh(np.einsum("nki,nkj->nij", nb, nb))
+    n = vec[..., 0]
+    if not robust:
+        return n
+    flat = lam[:, 0] / np.maximum(lam.sum(1), 1e-30)
+    off = np.abs(np.einsum("nki,nki->nk", n[idx], pc[:, None] - c[idx]))
+    score = flat[idx] + 1e3 * (off > 0.002)
+    return n[idx[np.arange(len(pc)), np.argmin(score, 1)]]
+
+
+def _transform(R, t, pc):
+    return np.einsum("hij,nj->hni", R, pc) + t[:, None]
+
+
+def _icp(pc1, pc2, n1, n2, W, R, t, n_iter, dmax, cfg, symmetric=False):
+    """Weighted point-to-plane ICP (Gauss-Newton, small-angle step) for H hypotheses at once.
+
+    pc1 (N,3), pc2 (M,3), n1/n2 their normals; W (H,N) point weights; R (H,3,3), t (H,3) start.
+    symmetric: add the pc2 -> transformed-pc1 terms (normals of pc1), weighted by W of the match.
+    """
+    H = W.shape[0]
+    eye6 = np.eye(6)
+    for it in range(n_iter):
+        dm = dmax[0] * (dmax[1] / dmax[0]) ** (it / max(n_iter - 1, 1))
+        q = _transform(R, t, pc1)
+        d, j = _nn(q, pc2)
+        y = pc2[j]
+        nn = n2[j] if cfg.point_to_plane else None
+        w = W * (d < dm)
+        if cfg.point_to_plane:
+            r = np.einsum("hni,hni->hn", q - y, nn)
+            a = np.concatenate([np.cross(q, nn), nn], -1)  # d r / d (omega, delta)
+            w = w * np.minimum(1.0, cfg.huber / np.maximum(np.abs(r), 1e-12))
+            A = np.einsum("hn,hni,hnj->hij", w, a, a)
+            b = np.einsum("hn,hni,hn->hi", w, a, r)
+        else:
+            # point-to-point: three residuals per pair, d(q)/d(omega) = -[q]x
+            e = q - y
+            w = w * np.minimum(1.0, cfg.huber / np.maximum(np.linalg.norm(e, axis=-1), 1e-12))
+            A = np.zeros((H, 6, 6))
+            b = np.zeros((H, 6))
+            for ax in range(3):
+                u = np.zeros(3)
+                u[ax] = 1.0
+                a = np.concatenate([np.cross(q, u), np.broadcast_to(u, q.shape)], -1)
+                A += np.einsum("hn,hni,hnj->hij", w, a, a)
+                b += np.einsum("hn,hni,hn->hi", w, a, e[..., ax])
+        if symmetric and cfg.point_to_plane:
+            m1 = np.einsum("hij,nj->hni", R, n1)
+            for h in range(H):
+                d2, j2 = _nn(pc2, q[h])
+                m = m1[h, j2]
+                r2 = np.einsum("mi,mi->m", q[h, j2] - pc2, m)
+                # moving q and its normal together: d r2 / d(omega, delta) = (y x m, m)
+                a2 = np.concatenate([np.cross(pc2, m), m], -1)
+                w2 = W[h, j2] * (d2 < dm) * np.minimum(1.0, cfg.huber / np.maximum(np.abs(r2), 1e-12))
+                A[h] += np.einsum("m,mi,mj->ij", w2, a2, a2)
+                b[h] += np.einsum("m,mi,m->i", w2, a2, r2)
+        # damping keeps flat (under-constrained) regions and empty hypotheses finite
+        A = A + (1e-4 * W.sum(1) + 1e-9)[:, None, None] * eye6
+        x = -np.linalg.solve(A, b[..., None])[..., 0]
+        dR = _rotvec_to_matrix(x[:, :3])
+        R = dR @ R
+        t = np.einsum("hij,hj->hi", dR, t) + x[:, 3:]
+    return R, t
+
+
+def _surface_distance(pc1, pc2, n2, R, t, cfg):
+    """(H, N): sqrt(plane^2 + alpha point^2) of each transformed pc1 point to frame 2."""
+    q = _transform(R, t, pc1)
+    d, j = _nn(q, pc2)
+    if not cfg.point_to_plane:
+        return d
+    r = np.einsum("hni,hni->hn", q - pc2[j], n2[j])
+    return np.sqrt(r**2 + cfg.alpha * d**2)
+
+
+def _select(C, penalty, max_motions):
+    """Greedy facility location over hypotheses: C (H, N) costs -> list of kept rows."""
+    sel = [int(np.argmin(C.sum(1)))]
+    best = C[sel[0]].copy()
+    while len(sel) < max_motions:
+        gain = (best[None] - np.minimum(best[None], C)).sum(1)
+        h = int(np.argmax(gain))
+        if gain[h] < penalty:
+            break
+        sel.append(h)
+        best = np.minimum(best, C[h])
+    return sel
+
+
+def _assign(C, nbr, beta, n_iter, scale):
+    """Labels (N,) from costs C (K, N): argmin, or mean-field Potts over the kNN graph nbr (N, k)."""
+    if beta <= 0 or C.shape[0] == 1:
+        return np.argmin(C, 0)
+    U = -C / scale
+    L = U
+    for _ in range(n_iter):
+        Q = np.exp(L - L.max(0))
+        Q /= Q.sum(0)
+        L = U + beta * Q[:, nbr].mean(-1)
+    return np.argmax(L, 0)
+
+
+def estimate(pc1, pc2, *, seed=0, **cfg):
+    """Scene flow of one pair by piecewise-rigid multi-motion ICP (see the module docstring).
+
+    pc1: (N, 3) float32/float64 frame 1.  pc2: (M, 3) frame 2 (sampled independently, M may differ).
+    seed: kept for the interface; the method is deterministic (FPS seeds start at point 0).
+    cfg: `preset=` one of PRESETS and/or any FlowConfig field.
+    Returns flow (N, 3) in the dtype of pc1 (float32 by default) so that pc1 + flow lies on frame 2.
+    """
+    dims: dict = {}
+    check_array("pc1", pc1, ("N", 3), dims)
+    check_array("pc2", pc2, ("M", 3), dims)
+    c = _config(dict(cfg))
+    check_positive("region_k", c.region_k, integer=True)
+    check_positive("max_motions", c.max_motions, integer=True)
+    if dims["N"] < 4 or dims["M"] < 4:
+        raise ValueError(f"pc1 and pc2 need at least 4 points, got N={dims['N']}, M={dims['M']}")
+    del seed  # deterministic
+    out_dtype = np.asarray(pc1).dtype
+    p1 = np.asarray(pc1, np.float64)
+    p2 = np.asarray(pc2, np.float64)
+    N = len(p1)
+    n1 = surface_normals(p1, c.normal_k, c.robust_normals)
+    n2 = surface_normals(p2, c.normal_k, c.robust_normals)
+
+    # 2. hypotheses: seed regions + the whole cloud, ICP from the identity, then local optimisation
+    S = min(c.n_seeds, N)
+    W = np.ones((1, N))
+    if S > 0:
+        seeds = furthest_point_sample(p1[None], S)[0]
+        region = knn(min(c.region_k, N), p1[seeds][None], p1[None], method="tree")[1][0]
+        Wr = np.zeros((S, N))
+        Wr[np.arange(S)[:, None], region] = 1.0
+        W = np.concatenate([Wr, W])
+    H = len(W)
+    R = np.tile(np.eye(3), (H, 1, 1))
+    t = np.zeros((H, 3))
+    R, t = _icp(p1, p2, n1, n2, W, R, t, c.hyp_iters, c.dmax, c)
+    inl = (_surface_distance(p1, p2, n2, R, t, c) < c.tau).astype(np.float64)
+    R, t = _icp(p1, p2, n1, n2, inl, R, t, c.refit_iters, c.dmax_refit, c)
+
+    # 3. selection on kNN-averaged truncated costs
+    nbr = _knn_self(p1, min(c.smooth_k, N))
+
+    def costs(R, t):
+        e = np.minimum(_surface_distance(p1, p2, n2, R, t, c), c.tau) ** 2
+        return e[:, nbr].mean(-1)
+
+    sel = _select(costs(R, t), c.penalty * c.tau**2, c.max_motions)
+    R, t = R[sel], t[sel]
+
+    # 4. EM: assignment <-> per-motion re-fit
+    K = len(sel)
+    for _ in range(c.n_em):
+        lab = _assign(costs(R, t), nbr, c.beta, c.mf_iters, c.tau**2)
+        Wk = (lab[None] == np.arange(K)[:, None]).astype(np.float64)
+        R, t = _icp(p1, p2, n1, n2, Wk, R, t, c.refit_iters, c.dmax_refit, c, symmetric=c.symmetric)
+    lab = _assign(costs(R, t), nbr, c.beta, c.mf_iters, c.tau**2)
+    moved = np.einsum("nij,nj->ni", R[lab], p1) + t[lab]
+    return (moved - p1).astype(out_dtype if out_dtype in (np.float32, np.float64) else np.float32)
+
+
+# -- flow sources and the dataset driver ---------------------------------------------------------
+
+ESTIMATED = "estimated"  # the flow_preds name that flow_source("estimated") reads
+
+
+@dataclass(frozen=True)
+class FlowSource:
+    kind: str  # "gt" | "zero" | "noise" | "preds" | "estimated"
+    value: object = None  # noise STD (noise) or the flow_preds name (preds, estimated)
+
+    @property
+    def data_spec(self) -> str:
+        """The `flow=` string for `Dataset.pairs` (the data layer reads every kind but 'estimated',
+        which is the flow_preds set `ESTIMATED` written by `estimate_dataset`)."""
+        if self.kind == "noise":
+            return f"gt+noise:{self.value}"
+        if self.kind in ("preds", "estimated"):
+            return str(self.value)
+        return self.kind
+
+
+def flow_source(spec: str) -> FlowSource:
+    """Parse a flow source: 'gt' | 'gt+noise:STD' | 'zero' | 'estimated' | <flow_preds name>.
+
+    'gt+noise:STD' is the paper's robustness ablation (Gaussian noise of std STD per coordinate);
+    'estimated' is the flow_preds set named "estimated" (write it with `estimate_dataset` or
+    `ogc-ref flow --out estimated`). Parsing of the other kinds is the data layer's
+    (`ogc_ref.data.parse_flow_spec`); this only adds 'estimated'.
+    """
+    from ogc_ref.data import parse_flow_spec
+
+    if spec == ESTIMATED:
+        return FlowSource("estimated", ESTIMATED)
+    kind, val = parse_flow_spec(spec)
+    return FlowSource(kind, val)
+
+
+def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max_objects=None, **cfg):
+    """Estimate every view pair of a split and write them as flow_preds/<name> (official layout).
+
+    dataset: an `ogc_ref.data.Dataset`.  split: 'train' | 'val' | 'test'.  name: flow_preds name.
+    Rows per item follow `dataset.flow_pred_view_sel` (SAPIEN: the 6 official rows
+    [[0,1],[1,0],[1,2],[2,1],[2,3],[3,2]] that training and the iterative optimisation read);
+    both directions of a view pair are estimated separately (pc1 -> pc2 and pc2 -> pc1).
+    cfg: FlowConfig fields / `preset=` for `estimate`.
+    Returns {"estimated": metrics, "zero": metrics, "seconds_per_pair": float, "n_pairs": int,
+    "path": str}, metrics from `ogc_ref.metrics.eval_flow` (threshold 0.01) pooled over all
+    estimated rows, as fractions.
+    """
+    import time
+
+    from ogc_ref.metrics import eval_flow
+    from ogc_ref.progress import Progress
+
+    rows = [list(map(int, s)) for s in dataset.flow_pred_view_sel]
+    fwd = [s for s in rows if s[0] < s[1] or [s[1], s[0]] not in rows]
+    pairs = dataset.pairs(split, view_sel=fwd, flow="gt", max_objects=max_objects)
+    n_items = len(pairs) // max(len(fwd), 1)
+    bar = Progress(n_items * len(rows), desc=f"flow {split}", enabled=progress)
+    flows_by_item: dict = {}
+    gts, ests, secs = [], [], 0.0
+    for k in range(len(pairs)):
+        p = pairs[k]
+        i, j = p["view_sel"]
+        out = flows_by_item.setdefault(p["name"], {})
+        both = ((i, j, p["pc1"], p["pc2"], p["flow1"]), (j, i, p["pc2"], p["pc1"], p["flow2"]))
+        for a, b, src, dst, gt in both:
+            if [a, b] not in rows:
+                continue
+            t0 = time.perf_counter()
+            f = estimate(src, dst, **cfg)
+            secs += time.perf_counter() - t0
+            out[(a, b)] = f
+            gts.append(gt)
+            ests.append(f)
+            bar.update(1)
+    bar.close()
+    full = {it: d for it, d in flows_by_item.items() if len(d) == len(rows)}
+    written = {it: np.stack([d[tuple(s)] for s in rows]) for it, d in full.items()}
+    if len(written) != n_items:
+        raise ValueError(f"view pairs {fwd} do not produce every row of {rows}")
+    path = dataset.write_flow_preds(name, split, written, view_sel=rows, flow_root=flow_root)
+    # items may differ in N: pool per point by concatenating
+    g = np.concatenate(gts)[None]
+    e = np.concatenate(ests)[None]
+    return {
+        "estimated": eval_flow(g, e, 0.01),
+        "zero": eval_flow(g, np.zeros_like(g), 0.01),
+        "seconds_per_pair": secs / max(len(ests), 1),
+        "n_pairs": len(ests),
+        "path": str(path),
+    }

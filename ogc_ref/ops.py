@@ -362,6 +362,30 @@ def _ball_brute(x, c, r2, nsample):
     return out
 
 
+def _ball_scan(x, c, r2, nsample):
+    """Ball query scanning xyz in growing index blocks, dropping centres once they have
+    `nsample` hits (the kernel's early stop): for dense neighbourhoods most centres finish
+    within the first few hundred points."""
+    m, n = c.shape[0], x.shape[0]
+    out = onp.zeros((m, nsample), dtype=onp.int64)
+    count = onp.zeros(m, dtype=onp.int64)
+    active = onp.arange(m)
+    s, blk = 0, max(64, 2 * nsample)
+    while s < n and active.size:
+        e = min(n, s + blk)
+        for a0, a1 in _row_blocks(active.size, e - s):
+            act = active[a0:a1]
+            hit = _sqdist(c[act], x[s:e]) < r2
+            rank = onp.cumsum(hit, axis=1, dtype=onp.int64) + count[act][:, None]  # 1-based
+            rr, cc = onp.nonzero(hit & (rank <= nsample))
+            out[act[rr], rank[rr, cc] - 1] = s + cc
+            count[act] = rank[:, -1]
+        active = active[count[active] < nsample]
+        s, blk = e, blk * 2
+    # Padding: slots after the last hit hold the first hit (slot 0; still 0 without any hit).
+    return onp.where(onp.arange(nsample)[None, :] >= count[:, None], out[:, :1], out)
+
+
 def _ball_tree(x, c, r2, nsample):
     """Ball query through k-d trees: float64 pairs within a slightly larger radius, then the
     exact strict test d^2 < r^2 in the input dtype, then the first `nsample` hits in index order."""
@@ -388,12 +412,21 @@ def _ball_tree(x, c, r2, nsample):
     return out
 
 
-def _use_ball_tree(x, c, r2) -> bool:
-    # Brute force costs ~ M N, the tree ~ (number of pairs); estimate the hit fraction on a few
-    # centres. The tree wins below ~10 % (measured at N = 512 and 2048, benchmarks/bench_ops.py).
+def _ball_method(x, c, r2, nsample: int) -> str:
+    """Pick the faster exact ball-query path from the hit fraction of a few probe centres.
+
+    The scan touches ~min(N, 1.5 nsample / frac) points per centre, the tree ~frac N pairs at
+    ~6x the cost per element (measured at N = 512 and 2048 on SAPIEN-like and uniform clouds,
+    benchmarks/bench_ops.py).
+    """
     probe = c[:: max(1, c.shape[0] // 32)][:32]
     frac = float(onp.count_nonzero(_sqdist(probe, x) < r2)) / max(probe.shape[0] * x.shape[0], 1)
-    return frac < 0.1
+    n = x.shape[0]
+    scan_len = n if frac == 0 else min(n, 1.5 * nsample / frac)
+    return "tree" if 6.0 * frac * n < scan_len else "scan"
+
+
+_BALL_PATHS = {"brute": _ball_brute, "scan": _ball_scan, "tree": _ball_tree}
 
 
 def ball_query(radius: float, nsample: int, xyz, new_xyz, *, method: str = "auto"):
@@ -408,11 +441,12 @@ def ball_query(radius: float, nsample: int, xyz, new_xyz, *, method: str = "auto
     smallest accepted index, not the nearest point, not the centre), so with c < nsample hits
     slots c.. hold the first hit. A centre with no hit gets all zeros.
 
-    method: "brute" (full d^2 matrix), "tree" (k-d tree pairs re-tested exactly) or "auto"
-    (tree when a probe finds fewer than ~10 % of the pairs within the radius). Identical results.
+    method: "brute" (full d^2 matrix), "scan" (index-ordered blocks with the kernel's early stop),
+    "tree" (k-d tree pairs re-tested exactly) or "auto" (scan or tree from the hit fraction of a
+    few probe centres). All give identical results.
     """
-    if method not in ("auto", "brute", "tree"):
-        raise ValueError(f"method must be 'auto', 'brute' or 'tree', got {method!r}")
+    if method not in ("auto", "brute", "scan", "tree"):
+        raise ValueError(f"method must be 'auto', 'brute', 'scan' or 'tree', got {method!r}")
     check_positive("radius", radius)
     check_positive("nsample", nsample, integer=True)
     dims: dict = {}
@@ -429,8 +463,8 @@ def ball_query(radius: float, nsample: int, xyz, new_xyz, *, method: str = "auto
     if n == 0 or m == 0:
         return out
     for bi in range(b):
-        tree = method == "tree" or (method == "auto" and _use_ball_tree(x[bi], c[bi], r2))
-        out[bi] = (_ball_tree if tree else _ball_brute)(x[bi], c[bi], r2, nsample)
+        path = _ball_method(x[bi], c[bi], r2, nsample) if method == "auto" else method
+        out[bi] = _BALL_PATHS[path](x[bi], c[bi], r2, nsample)
     return out
 
 

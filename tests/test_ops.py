@@ -213,8 +213,8 @@ def test_knn_within_radius_replaces_far_by_nearest():
 # ball query
 # ----------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("kind", ["random", "lattice", "dup"])
-@pytest.mark.parametrize("method", ["auto", "brute", "tree"])
-@pytest.mark.parametrize("radius,nsample", [(0.125, 4), (0.25, 16), (0.6, 8)])
+@pytest.mark.parametrize("method", ["auto", "brute", "scan", "tree"])
+@pytest.mark.parametrize("radius,nsample", [(0.125, 4), (0.25, 16), (0.6, 8), (0.3, 200)])
 def test_ball_query_matches_scan_reference(kind, method, radius, nsample):
     rng = np.random.default_rng(int(radius * 100) + nsample)
     xyz = _clouds(rng, 2, 120, kind)
@@ -225,10 +225,20 @@ def test_ball_query_matches_scan_reference(kind, method, radius, nsample):
         np.testing.assert_array_equal(idx[b], ball_ref(radius, nsample, xyz[b], centres[b]))
 
 
-def test_ball_query_padding_and_strictness():
+@pytest.mark.parametrize("method", ["brute", "scan", "tree"])
+def test_ball_query_large_cloud_paths_agree(method):
+    rng = np.random.default_rng(15)
+    xyz = _clouds(rng, 1, 1500, "lattice")
+    for radius, nsample in ((0.1, 16), (0.3, 64)):
+        ref = ops.ball_query(radius, nsample, xyz, xyz, method="brute")
+        np.testing.assert_array_equal(ops.ball_query(radius, nsample, xyz, xyz, method=method), ref)
+
+
+@pytest.mark.parametrize("method", ["brute", "scan", "tree"])
+def test_ball_query_padding_and_strictness(method):
     xyz = np.array([[[5, 0, 0], [0.5, 0, 0], [0.25, 0, 0], [0.1, 0, 0], [0.5, 0.0, 0.0]]], F32)
     c = np.array([[[0, 0, 0], [9, 9, 9]]], F32)
-    idx = ops.ball_query(0.5, 4, xyz, c)
+    idx = ops.ball_query(0.5, 4, xyz, c, method=method)
     # 0.5 is exactly on the sphere: excluded (strict); pad with the FIRST hit (2), not the nearest (3)
     assert idx[0, 0].tolist() == [2, 3, 2, 2]
     assert idx[0, 1].tolist() == [0, 0, 0, 0]  # no hit: all zeros

@@ -1,0 +1,131 @@
+"""Scene-flow estimator: rigid recovery, articulated pair vs zero flow, flow_preds round-trip,
+determinism, argument errors."""
+
+import numpy as np
+import pytest
+
+from ogc_ref import flow
+from ogc_ref.metrics import eval_flow
+
+
+def _box(rng, n, size, center=(0.0, 0.0, 0.0)):
+    size = np.asarray(size, float)
+    areas = np.array([size[1] * size[2]] * 2 + [size[0] * size[2]] * 2 + [size[0] * size[1]] * 2)
+    f = rng.choice(6, n, p=areas / areas.sum())
+    u = rng.uniform(-0.5, 0.5, (n, 3)) * size
+    ax = f // 2
+    u[np.arange(n), ax] = np.where(f % 2, 0.5, -0.5) * size[ax]
+    return u + np.asarray(center)
+
+
+def _rot(axis, deg):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    a = np.deg2rad(deg)
+    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+
+
+def test_recovers_rigid_motion_of_one_part():
+    rng = np.random.default_rng(0)
+    size = (0.5, 0.35, 0.25)
+    a = _box(rng, 512, size)
+    b = _box(rng, 512, size)  # independent resampling: no point correspondence
+    R, t = _rot([1, 2, 0.5], 6.0), np.array([0.04, -0.02, 0.03])
+    pc1, pc2 = a.astype(np.float32), (b @ R.T + t).astype(np.float32)
+    gt = (a @ R.T + t - a).astype(np.float32)
+    spacing = 0.03
+    est = flow.estimate(pc1, pc2)
+    assert est.shape == (512, 3) and est.dtype == np.float32
+    epe = np.linalg.norm(est - gt, axis=1).mean()
+    assert epe < 0.2 * spacing, epe
+    assert np.linalg.norm(gt, axis=1).mean() > 5 * epe
+
+
+def _articulated(seed):
+    rng = np.random.default_rng(seed)
+    base_size, lid_size = (0.5, 0.3, 0.4), (0.5, 0.06, 0.4)
+    lid_c = np.array([0.0, 0.18, 0.0])
+
+    def sample(n):
+        nb = int(n * 0.6)
+        return np.concatenate([_box(rng, nb, base_size), _box(rng, n - nb, lid_size, lid_c)]), np.r_[
+            np.zeros(nb, int), np.ones(n - nb, int)
+        ]
+
+    p1, l1 = sample(512)
+    p2, l2 = sample(512)
+    hinge = np.array([0.0, 0.15, -0.2])
+    Rl = _rot([1, 0, 0], -8.0)  # the lid opens about a hinge on its back edge
+    tb = np.array([0.02, 0.0, 0.01])  # the whole object shifts a little (camera)
+
+    def move(p, lab):
+        out = p + tb
+        m = lab == 1
+        out[m] = (p[m] - hinge) @ Rl.T + hinge + tb
+        return out
+
+    gt = move(p1, l1) - p1
+    return p1.astype(np.float32), move(p2, l2).astype(np.float32), gt.astype(np.float32)
+
+
+def test_articulated_pair_beats_zero_flow():
+    pc1, pc2, gt = _articulated(1)
+    est = flow.estimate(pc1, pc2)
+    m = eval_flow(gt[None], est[None])
+    z = eval_flow(gt[None], np.zeros_like(gt)[None])
+    assert m["EPE3D"] < 0.75 * z["EPE3D"], (m, z)  # measured 0.60x (see docs/flow.md)
+    assert m["AccR"] > 0.6, m
+
+
+def test_deterministic_and_dtype():
+    pc1, pc2, _ = _articulated(2)
+    a = flow.estimate(pc1, pc2, seed=0, preset="fast")
+    b = flow.estimate(pc1, pc2, seed=0, preset="fast")
+    np.testing.assert_array_equal(a, b)
+    c = flow.estimate(pc1.astype(np.float64), pc2.astype(np.float64), preset="fast")
+    assert c.dtype == np.float64
+
+
+def test_bad_arguments():
+    pc = np.zeros((10, 3), np.float32)
+    with pytest.raises(ValueError, match="pc1 must be"):
+        flow.estimate(np.zeros((10, 2), np.float32), pc)
+    with pytest.raises(ValueError, match="pc2 must be"):
+        flow.estimate(pc, np.zeros((1, 10, 3), np.float32))
+    with pytest.raises(ValueError, match="preset"):
+        flow.estimate(pc, pc, preset="nope")
+    with pytest.raises(ValueError, match="unknown flow config"):
+        flow.estimate(pc, pc, bogus=1)
+
+
+def test_flow_source():
+    assert flow.flow_source("gt").kind == "gt"
+    assert flow.flow_source("zero").data_spec == "zero"
+    s = flow.flow_source("gt+noise:0.01")
+    assert s.kind == "noise" and s.value == pytest.approx(0.01) and s.data_spec.startswith("gt+noise:")
+    e = flow.flow_source("estimated")
+    assert e.kind == "estimated" and e.data_spec == flow.ESTIMATED
+    p = flow.flow_source("my_preds")
+    assert p.kind == "preds" and p.data_spec == "my_preds"
+    with pytest.raises(ValueError):
+        flow.flow_source("gt+noise:abc")
+
+
+def test_flow_preds_round_trip(tmp_path):
+    from ogc_ref.data import open_dataset
+
+    ds = open_dataset("sapien_tiny")
+    res = flow.estimate_dataset(ds, "val", "t_est", flow_root=tmp_path, progress=False, max_objects=1,
+                                preset="fast", n_seeds=4, hyp_iters=8, refit_iters=4, n_em=1)
+    assert (tmp_path / "t_est.json").is_file()
+    assert res["n_pairs"] == 6 and res["seconds_per_pair"] > 0
+    assert set(res["estimated"]) == {"EPE3D", "AccS", "AccR", "Outlier"}
+    sel, preds = ds.read_flow_preds("t_est", "val", max_objects=1, flow_root=tmp_path)
+    assert sel == [[0, 1], [1, 0], [1, 2], [2, 1], [2, 3], [3, 2]]
+    (name, arr), = preds.items()
+    pairs = ds.pairs("val", view_sel=[[1, 2]], flow="t_est", max_objects=1, flow_root=tmp_path)
+    p = pairs[0]
+    np.testing.assert_array_equal(p["flow1"], arr[sel.index([1, 2])])
+    np.testing.assert_array_equal(p["flow2"], arr[sel.index([2, 1])])
+    np.testing.assert_array_equal(p["flow1"], flow.estimate(p["pc1"], p["pc2"], preset="fast", n_seeds=4,
+                                                            hyp_iters=8, refit_iters=4, n_em=1))

@@ -176,6 +176,8 @@ class Dataset:
             item, (i, j) = items[k // nv], view_sel[k % nv]
             data = self._load(item)
             name = self.item_name(item)
+            if max(i, j) >= data["pc"].shape[0]:
+                raise fileio.DataError(f"{name}: has {data['pc'].shape[0]} views, view_sel asks for {(i, j)}")
             pcs = data["pc"][[i, j]]
             n1, n2 = pcs[0].shape[0], pcs[1].shape[0]
             if kind == "preds":

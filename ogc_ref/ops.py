@@ -487,10 +487,20 @@ def _scatter_matrix(flat, weights, n_rows: int, dtype):
     return sp.csc_matrix((data, flat.ravel().astype(itype), indptr), shape=(n_rows, n_out))
 
 
+def _take(table, flat):
+    """table (R, C)[flat] with each row moved as one opaque item (faster than take(axis=0))."""
+    t = onp.ascontiguousarray(table)
+    c = t.shape[1]
+    if c == 0 or t.shape[0] == 0:
+        return onp.take(t, flat, axis=0)
+    rows = t.view(onp.dtype((onp.void, c * t.itemsize))).reshape(-1)
+    return onp.take(rows, flat).view(t.dtype).reshape(len(flat), c)
+
+
 @primitive
 def _take_rows(table, flat):
     """table (R, C), flat (L,) int -> (L, C) rows table[flat]."""
-    return onp.take(table, flat, axis=0)
+    return _take(table, flat)
 
 
 @primitive
@@ -508,9 +518,9 @@ defvjp(_scatter_rows, lambda ans, g, flat, n_rows: lambda gg: _take_rows(gg, fla
 def _weighted_rows(table, flat3, w3):
     """table (R, C), flat3 (L, 3) int, w3 (L, 3) -> (w0 t[i0] + w1 t[i1]) + w2 t[i2], (L, C)."""
     w3 = onp.asarray(w3, dtype=table.dtype)
-    out = onp.take(table, flat3[:, 0], axis=0) * w3[:, 0:1]
-    out += onp.take(table, flat3[:, 1], axis=0) * w3[:, 1:2]
-    out += onp.take(table, flat3[:, 2], axis=0) * w3[:, 2:3]
+    out = _take(table, flat3[:, 0]) * w3[:, 0:1]
+    out += _take(table, flat3[:, 1]) * w3[:, 1:2]
+    out += _take(table, flat3[:, 2]) * w3[:, 2:3]
     return out
 
 

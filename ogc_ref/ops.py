@@ -47,8 +47,9 @@ __all__ = [
     "group_all",
 ]
 
-# Rows of a pairwise-distance block computed at once: bounds the temporaries to ~16 MB (float32).
-_BLOCK_ELEMS = 1 << 22
+# Elements of a pairwise-distance block computed at once: small enough (0.5 MB float32) to stay
+# in cache through the ~10 passes over it (measured no slower than 16 MB blocks at N = 512, 2048).
+_BLOCK_ELEMS = 1 << 17
 # The kNN kernel's initial "best" value; a slot whose d^2 is not below it stays unfilled.
 _KNN_INIT = 1e40
 
@@ -299,7 +300,8 @@ def knn(k: int, unknown, known, *, method: str = "auto"):
 
     Ascending d^2; equal d^2 keep ascending index order (the kernel inserts with a strict <).
     If k > M the unfilled slots hold dist = +inf and index 0 (the kernel's initial value 1e40,
-    +inf in float32). A query that is itself in `known` is its own first neighbour (dist 0).
+    +inf in float32). A query that is itself in `known` is its own first neighbour (dist 0),
+    unless a duplicate of it has a lower index.
     No gradient (the official backward returns None).
 
     method: "brute" (the full d^2 matrix), "tree" (scipy k-d tree candidates re-ranked by the

@@ -205,22 +205,24 @@ def traj_affinity(pc, flow, n_clusters, **kw):
     return cluster_affinity(aff, n_clusters)
 
 
-def ssc_affinity_matrix(pc, flow, alpha=1e-3, n_neighbors=96, max_iter=1000, tol=1e-4):
+def ssc_affinity_matrix(pc, flow, alpha=1e-3, n_neighbors=96):
     """SSC affinity: sparse subspace clustering of point trajectories (Elhamifar & Vidal 2013,
     applied to 3D motion segmentation as in Nunes et al. 2018).
 
     pc: (N, 3) float, frame 1.  flow: (N, 3) or (T, N, 3).
     Each point's trajectory vector x_i = [p_i(0), ..., p_i(T), 1] (positions normalised to
     the scene's centre and radius; the homogeneous 1 turns a rigid motion's affine subspace
-    into a linear one) is scaled to unit norm and coded by sklearn's Lasso
+    into a linear one) is scaled to unit norm and coded by the Lasso
         min_c 1/(2 d) |x_i - D_i c|^2 + alpha |c|_1       (d = 3 (T+1) + 1),
-    where the dictionary D_i holds the vectors of the `n_neighbors` spatially nearest other
+    (sklearn's objective, as `Lasso(alpha, fit_intercept=False)`), solved exactly with
+    sklearn's LARS-Lasso on the Gram matrix (`lars_path_gram`): with d << dictionary size
+    the path has at most ~d steps, faster and more accurate than coordinate descent here.
+    The dictionary D_i holds the vectors of the `n_neighbors` spatially nearest other
     points (reduced scale: the full method uses all N-1 points; restricting to ~64-128
-    neighbours keeps N = 512 fast and makes codes local). max_iter, tol: Lasso's.
+    neighbours keeps N = 512 fast and makes codes local).
     Returns the affinity |C| + |C|^T, a symmetric sparse (N, N) CSR matrix.
     """
-    from sklearn.exceptions import ConvergenceWarning
-    from sklearn.linear_model import Lasso
+    from sklearn.linear_model import lars_path_gram
 
     pc, flow = _check_pc(pc, flow)
     check_positive("alpha", alpha)
@@ -234,13 +236,17 @@ def ssc_affinity_matrix(pc, flow, alpha=1e-3, n_neighbors=96, max_iter=1000, tol
     x = np.concatenate([traj.transpose(1, 0, 2).reshape(n, -1), np.ones((n, 1))], axis=1)
     x /= np.linalg.norm(x, axis=1, keepdims=True)
     _, nbr = _knn_graph(pc, n_neighbors)
-    lasso = Lasso(alpha=alpha, fit_intercept=False, max_iter=max_iter, tol=tol)
+    dico = x[nbr]                                                           # (N, m, d)
+    gram = dico @ dico.transpose(0, 2, 1)                                   # (N, m, m)
+    xy = (dico @ x[:, :, None])[..., 0]                                     # (N, m)
     coef = np.empty(nbr.shape)
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ConvergenceWarning)
+        # duplicate points give collinear dictionary atoms; LARS warns and still returns a code
+        warnings.simplefilter("ignore")
         for i in range(n):
-            # check_input=False skips sklearn's per-call validation (a large share of the cost)
-            coef[i] = lasso.fit(np.asfortranarray(x[nbr[i]].T), x[i], check_input=False).coef_
+            _, _, path = lars_path_gram(Xy=xy[i], Gram=gram[i], n_samples=x.shape[1],
+                                        alpha_min=alpha, method="lasso")
+            coef[i] = path[:, -1]
     rows = np.repeat(np.arange(n), nbr.shape[1])
     c = csr_matrix((np.abs(coef).reshape(-1), (rows, nbr.reshape(-1))), shape=(n, n))
     # A point coded by nobody and coding with nothing would be an isolated node.
@@ -251,7 +257,7 @@ def ssc(pc, flow, n_clusters, **kw):
     """SSC baseline: spectral clustering of `ssc_affinity_matrix(pc, flow, **kw)`.
 
     pc: (N, 3) float.  flow: (N, 3) or (T, N, 3).  n_clusters: int.
-    kw: alpha=1e-3, n_neighbors=96, max_iter=1000, tol=1e-4 (see `ssc_affinity_matrix`).
+    kw: alpha=1e-3, n_neighbors=96 (see `ssc_affinity_matrix`).
     Returns labels (N,) int64 by size.
     """
     aff = ssc_affinity_matrix(pc, flow, **kw)

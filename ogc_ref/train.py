@@ -72,6 +72,7 @@ class TrainConfig:
 
     objective: str = "unsup"  # "unsup" (OGC, flow-supervised losses) | "sup" (OGC_sup, ground-truth masks)
     segnet: str = "sapien"  # network preset name in ogc_ref.segnet.CONFIGS ("sapien", "lite", ...)
+    segnet_overrides: dict = field(default_factory=dict)  # SegNetConfig fields to change: {"embed_dim": 32}
     n_slot: int = 8  # K, number of object slots (segnet n_slot)
     seed: int = 10  # random_seed: network init, shuffling, augmentation
     epochs: int = 40  # training epochs E per round
@@ -233,6 +234,8 @@ def _parse_value(text: str, old):
         raise ValueError(f"expected a number, got {text!r}")
     if isinstance(old, list) and not isinstance(v, list):
         raise ValueError(f"expected a JSON list like [1, 2], got {text!r}")
+    if isinstance(old, dict) and not isinstance(v, dict):
+        raise ValueError(f"expected a JSON object like {{\"embed_dim\": 32}}, got {text!r}")
     return v
 
 
@@ -251,7 +254,7 @@ def apply_overrides(cfg, overrides):
             if not isinstance(node.get(p), dict):
                 raise ValueError(f"unknown config section {p!r} in {key!r}")
             node = node[p]
-        if parts[-1] not in node or isinstance(node[parts[-1]], dict):
+        if parts[-1] not in node or (isinstance(node[parts[-1]], dict) and not text.lstrip().startswith("{")):
             raise ValueError(f"unknown config field {key!r}; known here: {sorted(node)}")
         try:
             node[parts[-1]] = _parse_value(text, node[parts[-1]])
@@ -266,8 +269,17 @@ def net_config(cfg: TrainConfig):
 
     if cfg.segnet not in segnet.CONFIGS:
         raise ValueError(f"unknown segnet config {cfg.segnet!r}; choose from {sorted(segnet.CONFIGS)}")
+    def tup(x):
+        return tuple(tup(v) for v in x) if isinstance(x, list | tuple) else x
+
     base = segnet.CONFIGS[cfg.segnet]
-    return dataclasses.replace(base, n_slot=cfg.n_slot) if hasattr(base, "n_slot") else base
+    names = {f.name for f in dataclasses.fields(base)}
+    bad = set(cfg.segnet_overrides) - names
+    if bad:
+        raise ValueError(f"segnet_overrides: unknown SegNetConfig fields {sorted(bad)}")
+    net = dataclasses.replace(base, n_slot=cfg.n_slot, **{k: tup(v) for k, v in cfg.segnet_overrides.items()})
+    net.validate()
+    return net
 
 
 # ------------------------------------------------------------------------------------------------ data
@@ -485,12 +497,15 @@ def train_model(
     desc: str = "train",
     show_progress: bool = True,
     log=None,
+    on_epoch=None,
 ) -> TrainResult:
     """Train the segmentation network (official Trainer.train); checkpoints in `out_dir` if given.
 
     train_pairs / val_pairs: sequences of pair dicts (ogc_ref.data), or the (pcs, flows, segms) arrays
     from stack_pairs. `invariance=False` never adds the augmented views (rounds before the last).
     out_dir gets current.npz (after every epoch, for --resume) and best.npz (lowest validation loss).
+    on_epoch(record, params): called after each epoch (e.g. to measure test F1 against time); a dict
+    it returns is merged into the epoch's history record.
     """
     from . import segnet
 
@@ -567,6 +582,8 @@ def train_model(
         if is_best:
             best_params = params
         rec["seconds"] = time.perf_counter() - t0
+        if on_epoch is not None:
+            rec.update(on_epoch(rec, params) or {})
         st["history"].append(rec)
         st["epoch"] = epoch
         log(

@@ -351,17 +351,36 @@ def _replace_far(dist, idx, radius):
     return onp.where(far, idx[..., :1], idx)
 
 
+def _place_hits(out, count, rows, hit, col0: int):
+    """Append the hits of a block to the centres' lists, in index order, up to nsample each.
+
+    out: (M, nsample) int64, count: (M,) hits so far, rows: (R,) centre ids of the block's rows,
+    hit: (R, L) bool for points col0 .. col0 + L - 1. Works on the hits only (no full cumsum).
+    """
+    nsample = out.shape[1]
+    rr, cc = onp.nonzero(hit)  # row-major: per row, ascending point index
+    per_row = onp.bincount(rr, minlength=len(rows))
+    start = onp.cumsum(per_row) - per_row
+    rank = onp.arange(rr.size) - start[rr] + count[rows][rr]
+    keep = rank < nsample
+    out[rows[rr[keep]], rank[keep]] = col0 + cc[keep]
+    count[rows] += per_row
+
+
+def _pad_first_hit(out, count):
+    # The kernel fills every slot with the first hit before writing the hits: slots after the
+    # last hit hold slot 0 (which stays 0 for a centre without any hit).
+    return onp.where(onp.arange(out.shape[1])[None, :] >= count[:, None], out[:, :1], out)
+
+
 def _ball_brute(x, c, r2, nsample):
     m, n = c.shape[0], x.shape[0]
-    out = onp.empty((m, nsample), dtype=onp.int64)
+    out = onp.zeros((m, nsample), dtype=onp.int64)
+    count = onp.zeros(m, dtype=onp.int64)
+    rows = onp.arange(m)
     for s, e in _row_blocks(m, n):
-        hit = _sqdist(c[s:e], x) < r2
-        rank = onp.cumsum(hit, axis=1, dtype=onp.int32)
-        block = out[s:e]
-        block[:] = onp.argmax(hit, axis=1)[:, None]  # first hit, 0 when there is none
-        rr, cc = onp.nonzero(hit & (rank <= nsample))
-        block[rr, rank[rr, cc] - 1] = cc
-    return out
+        _place_hits(out, count, rows[s:e], _sqdist(c[s:e], x) < r2, 0)
+    return _pad_first_hit(out, count)
 
 
 def _ball_scan(x, c, r2, nsample):
@@ -377,15 +396,10 @@ def _ball_scan(x, c, r2, nsample):
         e = min(n, s + blk)
         for a0, a1 in _row_blocks(active.size, e - s):
             act = active[a0:a1]
-            hit = _sqdist(c[act], x[s:e]) < r2
-            rank = onp.cumsum(hit, axis=1, dtype=onp.int64) + count[act][:, None]  # 1-based
-            rr, cc = onp.nonzero(hit & (rank <= nsample))
-            out[act[rr], rank[rr, cc] - 1] = s + cc
-            count[act] = rank[:, -1]
+            _place_hits(out, count, act, _sqdist(c[act], x[s:e]) < r2, s)
         active = active[count[active] < nsample]
         s, blk = e, blk * 2
-    # Padding: slots after the last hit hold the first hit (slot 0; still 0 without any hit).
-    return onp.where(onp.arange(nsample)[None, :] >= count[:, None], out[:, :1], out)
+    return _pad_first_hit(out, count)
 
 
 def _ball_tree(x, c, r2, nsample):
@@ -418,14 +432,14 @@ def _ball_method(x, c, r2, nsample: int) -> str:
     """Pick the faster exact ball-query path from the hit fraction of a few probe centres.
 
     The scan touches ~min(N, 1.5 nsample / frac) points per centre, the tree ~frac N pairs at
-    ~6x the cost per element (measured at N = 512 and 2048 on SAPIEN-like and uniform clouds,
+    ~10x the cost per element (measured at N = 512 and 2048 on SAPIEN-like and uniform clouds,
     benchmarks/bench_ops.py).
     """
     probe = c[:: max(1, c.shape[0] // 32)][:32]
     frac = float(onp.count_nonzero(_sqdist(probe, x) < r2)) / max(probe.shape[0] * x.shape[0], 1)
     n = x.shape[0]
     scan_len = n if frac == 0 else min(n, 1.5 * nsample / frac)
-    return "tree" if 6.0 * frac * n < scan_len else "scan"
+    return "tree" if 10.0 * frac * n < scan_len else "scan"
 
 
 _BALL_PATHS = {"brute": _ball_brute, "scan": _ball_scan, "tree": _ball_tree}

@@ -114,7 +114,7 @@ def ours(x):
     }
 
 
-def official(x, ogc_src):
+def official(x, ogc_src, threads=2):
     """name -> callable running the official code (forward + backward), or {} without torch."""
     try:
         import torch
@@ -123,7 +123,7 @@ def official(x, ogc_src):
     sys.path.insert(0, ORACLE)
     import official as oracle
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(threads)
     ogc = oracle.load(ogc_src)
     U, S, F = ogc("losses.seg_loss_unsup"), ogc("losses.seg_loss_sup"), ogc("losses.flow_loss_unsup")
     oa = ogc("oa_icp")
@@ -207,14 +207,15 @@ def main(argv=None):
     ap.add_argument("--K", type=int, default=8)
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--ogc-src", default=OGC_SRC)
+    ap.add_argument("--threads", type=int, default=2, help="torch.set_num_threads for the official code")
     ap.add_argument("--no-official", action="store_true")
     ap.add_argument("--only", nargs="*", help="substrings of the row names to run")
     a = ap.parse_args(argv)
     warnings.filterwarnings("ignore")
     x = make_inputs(a.B, a.N, a.K)
     mine = ours(x)
-    theirs = {} if a.no_official or not os.path.isdir(a.ogc_src) else official(x, a.ogc_src)
-    print(f"B={a.B} N={a.N} K={a.K}, {a.repeats} alternating runs, medians")
+    theirs = {} if a.no_official or not os.path.isdir(a.ogc_src) else official(x, a.ogc_src, a.threads)
+    print(f"B={a.B} N={a.N} K={a.K}, {a.repeats} alternating runs, medians, torch threads {a.threads}")
     print(f"{'function':32s} {'ogc_ref ms':>11s} {'official ms':>12s} {'ratio':>7s}")
     for name, fn in mine.items():
         if a.only and not any(s in name for s in a.only):

@@ -39,9 +39,9 @@ def invariance_loss(mask1, mask2, loss_norm=2, *, cross_entropy=False):
     check_array("mask2", mask2, ("B", "N", "K"), dims)
     loss_norm = check_norm("loss_norm", loss_norm)
     m1, m2 = getval(mask1), getval(mask2)
-    # target[b, n, i] = sum_j perm[b, i, j] m[b, n, j]
-    target1 = np.einsum("bij,bnj->bni", match_mask_by_iou(m1, m2), m2)
-    target2 = np.einsum("bij,bnj->bni", match_mask_by_iou(m2, m1), m1)
+    # einsum('bij,bnj->bni', perm, m), as a (faster) matmul with perm transposed
+    target1 = m2 @ np.swapaxes(match_mask_by_iou(m1, m2), 1, 2)
+    target2 = m1 @ np.swapaxes(match_mask_by_iou(m2, m1), 1, 2)
     return _distance(mask1, target1, loss_norm, cross_entropy) + _distance(
         mask2, target2, loss_norm, cross_entropy
     )

@@ -109,7 +109,7 @@ def supervised_mask_loss(
     """
     _, perm = supervised_match(mask, gt_mask, valid, ce=ce, weights=weights, alpha=alpha, gamma=gamma)
     g = onp.asarray(getval(gt_mask)).astype(getval(mask).dtype, copy=False)
-    target = onp.einsum("bij,bnj->bni", perm, g)
+    target = g @ onp.swapaxes(perm, 1, 2)  # einsum('bij,bnj->bni', perm, g)
     v = None if valid is None else onp.asarray(getval(valid)).astype(g.dtype, copy=False)
     l_ce = _ce_elementwise(mask, target, ce, alpha, gamma)
     if v is not None:

@@ -336,9 +336,10 @@ def knn_within_radius(k: int, radius: float, query, ref):
     k: neighbours.  radius: > 0.  query: (B, N, 3).  ref: (B, M, 3).  Returns idx (B, N, k) int64.
 
     Takes ``knn(k, query, ref)`` and replaces every neighbour whose Euclidean distance is
-    strictly greater than `radius` (compared in the input dtype) by neighbour 0, the nearest one.
-    So the result never pads with the query itself unless the query is its own nearest point.
-    Unfilled slots (k > M, dist = +inf) are replaced too.
+    strictly greater than `radius` (compared in the input dtype, like torch's float32 comparison
+    with a Python float) by neighbour 0, the nearest one; for a self-query (`query` is `ref`)
+    that is the point itself. Unfilled slots (k > M, dist = +inf) are replaced too. Unlike
+    `ball_query`, the kept neighbours are ordered by distance, not by index.
     """
     check_positive("radius", radius)
     dist, idx = knn(k, query, ref)

@@ -338,8 +338,9 @@ def knn_within_radius(k: int, radius: float, query, ref):
     Takes ``knn(k, query, ref)`` and replaces every neighbour whose Euclidean distance is
     strictly greater than `radius` (compared in the input dtype, like torch's float32 comparison
     with a Python float) by neighbour 0, the nearest one; for a self-query (`query` is `ref`)
-    that is the point itself. Unfilled slots (k > M, dist = +inf) are replaced too. Unlike
-    `ball_query`, the kept neighbours are ordered by distance, not by index.
+    that is the point itself (or a lower-index duplicate of it). Unfilled slots (k > M,
+    dist = +inf) are replaced too. Unlike `ball_query`, the kept neighbours are ordered by
+    distance, not by index.
     """
     check_positive("radius", radius)
     dist, idx = knn(k, query, ref)

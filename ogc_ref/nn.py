@@ -28,6 +28,7 @@ __all__ = [
     "relu",
     "linear",
     "group_norm",
+    "linear_group_norm",
     "conv_gn",
     "max_pool",
     "layer_norm",
@@ -88,6 +89,41 @@ def _linear_vjp(argnums, ans, args, kwargs):
 defvjp_argnums(linear, _linear_vjp)
 
 
+# --------------------------------------------------------------------------- accurate sums over P
+# Sums over the position axis of (B, P, C) maps run sequentially in float32 (numpy reduces a
+# non-contiguous axis row by row, BLAS accumulates along k), an error ~ sqrt(P) eps that reached
+# 1e-5 relative at P = 65536. Summing chunks of <= 1024 rows in float32 and the chunk totals in
+# float64 keeps it ~ 32 eps at the same cost.
+_CHUNK = 1024
+
+
+def _chunked(a):
+    """(B, P, C) -> (B, nc, r, C) view with r = chunk rows (r = P when P has no good divisor)."""
+    B, P, C = a.shape
+    r = math.gcd(P, _CHUNK)
+    if r < 64:
+        r = P
+    return a.reshape(B, P // r, r, C)
+
+
+def _psum(a):
+    """sum over axis 1 of (B, P, C) -> (B, C) float64."""
+    return _chunked(a).sum(axis=2).astype(onp.float64).sum(axis=1)
+
+
+def _pdot(a, b):
+    """sum_p a[b, p, i] b[b, p, j] -> (B, Ci, Cj) float64 (chunked batched matmul)."""
+    ca, cb = _chunked(a), _chunked(b)
+    return onp.matmul(onp.swapaxes(ca, 2, 3), cb).astype(onp.float64).sum(axis=1)
+
+
+def _psq(a, b=None):
+    """sum over axis 1 of a * b (b = a by default), (B, P, C) -> (B, C) float64."""
+    ca = _chunked(a)
+    cb = ca if b is None else _chunked(b)
+    return onp.einsum("bnrc,bnrc->bnc", ca, cb).astype(onp.float64).sum(axis=1)
+
+
 # --------------------------------------------------------------------------- GroupNorm (+ReLU)
 # The forward's centred input `d` and per-channel 1/std are needed by the backward. Recomputing
 # them would cost four extra passes, so the raw forward leaves them here and the VJP maker,
@@ -101,11 +137,11 @@ def _gn_stats(x, groups, eps):
     B, P, C = x.shape
     cg = C // groups
     n = P * cg
-    mu = x.sum(axis=1).reshape(B, groups, cg).sum(axis=2) / n  # (B, G)
-    d = x - onp.repeat(mu, cg, axis=1)[:, None, :]
-    var = onp.einsum("bpc,bpc->bc", d, d).reshape(B, groups, cg).sum(axis=2) / n
+    mu = _psum(x).reshape(B, groups, cg).sum(axis=2) / n  # (B, G) float64
+    d = x - onp.repeat(mu, cg, axis=1).astype(x.dtype)[:, None, :]
+    var = _psq(d).reshape(B, groups, cg).sum(axis=2) / n
     rstd = 1.0 / onp.sqrt(var + eps)  # (B, G)
-    return d, rstd.astype(x.dtype, copy=False)
+    return d, rstd.astype(x.dtype)
 
 
 @primitive
@@ -146,8 +182,9 @@ def _group_norm_vjp(argnums, ans, args, kwargs):
 
     def vjp(g):
         gu = g * (ans > 0) if do_relu else g
-        s_g = gu.sum(axis=1)  # (B, C)
-        s_gd = onp.einsum("bpc,bpc->bc", gu, d)  # (B, C)
+        dt = g.dtype
+        s_g = _psum(gu).astype(dt)  # (B, C)
+        s_gd = _psq(gu, d).astype(dt)  # (B, C)
         out = []
         for a in argnums:
             if a == 0:
@@ -175,12 +212,117 @@ def _group_norm_vjp(argnums, ans, args, kwargs):
 defvjp_argnums(group_norm, _group_norm_vjp)
 
 
+# --------------------------------------------------------------------------- conv + GroupNorm fused
+# With z = x W^T, the GroupNorm statistics of z follow from the per-sample Gram matrix
+# G_b = x_b^T x_b and column sums s_b of x (sum z = W s, sum z^2 = diag(W G W^T)), and the
+# normalised output is one matmul with per-sample scaled weights plus a per-sample bias. The
+# backward likewise needs only gu^T x, G and two matmuls. So the full-size work is matmuls
+# (multi-threaded BLAS) plus ~4 elementwise passes, instead of ~15 passes of the plain form.
+# Numerics: var = E[z^2] - mean^2 is formed in float64 from the float32 Gram; its relative
+# error is ~eps32 * (1 + mean^2 / var), negligible for the GroupNorm inputs met here.
+_LGN_SAVED: list = [None]
+
+
+def _lgn_stats(x, W, groups, eps):
+    B, P, _ = x.shape
+    C = W.shape[0]
+    cg = C // groups
+    n = P * cg
+    sx = _psum(x)  # (B, Cin)
+    G = _pdot(x, x)  # (B, Cin, Cin)
+    W64 = onp.asarray(W, dtype=onp.float64)
+    s1 = sx @ W64.T  # (B, C): sum_p z
+    s2 = onp.einsum("bij,cj,ci->bc", G, W64, W64)  # (B, C): sum_p z^2
+    mu = s1.reshape(B, groups, cg).sum(axis=2) / n
+    var = onp.maximum(s2.reshape(B, groups, cg).sum(axis=2) / n - mu * mu, 0.0)
+    rstd = 1.0 / onp.sqrt(var + eps)
+    return sx, G, onp.repeat(mu, cg, axis=1), onp.repeat(rstd, cg, axis=1)  # float64, (B, C) stats
+
+
+@primitive
+def linear_group_norm(x, W, gamma, beta, groups=4, eps=GN_EPS, relu=False):
+    """1x1 conv without bias, then torch.nn.GroupNorm(groups, Cout), then optional ReLU.
+
+    x: (B, P, Cin); W: (Cout, Cin); gamma, beta: (Cout,) -> (B, P, Cout), dtype of x.
+    The same function as `group_norm(linear(x, W), ...)`, computed through the Gram matrix
+    (see above); statistics per sample b over all P positions of each channel group.
+    """
+    C = W.shape[0]
+    if C % groups:
+        raise ValueError(f"linear_group_norm: {C} channels are not divisible by {groups} groups")
+    dt = onp.result_type(x, W)
+    sx, G, mu_c, rstd_c = _lgn_stats(x, W, groups, eps)
+    scale = onp.asarray(gamma, onp.float64) * rstd_c  # (B, C)
+    shift = onp.asarray(beta, onp.float64) - mu_c * scale
+    Ws = (onp.asarray(W, onp.float64).T[None, :, :] * scale[:, None, :]).astype(dt)  # (B, Cin, C)
+    y = onp.matmul(x, Ws)
+    y += shift.astype(dt)[:, None, :]
+    if relu:
+        onp.maximum(y, 0, out=y)
+    _LGN_SAVED[0] = (y, sx, G, mu_c, rstd_c)
+    return y
+
+
+def _linear_group_norm_vjp(argnums, ans, args, kwargs):
+    x, W, gamma = args[0], args[1], args[2]
+    groups = kwargs.get("groups", args[4] if len(args) > 4 else 4)
+    eps = kwargs.get("eps", args[5] if len(args) > 5 else GN_EPS)
+    do_relu = kwargs.get("relu", args[6] if len(args) > 6 else False)
+    saved, _LGN_SAVED[0] = _LGN_SAVED[0], None
+    if saved is not None and saved[0] is ans:
+        sx, G, mu_c, rstd_c = saved[1:]
+    else:  # not produced by the call just made (should not happen): recompute
+        sx, G, mu_c, rstd_c = _lgn_stats(x, W, groups, eps)
+    B, P, _ = x.shape
+    C = W.shape[0]
+    cg = C // groups
+    n = P * cg
+    W64 = onp.asarray(W, onp.float64)
+    gam = onp.asarray(gamma, onp.float64)
+
+    def vjp(g):
+        dt = g.dtype
+        gu = g * (ans > 0) if do_relu else g
+        s_g = _psum(gu)  # (B, C)
+        H64 = _pdot(gu, x)  # (B, C, Cin) = gu^T x
+        s_gd = (H64 * W64[None]).sum(axis=2) - mu_c * s_g  # sum_p gu (z - mu)
+        m1 = (s_g * gam).reshape(B, groups, cg).sum(axis=2) / n
+        m2 = (s_gd * gam * rstd_c).reshape(B, groups, cg).sum(axis=2) / n
+        A = rstd_c * gam
+        coef = -(rstd_c**2) * onp.repeat(m2, cg, axis=1)
+        k = -rstd_c * onp.repeat(m1, cg, axis=1) - coef * mu_c  # gz = A gu + coef z + k
+        out = []
+        for a in argnums:
+            if a == 0:
+                KA = (A[:, :, None] * W64[None]).astype(dt)  # (B, C, Cin)
+                M = onp.einsum("ci,bc,cj->bij", W64, coef, W64).astype(dt)  # (B, Cin, Cin)
+                gx = onp.matmul(gu, KA)
+                gx += onp.matmul(x, M)
+                gx += (k @ W64).astype(dt)[:, None, :]
+                out.append(gx)
+            elif a == 1:
+                gW = A[:, :, None] * H64 + coef[:, :, None] * (W64[None] @ G) + k[:, :, None] * sx[:, None, :]
+                out.append(gW.sum(axis=0).astype(dt))
+            elif a == 2:
+                out.append((s_gd * rstd_c).sum(axis=0).astype(dt))
+            elif a == 3:
+                out.append(s_g.sum(axis=0).astype(dt))
+            else:
+                raise NotImplementedError("linear_group_norm has no gradient wrt groups/eps/relu")
+        return tuple(out)
+
+    return vjp
+
+
+defvjp_argnums(linear_group_norm, _linear_group_norm_vjp)
+
+
 def conv_gn(x, W, gamma, beta, groups=4, relu=True):
     """1x1 conv (no bias) + GroupNorm + optional ReLU: the official `Conv2d/Conv1d(bn=GroupNorm)`.
 
     x: (B, P, Cin); W: (Cout, Cin); gamma, beta: (Cout,) -> (B, P, Cout).
     """
-    return group_norm(linear(x, W), gamma, beta, groups=groups, relu=relu)
+    return linear_group_norm(x, W, gamma, beta, groups=groups, relu=relu)
 
 
 # --------------------------------------------------------------------------- max over neighbours

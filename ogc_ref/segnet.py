@@ -296,10 +296,12 @@ def _set_abstraction(params, cfg, i, xyz, feats, npoint, inter):
         n_layer = len(widths)
         for k in range(n_layer):
             name = _sa_name(i, j, k)
-            if k > 0:
-                h = nn.linear(h, _w2(params, f"{name}.conv.weight"))
             g, b = _gn(params, name)
-            h = nn.group_norm(h, g, b, groups=cfg.gn_groups, relu=k < n_layer - 1)
+            if k == 0:
+                h = nn.group_norm(h, g, b, groups=cfg.gn_groups, relu=True)
+            else:
+                w = _w2(params, f"{name}.conv.weight")
+                h = nn.linear_group_norm(h, w, g, b, groups=cfg.gn_groups, relu=k < n_layer - 1)
         h = nn.max_pool(anp.reshape(h, (B * M, S, widths[-1])))  # (B*M, C)
         outs.append(anp.reshape(nn.relu(h), (B, M, widths[-1])))
     new_feats = outs[0] if len(outs) == 1 else anp.concatenate(outs, axis=2)
@@ -320,10 +322,12 @@ def _feature_propagation(params, cfg, i, unknown, known, skip, coarse):
     h = h + nn.linear(skip, w0[:, c_int:])
     for k in range(len(cfg.fp_mlps[i])):
         name = _fp_name(i, k)
-        if k > 0:
-            h = nn.linear(h, _w2(params, f"{name}.conv.weight"))
         g, b = _gn(params, name)
-        h = nn.group_norm(h, g, b, groups=cfg.gn_groups, relu=True)
+        if k == 0:
+            h = nn.group_norm(h, g, b, groups=cfg.gn_groups, relu=True)
+        else:
+            w = _w2(params, f"{name}.conv.weight")
+            h = nn.linear_group_norm(h, w, g, b, groups=cfg.gn_groups, relu=True)
     return h
 
 

@@ -153,3 +153,18 @@ def test_torch_parity():
         axis=1,
     )
     np.testing.assert_allclose(ours_v, ref, atol=1e-6, rtol=1e-5)
+
+
+@pytest.mark.parametrize("relu", [False, True])
+def test_linear_group_norm_grad_and_equivalence(relu):
+    r = _rng()
+    x = np.abs(r.normal(size=(2, 7, 5))) + 0.2
+    W = r.normal(size=(8, 5))
+    gamma, beta = r.normal(size=8), r.normal(size=8)
+    ref = nn.group_norm(nn.linear(x, W), gamma, beta, groups=4, relu=relu)
+    np.testing.assert_allclose(nn.linear_group_norm(x, W, gamma, beta, groups=4, relu=relu), ref, atol=1e-12)
+    if relu:
+        u = nn.group_norm(nn.linear(x, W), gamma, beta, groups=4)
+        beta = beta + np.where(np.abs(u) < 0.05, 0.1, 0).max(axis=(0, 1))
+    f = lambda x, W, g, b: nn.linear_group_norm(x, W, g, b, groups=4, relu=relu)  # noqa: E731
+    check_grads(f, modes=["rev"], order=1)(x, W, gamma, beta)

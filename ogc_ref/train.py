@@ -82,7 +82,7 @@ class TrainConfig:
     lr_clip: float = 1e-5  # lr floor
     decay_step: int = 200000  # samples between lr decays
     weight_decay: float = 0.0  # Adam L2 weight decay (torch semantics)
-    n_points: int = 0  # subsample each frame to this many points for training (0 = keep all)
+    n_points: int = 0  # FPS-subsample each frame to this many points, in training and inference (0 = all)
     view_sels: list = field(default_factory=lambda: [[0, 1], [1, 2], [2, 3]])  # frame pairs per object
     # Losses (paper eqs. 1-3; official UnsupervisedOGCLoss): [dynamic, smooth, invariance]
     weights: list = field(default_factory=lambda: [10.0, 0.1, 0.1])  # sup: [ce, dice] = [2.0, 0.0]
@@ -235,7 +235,7 @@ def _parse_value(text: str, old):
     if isinstance(old, list) and not isinstance(v, list):
         raise ValueError(f"expected a JSON list like [1, 2], got {text!r}")
     if isinstance(old, dict) and not isinstance(v, dict):
-        raise ValueError(f"expected a JSON object like {{\"embed_dim\": 32}}, got {text!r}")
+        raise ValueError(f'expected a JSON object like {{"embed_dim": 32}}, got {text!r}')
     return v
 
 
@@ -269,6 +269,7 @@ def net_config(cfg: TrainConfig):
 
     if cfg.segnet not in segnet.CONFIGS:
         raise ValueError(f"unknown segnet config {cfg.segnet!r}; choose from {sorted(segnet.CONFIGS)}")
+
     def tup(x):
         return tuple(tup(v) for v in x) if isinstance(x, list | tuple) else x
 
@@ -283,21 +284,27 @@ def net_config(cfg: TrainConfig):
 
 
 # ------------------------------------------------------------------------------------------------ data
+def _fps_idx(pc, n_points):
+    from .data.labels import fps_downsample
+
+    return fps_downsample(pc, n_points)
+
+
 def stack_pairs(pairs, n_points=0, seed=0):
     """Materialise pairs into arrays: pcs (S, 2, N, 3), flows (S, 2, N, 3), segms (S, 2, N) int64.
 
-    With n_points > 0 each frame keeps a fixed random subset of n_points points (drawn once per pair
-    from `seed`, so every epoch and every rerun sees the same points; the flow of a point stays with it).
+    With n_points > 0 each frame keeps the n_points of its furthest-point subsample (the same
+    subsample `segment` uses at inference, so the network always sees the same point density);
+    the flow and label of a kept point stay with it. `seed` is unused (FPS is deterministic).
     """
-    rng = numpy.random.default_rng(seed)
+    del seed
     pcs, flows, segms = [], [], []
     for p in pairs:
         f1, f2 = p["pc1"], p["pc2"]
         fl1, fl2 = p["flow1"], p["flow2"]
         s1, s2 = p["segm1"], p["segm2"]
         if n_points and n_points < len(f1):
-            i1 = numpy.sort(rng.choice(len(f1), n_points, replace=False))
-            i2 = numpy.sort(rng.choice(len(f2), n_points, replace=False))
+            i1, i2 = _fps_idx(f1, n_points), _fps_idx(f2, n_points)
             f1, fl1, s1, f2, fl2, s2 = f1[i1], fl1[i1], s1[i1], f2[i2], fl2[i2], s2[i2]
         pcs.append(numpy.stack([f1, f2]))
         flows.append(numpy.stack([fl1, fl2]))
@@ -333,8 +340,9 @@ def _call_unsup_loss(pcs, masks, flows, it, cfg, step_w):
 
     T = pcs.shape[1]
     frames = lambda a: [a[:, t] for t in range(T)]  # noqa: E731
-    return losses.ogc_unsup_loss(frames(pcs), frames(masks), frames(flows), it if step_w else None,
-                                 **_unsup_kwargs(cfg))
+    return losses.ogc_unsup_loss(
+        frames(pcs), frames(masks), frames(flows), it if step_w else None, **_unsup_kwargs(cfg)
+    )
 
 
 def _objective(params, batch, it, net_cfg, cfg: TrainConfig, step_w, terms_out):
@@ -452,9 +460,11 @@ def load_checkpoint(path):
 
 
 def load_model(path):
-    """(params, net_cfg) from a training checkpoint (.npz or a run directory -> its best.npz)."""
+    """(params, net_cfg, n_points) from a training checkpoint (.npz, or a run folder -> best.npz).
+
+    n_points is the inference subsample size the network was trained for (0 = all points)."""
     params, cfg, _, _ = load_checkpoint(path)
-    return params, net_config(cfg)
+    return params, net_config(cfg), cfg.n_points
 
 
 # ------------------------------------------------------------------------------------------- training
@@ -466,6 +476,7 @@ class TrainResult:
     best_path: Path | None  # best checkpoint
     skipped_steps: int  # steps whose gradient was not finite (not applied)
     seconds: float
+    n_points: int = 0  # inference subsample size (TrainConfig.n_points)
 
 
 def _batches(order, bs):
@@ -605,18 +616,32 @@ def train_model(
         best_path=(out_dir / "best.npz") if out_dir is not None else None,
         skipped_steps=st["skipped"],
         seconds=time.perf_counter() - t_start,
+        n_points=cfg.n_points,
     )
 
 
 # ------------------------------------------------------------------------------------------ inference
-def segment(params, net_cfg, pcs, batch_size=32):
-    """Soft masks for point clouds: pcs (S, N, 3) float32 -> (S, N, K) float32 (rows sum to 1)."""
-    from . import segnet
+def segment(params, net_cfg, pcs, batch_size=32, n_points=0):
+    """Soft masks for point clouds: pcs (S, N, 3) float32 -> (S, N, K) float32 (rows sum to 1).
 
-    out = [
-        numpy.asarray(segnet.apply(params, pcs[i : i + batch_size], net_cfg))
-        for i in range(0, len(pcs), batch_size)
-    ]
+    n_points > 0 (TrainConfig.n_points): the network sees each cloud's furthest-point subsample of
+    n_points points, as in training, and the masks are interpolated back to all N points
+    (three-NN inverse distance, the official upsample_feat used for large clouds).
+    """
+    from . import segnet
+    from .data.labels import upsample_feat
+
+    pcs = numpy.asarray(pcs, numpy.float32)
+    out = []
+    for i in range(0, len(pcs), batch_size):
+        chunk = pcs[i : i + batch_size]
+        if n_points and n_points < chunk.shape[1]:
+            sub = numpy.stack([c[_fps_idx(c, n_points)] for c in chunk])
+            m = numpy.asarray(segnet.apply(params, sub, net_cfg))
+            m = numpy.asarray(upsample_feat(chunk, sub, m))
+        else:
+            m = numpy.asarray(segnet.apply(params, chunk, net_cfg))
+        out.append(m)
     return numpy.concatenate(out, 0).astype(numpy.float32)
 
 
@@ -632,11 +657,11 @@ def evaluate_segmentation(masks, segms):
     return {k: 100.0 * float(v) for k, v in ev.result().items()}
 
 
-def evaluate_model(params, net_cfg, frames, batch_size=32):
+def evaluate_model(params, net_cfg, frames, batch_size=32, n_points=0):
     """Segment test frames (sequence of frame dicts) and score them: {AP, ..., RI} in percent."""
     pcs = numpy.asarray([f["pc"] for f in frames], numpy.float32)
     segms = numpy.asarray([f["segm"] for f in frames], numpy.int64)
-    return evaluate_segmentation(segment(params, net_cfg, pcs, batch_size), segms)
+    return evaluate_segmentation(segment(params, net_cfg, pcs, batch_size, n_points), segms)
 
 
 # ------------------------------------------------------------------------- Algorithm 1: rounds + ICP
@@ -685,6 +710,7 @@ def refine_flows(
     sel=None,
     batch_size=16,
     show_progress=True,
+    n_points=0,
 ):
     """Object-aware ICP (Appendix A.2, official oa_icp.py) on every pair of a split; writes `flow_out`.
 
@@ -709,8 +735,8 @@ def refine_flows(
     bar = Progress(len(pairs), f"OA-ICP {split} ({n_iter} it)", enabled=show_progress)
     for i in range(0, len(pairs), batch_size):
         j = slice(i, i + batch_size)
-        m1 = segment(params, net_cfg, pc1[j], batch_size)
-        m2 = segment(params, net_cfg, pc2[j], batch_size)
+        m1 = segment(params, net_cfg, pc1[j], batch_size, n_points)
+        m2 = segment(params, net_cfg, pc2[j], batch_size, n_points)
         new[j] = numpy.asarray(
             object_aware_icp(pc1[j], pc2[j], fl[j], m1, m2, n_iter=n_iter, temperature=temperature),
             numpy.float32,
@@ -785,7 +811,9 @@ def run_ogc(
         info.update(history=res.history, best=str(res.best_path), skipped_steps=res.skipped_steps)
         info["train_seconds"] = time.perf_counter() - t0
         if test_frames is not None:
-            info["OGC"] = evaluate_model(res.params, res.net_cfg, test_frames, tr_cfg.val_batch_size)
+            info["OGC"] = evaluate_model(
+                res.params, res.net_cfg, test_frames, tr_cfg.val_batch_size, tr_cfg.n_points
+            )
             log(f"round {r}: test F1 {info['OGC']['F1']:.1f}  AP {info['OGC']['AP']:.1f}")
         if r < cfg.rounds:
             t1 = time.perf_counter()

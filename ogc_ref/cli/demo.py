@@ -127,7 +127,9 @@ def run(args) -> int:
             show_progress=show,
             log=log,
         )
-        methods["OGC_sup"] = T.evaluate_model(sup.params, sup.net_cfg, test, cfg.sup.val_batch_size)
+        methods["OGC_sup"] = T.evaluate_model(
+            sup.params, sup.net_cfg, test, cfg.sup.val_batch_size, sup.n_points
+        )
         stages["ogc_sup"] = time.perf_counter() - t0
         sup_hist = sup.history
     else:
@@ -307,9 +309,9 @@ def _plot_segmentation(path, test, ogc, sup, base, ds, spec, flow_root, n_object
     frames = test[:: max(1, len(test) // n_objects)][:n_objects]
     pcs = np.asarray([f["pc"] for f in frames], np.float32)
     cols = {"ground truth": [f["segm"] for f in frames]}
-    cols["OGC"] = list(T.segment(ogc.params, ogc.net_cfg, pcs).argmax(-1))
+    cols["OGC"] = list(T.segment(ogc.params, ogc.net_cfg, pcs, n_points=ogc.n_points).argmax(-1))
     if sup is not None:
-        cols["OGC_sup"] = list(T.segment(sup.params, sup.net_cfg, pcs).argmax(-1))
+        cols["OGC_sup"] = list(T.segment(sup.params, sup.net_cfg, pcs, n_points=sup.n_points).argmax(-1))
     if "WardLinkage" in base:
         k = base["WardLinkage"]["param"]["n_clusters"]
         cols["WardLinkage"] = [B.ward_linkage(f["pc"], k) for f in frames]

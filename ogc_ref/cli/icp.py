@@ -51,7 +51,7 @@ def run(args) -> int:
 
     if args.iters < 1:
         raise ValueError(f"--iters must be >= 1, got {args.iters}")
-    params, net_cfg = T.load_model(args.checkpoint)
+    params, net_cfg, n_points = T.load_model(args.checkpoint)
     ds = open_data(args)
     ids = read_ids(args.ids)
     flow_root = Path(args.flow_root) if args.flow_root else None

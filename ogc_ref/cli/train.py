@@ -245,7 +245,7 @@ def run(args) -> int:
             "skipped_steps": res.skipped_steps,
         }
         if test is not None:
-            summary["test"] = T.evaluate_model(res.params, res.net_cfg, test)
+            summary["test"] = T.evaluate_model(res.params, res.net_cfg, test, n_points=res.n_points)
     else:
         flow_root = Path(args.flow_root) if args.flow_root else out / "flow_preds"
         spec, flow_root, fm, _ = prepare_flow(

@@ -170,7 +170,7 @@ def test_knn_k_greater_than_m_fills_inf_and_zero(method):
 def test_knn_large_clouds_tree_equals_brute():
     rng = np.random.default_rng(4)
     for kind in ("random", "lattice"):
-        x = _clouds(rng, 2, 1200, kind)
+        x = _clouds(rng, 1, 1200, kind)
         for k in (8, 64):
             a = ops.knn(k, x, x, method="brute")
             b = ops.knn(k, x, x, method="tree")

@@ -151,7 +151,7 @@ def _trajectories(pc, flow):
     return np.concatenate([pc[None], pc[None] + np.cumsum(flow, axis=0)], axis=0)
 
 
-def traj_affinity_matrix(pc, flow, n_neighbors=16, lam=1.0, motion_scale=None):
+def traj_affinity_matrix(pc, flow, n_neighbors=16, lam=10.0, motion_scale=None):
     """TrajAffn affinity (Ochs, Malik & Brox 2014), reduced to point-cloud scene flow.
 
     pc: (N, 3) float, frame 1.  flow: (N, 3) flow to frame 2, or (T, N, 3) for a T-step
@@ -198,21 +198,22 @@ def traj_affinity(pc, flow, n_clusters, **kw):
     """TrajAffn baseline: spectral clustering of `traj_affinity_matrix(pc, flow, **kw)`.
 
     pc: (N, 3) float.  flow: (N, 3) or (T, N, 3).  n_clusters: int.
-    kw: n_neighbors=16, lam=1.0, motion_scale=None (see `traj_affinity_matrix`).
+    kw: n_neighbors=16, lam=10.0, motion_scale=None (see `traj_affinity_matrix`).
     Returns labels (N,) int64 by size.
     """
     aff = traj_affinity_matrix(pc, flow, **kw)
     return cluster_affinity(aff, n_clusters)
 
 
-def ssc_affinity_matrix(pc, flow, alpha=1e-3, n_neighbors=96):
+def ssc_affinity_matrix(pc, flow, alpha=1e-3, n_neighbors=96, motion_weight=10.0):
     """SSC affinity: sparse subspace clustering of point trajectories (Elhamifar & Vidal 2013,
     applied to 3D motion segmentation as in Nunes et al. 2018).
 
     pc: (N, 3) float, frame 1.  flow: (N, 3) or (T, N, 3).
-    Each point's trajectory vector x_i = [p_i(0), ..., p_i(T), 1] (positions normalised to
-    the scene's centre and radius; the homogeneous 1 turns a rigid motion's affine subspace
-    into a linear one) is scaled to unit norm and coded by the Lasso
+    Each point's trajectory vector x_i = [p_i(0), w f_i(1), ..., w f_i(T), 1] (start position
+    and per-step motions, normalised by the scene's centre and radius; the homogeneous 1
+    turns a rigid motion's affine subspace into a linear one; w = `motion_weight`) is scaled
+    to unit norm and coded by the Lasso
         min_c 1/(2 d) |x_i - D_i c|^2 + alpha |c|_1       (d = 3 (T+1) + 1),
     (sklearn's objective, as `Lasso(alpha, fit_intercept=False)`), solved exactly with
     sklearn's LARS-Lasso on the Gram matrix (`lars_path_gram`): with d << dictionary size
@@ -226,14 +227,17 @@ def ssc_affinity_matrix(pc, flow, alpha=1e-3, n_neighbors=96):
 
     pc, flow = _check_pc(pc, flow)
     check_positive("alpha", alpha)
+    check_positive("motion_weight", motion_weight)
     check_positive("n_neighbors", n_neighbors, integer=True)
     n = len(pc)
     if n < 2:
         return csr_matrix((n, n))
     centre = pc.mean(axis=0)
     radius = max(np.linalg.norm(pc - centre, axis=1).max(), 1e-12)
-    traj = (_trajectories(pc, flow) - centre) / radius                       # (T+1, N, 3)
-    x = np.concatenate([traj.transpose(1, 0, 2).reshape(n, -1), np.ones((n, 1))], axis=1)
+    # [p(0), w (p(1) - p(0)), ..., w (p(T) - p(T-1)), 1]: an invertible linear map of the
+    # stacked positions, so subspaces are unchanged; w > 1 makes the codes weigh motion more.
+    feat = np.concatenate([pc[None] - centre, motion_weight * flow], axis=0) / radius
+    x = np.concatenate([feat.transpose(1, 0, 2).reshape(n, -1), np.ones((n, 1))], axis=1)
     x /= np.linalg.norm(x, axis=1, keepdims=True)
     _, nbr = _knn_graph(pc, n_neighbors)
     dico = x[nbr]                                                           # (N, m, d)
@@ -257,7 +261,7 @@ def ssc(pc, flow, n_clusters, **kw):
     """SSC baseline: spectral clustering of `ssc_affinity_matrix(pc, flow, **kw)`.
 
     pc: (N, 3) float.  flow: (N, 3) or (T, N, 3).  n_clusters: int.
-    kw: alpha=1e-3, n_neighbors=96 (see `ssc_affinity_matrix`).
+    kw: alpha=1e-3, n_neighbors=96, motion_weight=10 (see `ssc_affinity_matrix`).
     Returns labels (N,) int64 by size.
     """
     aff = ssc_affinity_matrix(pc, flow, **kw)

@@ -147,3 +147,56 @@ def test_total_loss_two_frames_no_step_weights():
         np.testing.assert_allclose(terms[k], d[k], rtol=1e-5, atol=1e-6)
     go = np.stack([m.grad.numpy() for m in ms])
     np.testing.assert_allclose(g, go, rtol=1e-4, atol=1e-4 * np.abs(go).max())
+
+
+def test_ogc_unsup_golden_grad_deviation_is_official_float32_noise(golden_dir):
+    """The 8 entries of ogc_unsup_loss_aug_it0 grad/masks that miss their atol (1e-7) by ~2e-7.
+
+    The official code itself, run in float64 (the invariance term in float32, the only dtype its
+    float32 permutation matrices allow), lands on ogc_ref (float64) to ~1e-9 and as far
+    from the stored float32 values as ogc_ref does: the stored values carry the MKL float32 SVD
+    error of the official Kabsch fit (R off by ~6e-7), which the tolerance does not cover.
+    """
+    from ogc_ref.golden import format as gformat
+
+    man = gformat.load_manifest(golden_dir)
+    case = next(c for c in man["cases"] if c["name"] == "ogc_unsup_loss_aug_it0")
+    d = gformat.load_case(golden_dir, case)
+    p = case["params"]
+    pcs, masks, flows = (d[k].astype(np.float64) for k in ("in/pcs", "in/masks", "in/flows"))
+    sp = p["smooth_loss_params"]
+    kw = {
+        "weights": tuple(p["weights"]),
+        "start_steps": tuple(p["start_steps"]),
+        "smooth": {
+            "w_knn": sp["w_knn"],
+            "w_ball_q": sp["w_ball_q"],
+            "knn": sp["knn_loss_params"],
+            "ball_q": sp["ball_q_loss_params"],
+        },
+    }
+    ours = autograd.grad(lambda m: L.ogc_unsup_loss(pcs, m, flows, p["it"], **kw)[0])(masks)
+    w_dyn, w_smooth, w_inv = (w if p["it"] >= s0 else 0 for w, s0 in zip(p["weights"], p["start_steps"]))
+    old = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)  # the Kabsch identity defaults follow it
+    try:
+        dyn, smooth = U.DynamicLoss(2), U.SmoothLoss(**sp)
+        ms = [torch.tensor(m, requires_grad=True) for m in masks]
+        tp, tf = [torch.tensor(x) for x in pcs], [torch.tensor(x) for x in flows]
+        total = sum(
+            0.5 * (w_dyn * dyn(tp[i], ms[i], tf[i]) + w_smooth * smooth(tp[i], ms[i])) for i in range(4)
+        )
+        total.backward()
+        theirs = np.stack([m.grad.numpy() for m in ms])
+    finally:
+        torch.set_default_dtype(old)
+    # the official invariance path is float32-only (float32 permutation matrices): add it in float32
+    inv = U.InvarianceLoss(loss_norm=2)
+    m32 = [torch.tensor(m.astype(np.float32), requires_grad=True) for m in masks]
+    (w_inv * (inv(m32[0], m32[2]) + inv(m32[1], m32[3]))).backward()
+    theirs = theirs + np.stack([m.grad.numpy() for m in m32]).astype(np.float64)
+    np.testing.assert_allclose(ours, theirs, rtol=1e-5, atol=1e-9)
+    stored = d["grad/masks"].astype(np.float64)
+    err_official64 = np.abs(theirs - stored).max()
+    assert err_official64 > 2e-7  # the official float64 run misses the stored value too
+    assert np.abs(ours - stored).max() <= 1.01 * err_official64

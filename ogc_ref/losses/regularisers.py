@@ -20,8 +20,11 @@ def entropy_loss(mask, *, epsilon=ENTROPY_EPS):
     d/dm = -log(max(m, eps)) - [m >= eps]. Returns a scalar.
     """
     check_array("mask", mask, ("B", "N", "K"))
+    B, N, _ = np.shape(mask)
     clamped = np.where(mask >= epsilon, mask, np.asarray(epsilon, np.result_type(mask)))
-    return np.mean(-np.sum(mask * np.log(clamped), axis=-1))
+    # one flat sum / (B N) = the official mean over (B, N) of the per-point sums, without the
+    # slow reduction over the short K axis
+    return -np.sum(mask * np.log(clamped)) / (B * N)
 
 
 def rank_loss(mask):

@@ -1,0 +1,237 @@
+"""ogc_ref.segnet: golden network cases, gradients, state-dict and file round trips, errors."""
+
+import dataclasses
+import json
+import os
+
+import autograd.numpy as anp
+import numpy as np
+import pytest
+from autograd import grad
+from autograd.test_util import check_grads
+
+from ogc_ref import paths, segnet
+from ogc_ref.golden import check as gcheck
+from ogc_ref.golden import format as gformat
+
+GOLDEN = paths.tiny_data() / "golden" / "official"
+ORACLE = "/work/shared/oracle"
+OGC_SRC = "/work/ogc_src"
+
+TINY = segnet.SegNetConfig(
+    n_slot=3,
+    n_point=None,
+    sa_div=(2, 4),
+    sa_radii=((0.6, 1.2), (2.0,)),
+    sa_nsample=((4, 4), (4,)),
+    sa_mlps=(((4, 4), (4, 8)), ((8, 8),)),
+    fp_mlps=((8, 8), (8,)),
+    embed_dim=8,
+    n_head=2,
+    n_transformer_layer=1,
+)
+
+
+def _cloud(rng, B, N, dtype=np.float32):
+    return rng.uniform(-0.5, 0.5, size=(B, N, 3)).astype(dtype)
+
+
+def _golden_case(name):
+    manifest = gformat.load_manifest(GOLDEN)
+    case = next(c for c in manifest["cases"] if c["name"] == name)
+    arrays = dict(np.load(GOLDEN / case["file"]))
+    return case, arrays
+
+
+@pytest.mark.parametrize("name", ["net_sapien", "net_ogcdr"])
+def test_golden_network(name):
+    case, arrays = _golden_case(name)
+    rows = gcheck.check_case(case, arrays)
+    bad = [(r.key, r.max_abs, r.note) for r in rows if not r.ok]
+    assert not bad, bad
+    n_grad = sum(r.key.startswith("grad/") for r in rows)
+    assert n_grad == (len(segnet.param_shapes(segnet.CONFIGS["sapien"])) + 1 if name == "net_sapien" else 0)
+
+
+def test_param_shapes_match_official():
+    for name, cfg in (("net_sapien", "sapien"), ("net_ogcdr", "ogcdr")):
+        case, arrays = _golden_case(name)
+        want = {k[len("param/"):]: tuple(v.shape) for k, v in arrays.items() if k.startswith("param/")}
+        got = segnet.param_shapes(segnet.CONFIGS[cfg])
+        assert got == want
+        assert list(got) == case["params"]["state_dict_keys"]  # the official order too
+
+
+def test_tiny_network_grads_float64():
+    rng = np.random.default_rng(1)
+    params = {k: v.astype(np.float64) for k, v in segnet.init(rng, TINY).items()}
+    pc = _cloud(rng, 2, 24, np.float64)
+    W = rng.normal(size=(2, 24, TINY.n_slot))
+
+    def f_params(p):
+        return anp.sum(W * segnet.apply(p, pc, TINY))
+
+    def f_pc(x):
+        return anp.sum(W * segnet.apply(params, x, TINY))
+
+    check_grads(f_params, modes=["rev"], order=1)(params)
+
+    # wrt the cloud: as in the official code the three-NN interpolation weights carry no
+    # gradient, so for the numeric check they are frozen at their values for `pc`
+    from ogc_ref import ops
+
+    frozen = []
+    orig = ops.interpolate_features
+
+    def record(unknown, known, feats):
+        d, i = ops.three_nn(unknown, known)
+        w = 1.0 / (d + 1e-8)
+        frozen.append((i, w / w.sum(axis=2, keepdims=True)))
+        return orig(unknown, known, feats)
+
+    calls = []
+
+    def replay(unknown, known, feats):
+        i, w = frozen[len(calls) % len(frozen)]
+        calls.append(1)
+        return ops.three_interpolate(feats, i, w)
+
+    try:
+        ops.interpolate_features = record
+        segnet.apply(params, pc, TINY)
+        ops.interpolate_features = replay
+        check_grads(f_pc, modes=["rev"], order=1)(pc)
+    finally:
+        ops.interpolate_features = orig
+
+
+def test_masks_rows_sum_to_one_and_dtypes():
+    rng = np.random.default_rng(2)
+    for cfg in (TINY, segnet.CONFIGS["lite"]):
+        params = segnet.init(rng, cfg)
+        pc = _cloud(rng, 2, 64)
+        mask = segnet.apply(params, pc, cfg)
+        assert mask.shape == (2, 64, cfg.n_slot) and mask.dtype == np.float32
+        np.testing.assert_allclose(mask.sum(-1), 1, atol=1e-5)
+        g = grad(lambda p, pc=pc, cfg=cfg: anp.sum(segnet.apply(p, pc, cfg) ** 2))(params)
+        assert set(g) == set(params)
+        assert all(g[k].shape == params[k].shape and g[k].dtype == np.float32 for k in g)
+        assert all(np.all(np.isfinite(v)) for v in g.values())
+
+
+def test_intermediates_shapes():
+    rng = np.random.default_rng(3)
+    cfg = TINY
+    params = segnet.init(rng, cfg)
+    mask, inter = segnet.apply(params, _cloud(rng, 2, 32), cfg, return_intermediates=True)
+    assert inter["SA_modules.0/xyz"].shape == (2, 16, 3)
+    assert inter["SA_modules.0/feats"].shape == (2, 16, 12)
+    assert inter["SA_modules.1/feats"].shape == (2, 8, 8)
+    assert inter["SA_modules.0/group_idx.1"].shape == (2, 16, 4)
+    assert inter["FP_modules.0/out"].shape == (2, 32, 8)
+    assert inter["MF_head/out"].shape == (2, 3, 8)
+    assert inter["object_mlp/out"].shape == (2, 3, 8)
+
+
+def test_same_rng_same_params():
+    a = segnet.init(np.random.default_rng(7), segnet.CONFIGS["sapien"])
+    b = segnet.init(np.random.default_rng(7), segnet.CONFIGS["sapien"])
+    c = segnet.init(np.random.default_rng(8), segnet.CONFIGS["sapien"])
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    assert not np.array_equal(a["MF_head.query.weight"], c["MF_head.query.weight"])
+    assert all(v.dtype == np.float32 for v in a.values())
+    # Kaiming-normal std sqrt(2 / fan_in) for the convs, GN weight 1 / bias 0
+    w = a["SA_modules.1.mlps.0.layer0.conv.weight"]
+    assert abs(w.std() - np.sqrt(2 / 195)) < 0.1 * np.sqrt(2 / 195)
+    assert np.all(a["FP_modules.0.mlp.layer0.normlayer.gn.weight"] == 1)
+
+
+def test_state_dict_round_trip_and_errors():
+    cfg = segnet.CONFIGS["sapien"]
+    params = segnet.init(np.random.default_rng(0), cfg)
+    sd = segnet.to_official_state_dict(params)
+    back = segnet.load_official_state_dict(sd)
+    assert list(back) == list(params) and all(np.array_equal(back[k], params[k]) for k in params)
+    # checkpoint wrapper and DataParallel prefix
+    wrapped = {"model_state": {"module." + k: v for k, v in sd.items()}}
+    assert all(np.array_equal(segnet.load_official_state_dict(wrapped)[k], params[k]) for k in params)
+
+    missing = dict(sd)
+    del missing["MF_head.query.weight"]
+    with pytest.raises(ValueError, match="missing keys.*MF_head.query.weight"):
+        segnet.load_official_state_dict(missing)
+    extra = dict(sd, **{"foo.weight": np.zeros(3, np.float32)})
+    with pytest.raises(ValueError, match="unexpected keys.*foo.weight"):
+        segnet.load_official_state_dict(extra)
+    bad = dict(sd, **{"object_mlp.1.conv.bias": np.zeros(5, np.float32)})
+    with pytest.raises(ValueError, match=r"object_mlp.1.conv.bias: expected \(64,\), got \(5,\)"):
+        segnet.load_official_state_dict(bad)
+    with pytest.raises(ValueError, match="missing keys"):  # a kitti net is not a sapien net
+        segnet.load_official_state_dict(sd, segnet.CONFIGS["kitti"])
+
+
+def test_bad_input_shapes():
+    params = segnet.init(np.random.default_rng(0), TINY)
+    with pytest.raises(ValueError, match=r"pc must be \(B, N, 3\), got \(32, 3\)"):
+        segnet.apply(params, np.zeros((32, 3), np.float32), TINY)
+    with pytest.raises(ValueError, match="pc must be"):
+        segnet.apply(params, np.zeros((1, 32, 2), np.float32), TINY)
+    with pytest.raises(ValueError, match="N=100 points"):
+        segnet.apply(segnet.init(0, segnet.CONFIGS["sapien"]), np.zeros((1, 100, 3), np.float32),
+                     segnet.CONFIGS["sapien"])
+    with pytest.raises(ValueError, match="divisible by gn_groups"):
+        segnet.param_shapes(dataclasses.replace(TINY, fp_mlps=((8, 6), (8,))))
+
+
+def test_save_load_round_trip(tmp_path):
+    cfg = segnet.CONFIGS["lite"]
+    params = segnet.init(np.random.default_rng(4), cfg)
+    path = tmp_path / "net.npz"
+    segnet.save(path, params, cfg)
+    assert sorted(os.listdir(tmp_path)) == ["net.npz"]  # no temporary left behind
+    back, cfg2 = segnet.load(path)
+    assert cfg2 == cfg
+    assert all(np.array_equal(back[k], params[k]) for k in params)
+    with np.load(path, allow_pickle=False) as z:  # readable without pickle
+        assert json.loads(str(z["__segnet_config__"][()]))["n_slot"] == cfg.n_slot
+    with pytest.raises(FileNotFoundError):
+        segnet.load(tmp_path / "nope.npz")
+    np.savez(tmp_path / "other.npz", a=np.zeros(2))
+    with pytest.raises(ValueError, match="not a segnet file"):
+        segnet.load(tmp_path / "other.npz")
+
+
+def test_load_checkpoint_pth(tmp_path):
+    torch = pytest.importorskip("torch")
+    cfg = segnet.CONFIGS["sapien"]
+    params = segnet.init(np.random.default_rng(5), cfg)
+    path = tmp_path / "model_best.pth.tar"
+    torch.save({"model_state": {k: torch.from_numpy(v) for k, v in params.items()}}, path)
+    back = segnet.load_checkpoint(path)
+    assert all(np.array_equal(back[k], params[k]) for k in params)
+
+
+@pytest.mark.torch
+def test_official_model_parity_kitti_and_lite_shapes():
+    """The official constructors give the same state-dict shapes as our configs; the official
+    KITTI net computes the same masks from the same weights."""
+    torch = pytest.importorskip("torch")
+    if not (os.path.isdir(ORACLE) and os.path.isdir(OGC_SRC)):
+        pytest.skip("official source / oracle not available")
+    import sys
+
+    sys.path.insert(0, ORACLE)
+    import official
+
+    ogc = official.load(OGC_SRC)
+    M = ogc("models.segnet_kitti")
+    cfg = dataclasses.replace(segnet.CONFIGS["kitti"], n_point=512)
+    net = M.MaskFormer3D(n_slot=cfg.n_slot, n_point=512, n_transformer_layer=2, transformer_embed_dim=128)
+    shapes = {k: tuple(v.shape) for k, v in net.state_dict().items()}
+    assert shapes == segnet.param_shapes(cfg)
+    params = segnet.init(np.random.default_rng(6), cfg)
+    net.load_state_dict({k: torch.from_numpy(v) for k, v in params.items()})
+    pc = (np.random.default_rng(6).uniform(-20, 20, size=(1, 512, 3))).astype(np.float32)
+    with torch.no_grad():
+        ref = net(torch.from_numpy(pc), torch.from_numpy(pc)).numpy()
+    np.testing.assert_allclose(segnet.apply(params, pc, cfg), ref, atol=2e-5)

@@ -1,0 +1,87 @@
+"""Every notebook in notebooks/ runs top to bottom, headless, under the fast setting, in <= 60 s.
+
+Each notebook ends with `assert` cells (values and gradients against PyTorch when torch is
+importable, against the golden cases of the official code always), so executing it is the test.
+With torch installed each notebook runs twice: the live-torch path and the golden-only path
+forced by OGC_REF_NO_TORCH=1; without torch only the golden path runs.
+
+The notebooks are executed from their paired jupytext sources' .ipynb files (what GitHub
+shows); when jupytext is importable, the .ipynb cells are also checked to be in sync with the
+.py sources.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+nbformat = pytest.importorskip("nbformat")
+nbclient = pytest.importorskip("nbclient")
+pytest.importorskip("ipykernel")
+
+NB_DIR = Path(__file__).resolve().parents[1] / "notebooks"
+NOTEBOOKS = sorted(NB_DIR.glob("[0-9][0-9]_*.ipynb"))
+HAVE_TORCH = importlib.util.find_spec("torch") is not None
+BUDGET_S = 60.0  # per notebook, fast setting, 2 cores
+
+
+def _run(path: Path, env: dict) -> float:
+    nb = nbformat.read(path, as_version=4)
+    old = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)  # the kernel inherits the environment of this process
+    try:
+        client = nbclient.NotebookClient(
+            nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(NB_DIR)}}
+        )
+        t0 = time.perf_counter()
+        client.execute()  # raises CellExecutionError on any failing cell (incl. the asserts)
+        return time.perf_counter() - t0
+    finally:
+        for k, v in old.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def test_notebooks_exist():
+    assert len(NOTEBOOKS) >= 7, [p.name for p in NOTEBOOKS]
+    for p in NOTEBOOKS:
+        assert p.with_suffix(".py").is_file(), f"{p.name} has no paired source"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_golden_path(path):
+    dt = _run(path, {"OGC_REF_FAST": "1", "OGC_REF_NO_TORCH": "1"})
+    assert dt <= BUDGET_S, f"{path.name} took {dt:.1f} s under OGC_REF_FAST=1 (budget {BUDGET_S} s)"
+
+
+@pytest.mark.torch
+@pytest.mark.skipif(not HAVE_TORCH, reason="torch not installed")
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_torch_path(path):
+    dt = _run(path, {"OGC_REF_FAST": "1", "OGC_REF_NO_TORCH": "0"})
+    assert dt <= BUDGET_S, f"{path.name} took {dt:.1f} s under OGC_REF_FAST=1 (budget {BUDGET_S} s)"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_in_sync_with_source(path):
+    jupytext = pytest.importorskip("jupytext")
+    src = jupytext.read(path.with_suffix(".py"))
+    nb = nbformat.read(path, as_version=4)
+
+    def cells(n):
+        return [(c.cell_type, c.source.strip()) for c in n.cells]
+
+    assert cells(nb) == cells(src), (
+        f"{path.name} differs from {path.with_suffix('.py').name}: rebuild with `python notebooks/_build.py`"
+    )
+
+
+def test_notebooks_small():
+    total = sum(p.stat().st_size for p in NB_DIR.rglob("*") if p.is_file())
+    assert total <= 3.5e6, f"notebooks/ is {total / 1e6:.1f} MB"

@@ -432,3 +432,56 @@ def test_live_parity_with_official_wrappers():
     np.testing.assert_allclose(od, d.numpy(), rtol=1e-6)
     official_bq = p2.ball_query(0.3, 20, t(xyz), t(q)).numpy()
     np.testing.assert_array_equal(ops.ball_query(0.3, 20, xyz, q), official_bq)
+
+
+# ----------------------------------------------------------------------------------------------
+# golden adapters on float64 inputs (what `ogc-ref golden export` feeds them)
+# ----------------------------------------------------------------------------------------------
+def _golden_op_cases():
+    from ogc_ref.golden import format as gformat
+    from ogc_ref.golden.adapters.ops import ADAPTERS
+    from ogc_ref.paths import tiny_data
+
+    folder = tiny_data() / "golden" / "official"
+    manifest = gformat.load_manifest(folder)
+    return folder, ADAPTERS, [c for c in manifest["cases"] if c["op"] in ADAPTERS]
+
+
+def test_golden_adapters_float64_inputs():
+    """float64 in -> float64 out, indices identical, values within the stated tolerances.
+
+    Gradient entries are scatter-add sums, which the golden set accumulated in float32; there the
+    float64 result may differ by the float32 summation error, at most (n - 1) 2^-24 sum|terms|
+    for n terms. n and sum|terms| are obtained by running the same adapter on ones and on
+    |inputs|.
+    """
+    from ogc_ref.golden import format as gformat
+
+    folder, adapters, cases = _golden_op_cases()
+    assert len(cases) == 16  # 5 fps, 3 knn, three_nn, 2 ball query, 5 grouping/interpolation
+    for case in cases:
+        arrays = gformat.load_case(folder, case)
+        params = dict(case.get("params", {}))
+        raw = gformat.inputs_of(arrays)
+        f64 = {k: (v.astype(np.float64) if v.dtype == F32 else v) for k, v in raw.items()}
+        out = adapters[case["op"]](f64, params)
+        for key in gformat.expected_keys(case):
+            want, got = arrays[key], out[key]
+            msg = f"{case['name']} {key}"
+            if want.dtype.kind in "iu":
+                np.testing.assert_array_equal(got, want, err_msg=msg)
+                continue
+            assert got.dtype == np.float64, msg
+            rtol, atol = gformat.tolerance_of(case, key)
+            tol = atol + rtol * np.abs(want.astype(np.float64))
+            if key.startswith("grad/"):
+                # only the summed values change; coordinates (hence neighbours) stay as they are
+                summed = ("in/W", "in/features", "in/weight")
+                ones = {k: (np.ones_like(v) if k in summed else v) for k, v in f64.items()}
+                absd = {k: (np.abs(v) if k in summed else v) for k, v in f64.items()}
+                n_terms = adapters[case["op"]](ones, params)[key]
+                abs_sum = adapters[case["op"]](absd, params)[key]
+                tol = tol + np.maximum(n_terms - 1, 0) * 2.0**-24 * abs_sum
+            finite = np.isfinite(want)
+            np.testing.assert_array_equal(got[~finite], want[~finite], err_msg=msg)
+            assert np.all(np.abs(got[finite] - want[finite]) <= tol[finite]), msg

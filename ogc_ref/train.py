@@ -118,6 +118,7 @@ class ExperimentConfig:
     icp_iters: list = field(default_factory=lambda: [20, 10, 5, 3])  # OA-ICP iterations after round r
     icp_temperature: float = 0.01  # OA-ICP soft-correspondence temperature (Appendix A.2)
     flow: str = "estimated"  # training flow: "estimated" | "gt" | "gt+noise:STD" | "zero" | flow_preds name
+    flow_preset: str = "default"  # ogc_ref.flow preset of the scene-flow estimator ("default", "fast")
     flow_name: str = "flowstep3d"  # name of the estimated flow predictions; refinements add "_R{r}"
     icp_view_sels: list = field(
         default_factory=lambda: [[0, 1], [1, 0], [1, 2], [2, 1], [2, 3], [3, 2]]

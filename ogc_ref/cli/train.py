@@ -143,7 +143,9 @@ def log(msg):
     print(msg, file=sys.stderr, flush=True)
 
 
-def prepare_flow(ds, cfg, flow_root, *, max_objects=None, ids=None, show_progress=True, splits=None):
+def prepare_flow(
+    ds, cfg, flow_root, *, max_objects=None, ids=None, show_progress=True, splits=None, flow_cfg=None
+):
     """The round-1 training flow spec. `estimated` -> the scene-flow estimator's predictions, named
     cfg.flow_name, reused from flow_root or the dataset's own flow_preds/ if present, otherwise
     estimated now into flow_root. Returns (spec, flow_root, metrics per split or None, seconds)."""
@@ -162,13 +164,14 @@ def prepare_flow(ds, cfg, flow_root, *, max_objects=None, ids=None, show_progres
 
     t0 = time.perf_counter()
     metrics = {}
+    flow_cfg = flow_cfg or {"preset": cfg.flow_preset}
     for split in splits or ("train", "val", "test"):
         sel = T.subset(ds, split, max_objects, ids)
         if not ds.names(split, **sel):
             continue
         log(f"flow: estimating scene flow for the {split} split (no labels used)")
         metrics[split] = F.estimate_dataset(
-            ds, split, name, flow_root=flow_root, show_progress=show_progress, **sel
+            ds, split, name, flow_root=flow_root, progress=show_progress, max_objects=max_objects, **flow_cfg
         )
     return name, Path(flow_root), metrics, time.perf_counter() - t0
 

@@ -1,0 +1,167 @@
+"""Training loop, checkpoints/resume, determinism and the Algorithm 1 rounds on a handful of pairs."""
+
+import json
+
+import numpy as np
+import pytest
+
+from ogc_ref import train as T
+from ogc_ref.data import open_dataset
+
+# A deliberately small network and cloud so a few steps take seconds on 2 cores.
+SMALL = dict(
+    segnet="lite",
+    segnet_overrides={"sa_nsample": [[8, 16], [16]], "embed_dim": 32, "n_head": 2},
+    n_points=64,
+    batch_size=2,
+    lr=3e-3,
+    start_steps=[0, 4, 0],
+    val_batch_size=8,
+)
+
+
+@pytest.fixture(scope="module")
+def ds():
+    return open_dataset("sapien_tiny")
+
+
+@pytest.fixture(scope="module")
+def data(ds):
+    tr = T.stack_pairs(list(ds.pairs("train", flow="gt", max_objects=2)), 64)
+    va = T.stack_pairs(list(ds.pairs("val", flow="gt", max_objects=1)), 64)
+    return tr, va
+
+
+def _cfg(**kw):
+    d = dict(SMALL)
+    d.update(kw)
+    return T.TrainConfig(**d)
+
+
+def test_short_run_losses_fall_and_finite(data, tmp_path):
+    tr, va = data
+    cfg = _cfg(epochs=4, aug_transform_epoch=3, seed=1)
+    res = T.train_model(tr, va, cfg, out_dir=tmp_path, show_progress=False)
+    h = res.history
+    assert len(h) == 4 and res.skipped_steps == 0
+    assert h[-2]["train_dynamic"] < h[0]["train_dynamic"]  # the dynamic loss falls before invariance
+    assert h[-1]["invariance"] and not h[0]["invariance"] and "train_invariance" in h[-1]
+    assert all(np.isfinite(e["train_loss"]) and np.isfinite(e["val_loss"]) for e in h)
+    m = T.segment(res.params, res.net_cfg, tr[0][:3, 0].copy(), n_points=0)
+    assert m.shape == (3, 64, 8) and np.all(np.isfinite(m))
+    np.testing.assert_allclose(m.sum(-1), 1.0, atol=1e-5)
+    # checkpoints: best by validation loss, reloadable with the config
+    assert (tmp_path / "best.npz").exists() and (tmp_path / "current.json").exists()
+    params, cfg2, opt, st = T.load_checkpoint(tmp_path / "current.npz")
+    assert T.config_to_dict(cfg2) == T.config_to_dict(cfg) and st["epoch"] == 4 and opt["step"] == st["it"]
+    best = int(np.argmin([e["val_loss"] for e in h[2:]])) + 2  # best resets when invariance starts
+    assert T.load_checkpoint(tmp_path / "best.npz")[3]["epoch"] == best + 1
+
+
+def test_resume_equals_uninterrupted(data, tmp_path):
+    tr, va = data
+    cfg = _cfg(epochs=3, aug_transform_epoch=1, seed=3)
+    full = T.train_model(tr, va, cfg, out_dir=tmp_path / "a", show_progress=False)
+    part = T.train_model(
+        tr,
+        va,
+        T.TrainConfig(**{**T.config_to_dict(cfg), "epochs": 3}),
+        out_dir=tmp_path / "b",
+        show_progress=False,
+        on_epoch=_stop_after(2),
+    )
+    assert part is None or len(part.history) <= 3
+    res = T.train_model(tr, va, cfg, out_dir=tmp_path / "b", resume=True, show_progress=False)
+    for k in full.params:
+        np.testing.assert_array_equal(full.params[k], res.params[k])
+    assert [e["train_loss"] for e in full.history] == [e["train_loss"] for e in res.history]
+    with pytest.raises(ValueError, match="different config"):
+        T.train_model(
+            tr, va, _cfg(epochs=3, seed=4), out_dir=tmp_path / "b", resume=True, show_progress=False
+        )
+
+
+class _Interrupt(Exception):
+    pass
+
+
+def _stop_after(n):
+    def cb(rec, params):
+        if rec["epoch"] == n + 1:
+            raise _Interrupt
+
+    return cb
+
+
+@pytest.fixture(autouse=True)
+def _swallow_interrupt(monkeypatch):
+    orig = T.train_model
+
+    def wrapped(*a, **kw):
+        try:
+            return orig(*a, **kw)
+        except _Interrupt:
+            return None
+
+    monkeypatch.setattr(T, "train_model", wrapped)
+
+
+def test_determinism_same_seed(data):
+    tr, va = data
+    a = T.train_model(tr, va, _cfg(epochs=1, seed=5), show_progress=False)
+    b = T.train_model(tr, va, _cfg(epochs=1, seed=5), show_progress=False)
+    c = T.train_model(tr, va, _cfg(epochs=1, seed=6), show_progress=False)
+    for k in a.params:
+        np.testing.assert_array_equal(a.params[k], b.params[k])
+    assert any(not np.array_equal(a.params[k], c.params[k]) for k in a.params)
+
+
+def test_non_finite_step_is_skipped(data, monkeypatch):
+    tr, va = data
+    orig = T._objective
+    calls = {"n": 0}
+
+    def poisoned(params, batch, it, net_cfg, cfg, step_w, terms_out):
+        loss = orig(params, batch, it, net_cfg, cfg, step_w, terms_out)
+        if step_w:
+            calls["n"] += 1
+            if calls["n"] == 2:
+                return loss * np.nan
+        return loss
+
+    monkeypatch.setattr(T, "_objective", poisoned)
+    res = T.train_model(tr, None, _cfg(epochs=1, seed=2), show_progress=False)
+    assert res.skipped_steps == 1 and res.history[0]["skipped"] == 1
+    assert all(np.all(np.isfinite(v)) for v in res.params.values())
+
+
+def test_supervised_objective_learns(data):
+    tr, va = data
+    cfg = _cfg(objective="sup", weights=[2.0, 0.0], epochs=3, seed=0, lr=5e-3)
+    res = T.train_model(tr, va, cfg, show_progress=False)
+    assert res.history[-1]["train_loss"] < res.history[0]["train_loss"]
+
+
+def test_run_ogc_two_rounds_writes_refined_flow(ds, tmp_path):
+    cfg = T.ExperimentConfig(train=_cfg(epochs=1, seed=0), rounds=2, flow="gt+noise:0.01")
+    test = list(ds.frames("test", max_objects=1))
+    rounds = T.run_ogc(
+        ds,
+        cfg,
+        tmp_path / "run",
+        flow=cfg.flow,
+        flow_root=tmp_path / "fp",
+        max_objects=1,
+        show_progress=False,
+        test_frames=test,
+        icp_splits=("train", "val"),
+    )
+    assert [r["round"] for r in rounds] == [1, 2]
+    assert not rounds[0]["invariance"] and rounds[1]["invariance"]
+    assert rounds[1]["train_flow"] == "flowstep3d_R1"
+    assert (tmp_path / "fp" / "flowstep3d_R1.json").is_file()
+    assert json.loads((tmp_path / "fp" / "flowstep3d_R1.json").read_text())["view_sel"][1] == [1, 0]
+    q = rounds[0]["icp"]["train"]
+    assert set(q) == {"before", "after"} and np.isfinite(q["after"]["EPE3D"])
+    assert 0 <= rounds[1]["OGC"]["F1"] <= 100
+    assert not (ds.root / "flow_preds" / "flowstep3d_R1").exists()  # never inside the bundled data

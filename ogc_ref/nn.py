@@ -232,7 +232,7 @@ def _lgn_stats(x, W, groups, eps):
     G = _pdot(x, x)  # (B, Cin, Cin)
     W64 = onp.asarray(W, dtype=onp.float64)
     s1 = sx @ W64.T  # (B, C): sum_p z
-    s2 = onp.einsum("bij,cj,ci->bc", G, W64, W64)  # (B, C): sum_p z^2
+    s2 = ((W64[None] @ G) * W64[None]).sum(axis=2)  # (B, C): sum_p z^2 = diag(W G W^T)
     mu = s1.reshape(B, groups, cg).sum(axis=2) / n
     var = onp.maximum(s2.reshape(B, groups, cg).sum(axis=2) / n - mu * mu, 0.0)
     rstd = 1.0 / onp.sqrt(var + eps)
@@ -295,7 +295,7 @@ def _linear_group_norm_vjp(argnums, ans, args, kwargs):
         for a in argnums:
             if a == 0:
                 KA = (A[:, :, None] * W64[None]).astype(dt)  # (B, C, Cin)
-                M = onp.einsum("ci,bc,cj->bij", W64, coef, W64).astype(dt)  # (B, Cin, Cin)
+                M = ((W64.T[None] * coef[:, None, :]) @ W64).astype(dt)  # (B, Cin, Cin) W^T diag(coef) W
                 gx = onp.matmul(gu, KA)
                 gx += onp.matmul(x, M)
                 gx += (k @ W64).astype(dt)[:, None, :]

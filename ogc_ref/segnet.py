@@ -17,12 +17,14 @@ Where the code and the paper differ, this follows the code:
   decoder layer is pre-LayerNorm cross-attention -> self-attention -> MLP, each with a residual;
 * mask = softmax_K(<normalize(point_emb), normalize(object_emb)> / 0.05).
 
-Computation order differs from the official code in two exact-arithmetic-neutral ways, for
-speed: the first 1x1 conv of each SA branch is applied to the N input points before grouping
-(W @ [x_j - c, f_j] = (W_x x + W_f f)_j - W_x c), and the first conv of each FP layer before
-the three-point interpolation (interpolation is linear). Both avoid materialising the grouped
-(B, M, S, 3 + C) tensor. The last SA conv's ReLU is applied after the max over neighbours
-(ReLU is monotone, so values and gradients are the same).
+Computation order differs from the official code in exact-arithmetic-neutral ways, for
+speed: when an SA branch has many input channels (3 + C > 16) its first 1x1 conv is applied
+to the N input points before grouping (W [x_j - c, f_j] = (W_x x + W_f f)_j - W_x c), so the
+grouped (B, M, S, 3 + C) tensor is never built; narrow inputs (level 0: xyz + xyz) are grouped
+with `ops.query_and_group` and go through the fused conv+GroupNorm (`nn.linear_group_norm`).
+The first conv of each FP layer runs before the three-point interpolation (which is linear).
+The last SA conv's ReLU is applied after the max over neighbours (ReLU is monotone, so values
+and gradients are the same).
 """
 
 from __future__ import annotations
@@ -272,6 +274,11 @@ def _gn(params, prefix):
     return params[f"{prefix}.normlayer.gn.weight"], params[f"{prefix}.normlayer.gn.bias"]
 
 
+# SA branches whose input has at most this many channels (3 + C) are grouped first and then
+# convolved (cheap: the grouped tensor is small); wider inputs are convolved per point first.
+_GROUPED_MAX_CIN = 16
+
+
 def _set_abstraction(params, cfg, i, xyz, feats, npoint, inter):
     """One SA level (MSG): FPS centres, per branch kNN-in-radius grouping, shared MLP, max.
 
@@ -283,25 +290,33 @@ def _set_abstraction(params, cfg, i, xyz, feats, npoint, inter):
     outs = []
     for j, widths in enumerate(cfg.sa_mlps[i]):
         r, ns = cfg.sa_radii[i][j], cfg.sa_nsample[i][j]
-        idx = ops.knn_within_radius(ns, r, getval(new_xyz), getval(xyz))  # (B, M, S)
-        if inter is not None:
-            inter[f"SA_modules.{i}/group_idx.{j}"] = idx
-        # first layer on the N points, then grouped: W [x_j - c, f_j] = (Wx x + Wf f)_j - Wx c
         w0 = _w2(params, f"{_sa_name(i, j, 0)}.conv.weight")
-        wx, wf = w0[:, :3], w0[:, 3:]
-        per_point = nn.linear(xyz, wx) + nn.linear(feats, wf)  # (B, N, C1)
-        h = ops.gather(per_point, idx) - nn.linear(new_xyz, wx)[:, :, None, :]  # (B, M, S, C1)
-        M, S = idx.shape[1], idx.shape[2]
-        h = anp.reshape(h, (B, M * S, w0.shape[0]))
+        cin, c1 = w0.shape[1], w0.shape[0]
+        M, S = npoint, ns
+        if cin <= _GROUPED_MAX_CIN:
+            # few input channels: group them (official QueryAndGroup), then the fused conv+GN
+            grouped = ops.query_and_group(r, ns, xyz, new_xyz, feats)  # (B, M, S, 3 + C)
+            g0, b0 = _gn(params, _sa_name(i, j, 0))
+            h = nn.linear_group_norm(anp.reshape(grouped, (B, M * S, cin)), w0, g0, b0,
+                                     groups=cfg.gn_groups, relu=len(widths) > 1)
+            if inter is not None:
+                idx = ops.knn_within_radius(ns, r, getval(new_xyz), getval(xyz))
+                inter[f"SA_modules.{i}/group_idx.{j}"] = idx
+        else:
+            # many: first conv on the N points, then grouped: W [x_j - c, f_j] = (Wx x + Wf f)_j - Wx c
+            idx = ops.knn_within_radius(ns, r, getval(new_xyz), getval(xyz))  # (B, M, S)
+            if inter is not None:
+                inter[f"SA_modules.{i}/group_idx.{j}"] = idx
+            wx, wf = w0[:, :3], w0[:, 3:]
+            per_point = nn.linear(xyz, wx) + nn.linear(feats, wf)  # (B, N, C1)
+            h = ops.gather(per_point, idx) - nn.linear(new_xyz, wx)[:, :, None, :]  # (B, M, S, C1)
+            h = nn.group_norm(anp.reshape(h, (B, M * S, c1)), *_gn(params, _sa_name(i, j, 0)),
+                              groups=cfg.gn_groups, relu=len(widths) > 1)
         n_layer = len(widths)
-        for k in range(n_layer):
+        for k in range(1, n_layer):
             name = _sa_name(i, j, k)
-            g, b = _gn(params, name)
-            if k == 0:
-                h = nn.group_norm(h, g, b, groups=cfg.gn_groups, relu=True)
-            else:
-                w = _w2(params, f"{name}.conv.weight")
-                h = nn.linear_group_norm(h, w, g, b, groups=cfg.gn_groups, relu=k < n_layer - 1)
+            w = _w2(params, f"{name}.conv.weight")
+            h = nn.linear_group_norm(h, w, *_gn(params, name), groups=cfg.gn_groups, relu=k < n_layer - 1)
         h = nn.max_pool(anp.reshape(h, (B * M, S, widths[-1])))  # (B*M, C)
         outs.append(anp.reshape(nn.relu(h), (B, M, widths[-1])))
     new_feats = outs[0] if len(outs) == 1 else anp.concatenate(outs, axis=2)

@@ -1,0 +1,90 @@
+"""`ogc-ref demo`: results.json schema on a miniature run; the full demo (slow) checks the bars."""
+
+import json
+import os
+
+import pytest
+
+from ogc_ref.cli import main
+
+METHODS = ["OGC", "OGC_sup", "WardLinkage", "DBSCAN", "TrajAffn", "SSC"]
+METRICS = ["AP", "PQ", "F1", "Pre", "Rec", "mIoU", "RI"]
+FLOW = ["EPE3D", "AccS", "AccR", "Outlier"]
+
+MINI = [
+    "--max-objects",
+    "1",
+    "--epochs",
+    "1",
+    "--flow",
+    "gt+noise:0.01",
+    "--quiet",
+    "--set",
+    "train.n_points=64",
+    "--set",
+    "sup.n_points=64",
+    "--set",
+    'train.segnet_overrides={"sa_nsample": [[8, 16], [16]], "embed_dim": 32, "n_head": 2}',
+    "--set",
+    'sup.segnet_overrides={"sa_nsample": [[8, 16], [16]], "embed_dim": 32, "n_head": 2}',
+]
+
+
+def _check_schema(r, n_rounds):
+    assert r["split"] == "test" and isinstance(r["dataset"], str) and r["seconds"] > 0
+    assert set(r["methods"]) == set(METHODS)
+    for m in METHODS:
+        assert set(METRICS) <= set(r["methods"][m])
+        assert all(0.0 <= r["methods"][m][k] <= 100.0 for k in METRICS)
+    assert set(r["flow"]) == {"zero", "estimated"}
+    for f in r["flow"].values():
+        assert set(FLOW) <= set(f)
+    assert len(r["rounds"]) == n_rounds
+    for rd in r["rounds"]:
+        assert set(FLOW) <= set(rd["flow"]) and set(METRICS) <= set(rd["OGC"])
+    assert r["rounds"][-1]["OGC"] == r["methods"]["OGC"]
+    assert {"flow", "ogc_round1", "ogc_sup", "baselines"} <= set(r["stage_seconds"])
+
+
+def _strip_times(r):
+    r = json.loads(json.dumps(r))
+    r.pop("seconds")
+    r.pop("stage_seconds")
+    return r
+
+
+def test_demo_miniature_schema_and_determinism(tmp_path):
+    assert main(["demo", "--out", str(tmp_path / "a"), *MINI]) == 0
+    r = json.loads((tmp_path / "a" / "results.json").read_text())
+    _check_schema(r, 2)
+    md = (tmp_path / "a" / "results.md").read_text()
+    assert (
+        md.startswith("**Note") and "| OGC |" in md and "round 2" in md
+    )  # not the estimated flow: said first
+    for f in ("segmentation.png", "training.png", r["checkpoint"]):
+        assert (tmp_path / "a" / f).is_file()
+    assert main(["demo", "--out", str(tmp_path / "b"), *MINI, "--no-baselines", "--no-sup"]) == 0
+    rb = json.loads((tmp_path / "b" / "results.json").read_text())
+    assert rb["rounds"] == r["rounds"]  # same seed, same numbers
+
+
+def test_demo_help_mentions_defaults(capsys):
+    with pytest.raises(SystemExit):
+        main(["demo", "--help"])
+    out = capsys.readouterr().out
+    assert "--out" in out and "--max-objects" in out and "--no-invariance" in out
+
+
+@pytest.mark.slow
+def test_full_demo_meets_the_bars(tmp_path):
+    """The issue's bars: OGC F1 >= best classical + 15, >= OGC_sup - 15, round 2 >= round 1, repeatable."""
+    assert main(["demo", "--out", str(tmp_path / "d")]) == 0
+    r = json.loads((tmp_path / "d" / "results.json").read_text())
+    _check_schema(r, 2)
+    m = r["methods"]
+    best_classical = max(m[k]["F1"] for k in ("WardLinkage", "DBSCAN", "TrajAffn", "SSC"))
+    assert m["OGC"]["F1"] >= best_classical + 15
+    assert m["OGC"]["F1"] >= m["OGC_sup"]["F1"] - 15
+    assert r["rounds"][1]["OGC"]["F1"] >= r["rounds"][0]["OGC"]["F1"]
+    if os.environ.get("OGC_REF_TIME_BAR"):
+        assert r["seconds"] <= 600

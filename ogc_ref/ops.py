@@ -83,11 +83,19 @@ def _row_blocks(n: int, m: int):
 def _smallest_k(d, k: int):
     """The k smallest entries of each row of d (n, m), ascending, ties in ascending index order.
 
-    Returns (d2 (n, kk), idx (n, kk)) with kk = min(k, m). argpartition may split a run of equal
-    values at the k-th position arbitrarily; such rows are detected and redone with a stable sort.
+    Returns (d2 (n, kk), idx (n, kk)) with kk = min(k, m). float32: one partition of unique
+    (value, index) keys. float64: argpartition may split a run of equal values at the k-th
+    position arbitrarily; such rows are detected and redone with a stable sort.
     """
     n, m = d.shape
     kk = min(k, m)
+    if d.dtype == onp.float32 and kk < m:
+        # d >= 0, so its bits order like its value: partition unique int64 keys (bits << 32 | index),
+        # which settles ties by index with no repair pass
+        key = (d.view(onp.int32).astype(onp.int64) << 32) | onp.arange(m, dtype=onp.int64)
+        key = onp.partition(key, kk - 1, axis=1)[:, :kk]
+        key.sort(axis=1)
+        return (key >> 32).astype(onp.int32).view(onp.float32), key & 0xFFFFFFFF
     if kk == m:
         idx = onp.argsort(d, axis=1, kind="stable")[:, :kk]
         return onp.take_along_axis(d, idx, axis=1), idx

@@ -141,15 +141,16 @@ def test_fps_float64_and_large_n_thread_cap():
 # ----------------------------------------------------------------------------------------------
 # kNN, three-NN, knn_within_radius
 # ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("dtype", [F32, np.float64])
 @pytest.mark.parametrize("kind", ["random", "lattice", "dup"])
 @pytest.mark.parametrize("method", ["auto", "brute", "tree"])
 @pytest.mark.parametrize("k", [1, 3, 8, 20])
-def test_knn_matches_insertion_reference(kind, method, k):
+def test_knn_matches_insertion_reference(kind, method, k, dtype):
     rng = np.random.default_rng(k)
-    known = _clouds(rng, 2, 90, kind)
-    unknown = np.concatenate([known[:, :20], _clouds(rng, 2, 20, kind)], axis=1)
+    known = _clouds(rng, 2, 90, kind, dtype)
+    unknown = np.concatenate([known[:, :20], _clouds(rng, 2, 20, kind, dtype)], axis=1)
     dist, idx = ops.knn(k, unknown, known, method=method)
-    assert dist.dtype == F32 and idx.dtype == np.int64 and dist.shape == (2, 40, k)
+    assert dist.dtype == dtype and idx.dtype == np.int64 and dist.shape == (2, 40, k)
     for b in range(2):
         rd, ri = knn_ref(k, unknown[b], known[b])
         np.testing.assert_array_equal(idx[b], ri)
@@ -212,13 +213,14 @@ def test_knn_within_radius_replaces_far_by_nearest():
 # ----------------------------------------------------------------------------------------------
 # ball query
 # ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("dtype", [F32, np.float64])
 @pytest.mark.parametrize("kind", ["random", "lattice", "dup"])
 @pytest.mark.parametrize("method", ["auto", "brute", "scan", "tree"])
 @pytest.mark.parametrize("radius,nsample", [(0.125, 4), (0.25, 16), (0.6, 8), (0.3, 200)])
-def test_ball_query_matches_scan_reference(kind, method, radius, nsample):
+def test_ball_query_matches_scan_reference(kind, method, radius, nsample, dtype):
     rng = np.random.default_rng(int(radius * 100) + nsample)
-    xyz = _clouds(rng, 2, 120, kind)
-    centres = np.concatenate([xyz[:, :10], rng.random((2, 10, 3)).astype(F32) * 3 - 1], axis=1)
+    xyz = _clouds(rng, 2, 120, kind, dtype)
+    centres = np.concatenate([xyz[:, :10], (rng.random((2, 10, 3)) * 3 - 1).astype(dtype)], axis=1)
     idx = ops.ball_query(radius, nsample, xyz, centres, method=method)
     assert idx.dtype == np.int64 and idx.shape == (2, 20, nsample)
     for b in range(2):

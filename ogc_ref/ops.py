@@ -180,27 +180,19 @@ def furthest_point_sample(xyz, npoint: int):
     perm = _fps_priority(n)
     # Coordinates in priority order: np.argmax's "first maximum" then equals the kernel's winner.
     xp = onp.ascontiguousarray(x[:, perm, :].transpose(2, 0, 1))  # (3, B, N)
-    cx, cy, cz = xp[0], xp[1], xp[2]
     temp = onp.full((b, n), 1e10, dtype=dt)
+    diff = onp.empty((3, b, n), dtype=dt)
     d = onp.empty((b, n), dtype=dt)
-    t = onp.empty((b, n), dtype=dt)
     rows = onp.arange(b)
     pos0 = int(onp.nonzero(perm == 0)[0][0])
     pos = onp.full(b, pos0, dtype=onp.int64)
     sel_pos = onp.empty((b, npoint), dtype=onp.int64)
     sel_pos[:, 0] = pos0
     for j in range(1, npoint):
-        x0 = cx[rows, pos][:, None]
-        y0 = cy[rows, pos][:, None]
-        z0 = cz[rows, pos][:, None]
-        onp.subtract(cx, x0, out=d)
-        onp.multiply(d, d, out=d)
-        onp.subtract(cy, y0, out=t)
-        onp.multiply(t, t, out=t)
-        onp.add(d, t, out=d)
-        onp.subtract(cz, z0, out=t)
-        onp.multiply(t, t, out=t)
-        onp.add(d, t, out=d)
+        onp.subtract(xp, xp[:, rows, pos][:, :, None], out=diff)
+        onp.multiply(diff, diff, out=diff)
+        onp.add(diff[0], diff[1], out=d)  # ((dx^2 + dy^2) + dz^2), the kernel's order
+        onp.add(d, diff[2], out=d)
         onp.minimum(temp, d, out=temp)
         pos = onp.argmax(temp, axis=1)
         sel_pos[:, j] = pos

@@ -130,23 +130,29 @@ def _paper_sapien() -> ExperimentConfig:
 
 
 def _tiny() -> ExperimentConfig:
-    """The CPU demo: measured on tiny_data/sapien_tiny (docs/train.md has the measurements)."""
+    """The CPU demo on tiny_data/sapien_tiny (measurements in docs/train.md).
+
+    The `lite` network on 128-point furthest-point subsamples (masks interpolated back to all
+    points), batches of 4 pairs (more updates per CPU second than the official 32), lr 1e-3 as in
+    the paper with a x0.7 decay every 1000 samples, the smoothness loss after 200 samples, and
+    in the last round two augmented views + the invariance loss for the last 2 of 6 epochs.
+    """
     tr = TrainConfig(
         segnet="lite",
         n_slot=8,
         seed=0,
-        epochs=12,
-        batch_size=8,
-        lr=3e-3,
-        decay_step=4000,
+        epochs=6,
+        batch_size=4,
+        lr=1e-3,
+        decay_step=1000,
         lr_clip=1e-5,
         start_steps=[0, 200, 0],
-        aug_transform_epoch=8,
-        n_points=256,
+        aug_transform_epoch=4,
+        n_points=128,
         val_batch_size=32,
     )
-    sup = dataclasses.replace(tr, objective="sup", weights=[2.0, 0.0], epochs=12)
-    return ExperimentConfig(train=tr, sup=sup, rounds=2)
+    sup = dataclasses.replace(tr, objective="sup", weights=[2.0, 0.0])
+    return ExperimentConfig(train=tr, sup=sup, rounds=2, flow_preset="fast")
 
 
 PRESETS = {"paper-sapien": _paper_sapien, "tiny": _tiny}

@@ -647,7 +647,8 @@ def query_and_group(radius: float, nsample: int, xyz, new_xyz, features=None):
     radius: > 0.  nsample: neighbours per centre.  xyz: (B, N, 3).  new_xyz: (B, M, 3) centres.
     features: (B, N, C) or None.
     Returns (B, M, nsample, 3 + C) (or (B, M, nsample, 3) without features): the relative
-    coordinates ``xyz[idx] - new_xyz`` first, then ``features[idx]``.
+    coordinates ``xyz[idx] - new_xyz`` first, then ``features[idx]``. The official module also
+    returns ``grouped_xyz`` separately; here that is ``out[..., :3]``.
 
     Surprising but official: it does NOT use `ball_query`. The neighbours are
     ``knn(nsample, new_xyz, xyz)``, and every neighbour whose Euclidean distance is > radius

@@ -120,6 +120,14 @@ class ExperimentConfig:
     flow: str = "estimated"  # training flow: "estimated" | "gt" | "gt+noise:STD" | "zero" | flow_preds name
     flow_preset: str = "default"  # ogc_ref.flow preset of the scene-flow estimator ("default", "fast")
     flow_name: str = "flowstep3d"  # name of the estimated flow predictions; refinements add "_R{r}"
+    baseline_candidates: dict = field(
+        default_factory=lambda: {
+            "ward_linkage": [2, 3, 4, 5, 6, 8],
+            "dbscan": [0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2],
+            "traj_affinity": [2, 3, 4, 5, 6, 8],
+            "ssc": [2, 3, 4, 5, 6, 8],
+        }
+    )  # values of each baseline's free parameter tried on the validation split (n_clusters / eps)
     icp_view_sels: list = field(
         default_factory=lambda: [[0, 1], [1, 0], [1, 2], [2, 1], [2, 3], [3, 2]]
     )  # pairs whose flow OA-ICP refines (official oa_icp.py)

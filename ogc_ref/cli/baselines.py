@@ -11,13 +11,6 @@ from .train import add_data_args, log, open_data, prepare_flow, read_ids
 
 # Paper names -> ogc_ref.baselines names, in the order of the paper's Table 1.
 METHODS = {"WardLinkage": "ward_linkage", "DBSCAN": "dbscan", "SSC": "ssc", "TrajAffn": "traj_affinity"}
-# Candidate values of each method's free parameter, tried on the validation split.
-CANDIDATES = {
-    "ward_linkage": [2, 3, 4, 5, 6, 8],
-    "dbscan": [0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2],
-    "traj_affinity": [2, 3, 4, 5, 6, 8],
-    "ssc": [2, 3, 4, 5, 6, 8],
-}
 
 
 def _frames_with_flow(ds, split, spec, flow_root, sel):
@@ -26,7 +19,16 @@ def _frames_with_flow(ds, split, spec, flow_root, sel):
 
 
 def run_baselines(
-    ds, spec, flow_root, *, max_objects=None, ids=None, methods=None, show_progress=True, val_max_frames=None
+    ds,
+    spec,
+    flow_root,
+    *,
+    max_objects=None,
+    ids=None,
+    methods=None,
+    show_progress=True,
+    val_max_frames=None,
+    candidates=None,
 ):
     """{paper name: {"param": {name: value}, "selection": [[value, F1 on val], ...], "test": metrics %,
     "seconds": s}} for the four baselines. The motion baselines get the flow `spec` (the estimated
@@ -47,7 +49,7 @@ def run_baselines(
             continue
         t0 = time.perf_counter()
         bar = Progress(None, f"baseline {name}", enabled=show_progress)
-        cands = CANDIDATES[m]
+        cands = (candidates or T.ExperimentConfig().baseline_candidates)[m]
         if val:
             best, table = B.select_params(m, val, cands)
         else:

@@ -141,7 +141,15 @@ def run(args) -> int:
         from .baselines import run_baselines
 
         t0 = time.perf_counter()
-        base = run_baselines(ds, spec, flow_root, max_objects=args.max_objects, ids=ids, show_progress=show)
+        base = run_baselines(
+            ds,
+            spec,
+            flow_root,
+            max_objects=args.max_objects,
+            ids=ids,
+            show_progress=show,
+            candidates=cfg.baseline_candidates,
+        )
         for name, b in base.items():
             methods[name] = b["test"]
         stages["baselines"] = time.perf_counter() - t0

@@ -156,18 +156,30 @@ def prepare_flow(
     if cfg.flow != "estimated":
         return cfg.flow, flow_root, None, 0.0
     name = cfg.flow_name
-    for root in (flow_root, ds.root / "flow_preds"):
-        if (Path(root) / f"{name}.json").is_file():
-            log(f"flow: using existing {name!r} predictions in {root}")
-            return name, Path(root), None, 0.0
+    splits = splits or ("train", "val", "test")
+
+    def complete(root, split):
+        sel = T.subset(ds, split, max_objects, ids)
+        names = ds.names(split, **sel)
+        return (Path(root) / f"{name}.json").is_file() and all(
+            ds.flow_pred_path(name, n, root).is_file() for n in names
+        )
+
+    own = ds.root / "flow_preds"
+    if all(complete(own, s) for s in splits) and Path(flow_root) != own:
+        log(f"flow: using the dataset's own {name!r} predictions in {own}")
+        return name, own, None, 0.0
     from ogc_ref import flow as F
 
     t0 = time.perf_counter()
     metrics = {}
     flow_cfg = flow_cfg or {"preset": cfg.flow_preset}
-    for split in splits or ("train", "val", "test"):
+    for split in splits:
         sel = T.subset(ds, split, max_objects, ids)
         if not ds.names(split, **sel):
+            continue
+        if complete(flow_root, split):
+            log(f"flow: reusing {name!r} predictions of the {split} split in {flow_root}")
             continue
         log(f"flow: estimating scene flow for the {split} split (no labels used)")
         metrics[split] = F.estimate_dataset(

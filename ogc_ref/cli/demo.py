@@ -12,7 +12,16 @@ import json
 import time
 from pathlib import Path
 
-from .train import add_config_args, add_data_args, build_config, log, open_data, prepare_flow, read_ids
+from .train import (
+    add_config_args,
+    add_data_args,
+    blas_threads,
+    build_config,
+    log,
+    open_data,
+    prepare_flow,
+    read_ids,
+)
 
 METRICS = ("AP", "PQ", "F1", "Pre", "Rec", "mIoU", "RI")
 FLOW_METRICS = ("EPE3D", "AccS", "AccR", "Outlier")
@@ -57,6 +66,11 @@ def _pct(m):
 
 
 def run(args) -> int:
+    with blas_threads():
+        return _run(args)
+
+
+def _run(args) -> int:
     from ogc_ref import train as T
 
     cfg = build_config(args)

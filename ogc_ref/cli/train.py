@@ -139,6 +139,19 @@ def open_data(args):
     return open_dataset(resolve_data(args.data), allow_pickle=args.allow_pickle)
 
 
+def blas_threads():
+    """Limit BLAS threads for the training-side commands (env OGC_REF_BLAS_THREADS, default 1).
+
+    Measured on the 2-core machine: a lite-network training step costs 0.66 s CPU with one OpenBLAS
+    thread and 1.48 s CPU (4.4 s wall under load) with two, because the many small and very tall
+    matmuls of the network do not parallelise; one thread per process is faster."""
+    import os
+
+    from threadpoolctl import threadpool_limits
+
+    return threadpool_limits(int(os.environ.get("OGC_REF_BLAS_THREADS", "1")))
+
+
 def log(msg):
     print(msg, file=sys.stderr, flush=True)
 
@@ -222,6 +235,11 @@ def add_parser(sub):
 
 
 def run(args) -> int:
+    with blas_threads():
+        return _run(args)
+
+
+def _run(args) -> int:
     import time
 
     from ogc_ref import train as T

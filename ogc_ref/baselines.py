@@ -205,7 +205,7 @@ def traj_affinity(pc, flow, n_clusters, **kw):
     return cluster_affinity(aff, n_clusters)
 
 
-def ssc_affinity_matrix(pc, flow, alpha=1e-3, n_neighbors=96, motion_weight=10.0):
+def ssc_affinity_matrix(pc, flow, alpha=1e-2, n_neighbors=96, motion_weight=10.0):
     """SSC affinity: sparse subspace clustering of point trajectories (Elhamifar & Vidal 2013,
     applied to 3D motion segmentation as in Nunes et al. 2018).
 
@@ -261,7 +261,7 @@ def ssc(pc, flow, n_clusters, **kw):
     """SSC baseline: spectral clustering of `ssc_affinity_matrix(pc, flow, **kw)`.
 
     pc: (N, 3) float.  flow: (N, 3) or (T, N, 3).  n_clusters: int.
-    kw: alpha=1e-3, n_neighbors=96, motion_weight=10 (see `ssc_affinity_matrix`).
+    kw: alpha=1e-2, n_neighbors=96, motion_weight=10 (see `ssc_affinity_matrix`).
     Returns labels (N,) int64 by size.
     """
     aff = ssc_affinity_matrix(pc, flow, **kw)

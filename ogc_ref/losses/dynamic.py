@@ -58,7 +58,8 @@ def dynamic_loss(pc, mask, flow, *, loss_norm=2, detach=True):
         through the Kabsch fit as well (the paper's formulation, not used by the official code).
     Returns a scalar: mean over (B, N) of || sum_k m_nk (R_k p_n + t_k) - (p_n + f_n) ||_p.
 
-    Paper vs code: eq. 1 is written without the detach; the official code detaches.
+    Paper vs code: eq. 1 is written without the detach and as (1/N) ||.||_2 of the whole
+    residual; the official code detaches and takes the per-point norm, then the mean over (B, N).
     """
     _check(pc, mask, flow)
     loss_norm = check_norm("loss_norm", loss_norm)

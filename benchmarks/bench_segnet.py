@@ -43,29 +43,36 @@ def _cloud(rng, B, N):
     return np.stack(pcs).astype(np.float32)
 
 
-def _median_time(fn, repeat):
+def _median_time(fn, repeat, cpu=None):
+    """Median wall time of `repeat` calls; CPU times (all threads) appended to `cpu`."""
     ts = []
     for _ in range(repeat):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
+        if cpu is not None:
+            cpu.append(time.process_time() - c0)
     return statistics.median(ts)
 
 
 def _matmul_shapes(params, pc, cfg):
-    """(rows, Cin, Cout) of every nn.linear call of one forward."""
+    """(rows, Cin, Cout) of every 1x1 conv / linear matmul of one forward."""
     shapes = []
-    orig = nn.linear
+    orig, orig_gn = nn.linear, nn.linear_group_norm
 
     def spy(x, W, b=None):
         shapes.append((int(np.prod(x.shape[:-1])), x.shape[-1], W.shape[0]))
         return orig(x, W, b)
 
-    nn.linear = spy
+    def spy_gn(x, W, *args, **kwargs):
+        shapes.append((int(np.prod(x.shape[:-1])), x.shape[-1], W.shape[0]))
+        return orig_gn(x, W, *args, **kwargs)
+
+    nn.linear, nn.linear_group_norm = spy, spy_gn
     try:
         segnet.apply(params, pc, cfg)
     finally:
-        nn.linear = orig
+        nn.linear, nn.linear_group_norm = orig, orig_gn
     return shapes
 
 
@@ -153,26 +160,31 @@ def bench(cfg_name, B, N, repeat, use_official, rng):
         with torch.no_grad():
             dev = float(np.abs(net(pct, pct).numpy() - ours_fwd()).max())
     t = {"ours_f": [], "ours_fb": [], "off_f": [], "off_fb": []}
+    c = {k: [] for k in t}
+    fns = {"ours_f": ours_fwd, "ours_fb": ours_bwd}
+    if off is not None:
+        fns.update(off_f=off_fwd, off_fb=off_bwd)
     for _ in range(repeat):  # alternate the implementations
-        t["ours_f"].append(_median_time(ours_fwd, 1))
-        t["ours_fb"].append(_median_time(ours_bwd, 1))
-        if off is not None:
-            t["off_f"].append(_median_time(off_fwd, 1))
-            t["off_fb"].append(_median_time(off_bwd, 1))
+        for k, fn in fns.items():
+            t[k].append(_median_time(fn, 1, c[k]))
     med = {k: statistics.median(v) if v else float("nan") for k, v in t.items()}
+    cpu = {k: statistics.median(v) if v else float("nan") for k, v in c.items()}
     ff, ffb = _median_time(floor_f, repeat), _median_time(floor_fb, repeat)
     tracemalloc.start()
     ours_bwd()
     peak = tracemalloc.get_traced_memory()[1] / 2**20
     tracemalloc.stop()
     print(f"\n{cfg_name}: B={B}, N={N}, {sum(v.size for v in params.values())} parameters")
-    print(f"  {'':28s} {'forward':>10s} {'fwd+bwd':>10s}")
-    print(f"  {'ogc_ref (autograd)':28s} {med['ours_f']:10.3f} {med['ours_fb']:10.3f}  s/batch")
-    print(f"  {'NumPy matmul floor':28s} {ff:10.3f} {ffb:10.3f}  s/batch")
+    print(f"  {'':28s} {'forward':>10s} {'fwd+bwd':>10s}   {'cpu fwd':>8s} {'cpu f+b':>8s}")
+    print(f"  {'ogc_ref (autograd)':28s} {med['ours_f']:10.3f} {med['ours_fb']:10.3f}   "
+          f"{cpu['ours_f']:8.3f} {cpu['ours_fb']:8.3f}  s/batch (wall, then CPU of all threads)")
+    print(f"  {'NumPy matmul floor':28s} {ff:10.3f} {ffb:10.3f}")
     if off is not None:
-        print(f"  {'official torch CPU':28s} {med['off_f']:10.3f} {med['off_fb']:10.3f}  s/batch")
+        print(f"  {'official torch CPU':28s} {med['off_f']:10.3f} {med['off_fb']:10.3f}   "
+              f"{cpu['off_f']:8.3f} {cpu['off_fb']:8.3f}")
         print(f"  {'ratio ogc_ref / official':28s} {med['ours_f'] / med['off_f']:10.2f} "
-              f"{med['ours_fb'] / med['off_fb']:10.2f}")
+              f"{med['ours_fb'] / med['off_fb']:10.2f}   {cpu['ours_f'] / cpu['off_f']:8.2f} "
+              f"{cpu['ours_fb'] / cpu['off_fb']:8.2f}")
         print(f"  max |mask - official mask| = {dev:.2e}")
     print(f"  peak traced memory of one fwd+bwd (ogc_ref): {peak:.0f} MiB")
     return med

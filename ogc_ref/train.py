@@ -128,6 +128,10 @@ class ExperimentConfig:
             "ssc": [2, 3, 4, 5, 6, 8],
         }
     )  # values of each baseline's free parameter tried on the validation split (n_clusters / eps)
+    baseline_kwargs: dict = field(
+        default_factory=dict
+    )  # fixed keyword args per baseline: {"ssc": {"alpha": 1e-3}}
+    baseline_val_frames: int = 0  # choose baseline parameters on the first this-many val frames (0 = all)
     icp_view_sels: list = field(
         default_factory=lambda: [[0, 1], [1, 0], [1, 2], [2, 1], [2, 3], [3, 2]]
     )  # pairs whose flow OA-ICP refines (official oa_icp.py)

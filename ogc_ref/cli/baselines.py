@@ -29,6 +29,7 @@ def run_baselines(
     show_progress=True,
     val_max_frames=None,
     candidates=None,
+    fixed=None,
 ):
     """{paper name: {"param": {name: value}, "selection": [[value, F1 on val], ...], "test": metrics %,
     "seconds": s}} for the four baselines. The motion baselines get the flow `spec` (the estimated
@@ -50,15 +51,16 @@ def run_baselines(
         t0 = time.perf_counter()
         bar = Progress(None, f"baseline {name}", enabled=show_progress)
         cands = (candidates or T.ExperimentConfig().baseline_candidates)[m]
+        kw = dict((fixed or {}).get(m, {}))
         if val:
-            best, table = B.select_params(m, val, cands)
+            best, table = B.select_params(m, val, cands, **kw)
         else:
             best, table = cands[0], []
         bar.update()
-        res = B.evaluate(m, test, **{B.FREE_PARAM[m]: best})
+        res = B.evaluate(m, test, **{**kw, B.FREE_PARAM[m]: best})
         bar.close()
         out[name] = {
-            "param": {B.FREE_PARAM[m]: best},
+            "param": {**kw, B.FREE_PARAM[m]: best},
             "selection": [[c, 100.0 * r["F1"]] for c, r in table],
             "test": {k: 100.0 * float(v) for k, v in res.items()},
             "seconds": time.perf_counter() - t0,
@@ -128,6 +130,9 @@ def run(args) -> int:
         ids=ids,
         methods=methods,
         show_progress=not args.quiet,
+        candidates=cfg.baseline_candidates,
+        fixed=cfg.baseline_kwargs,
+        val_max_frames=cfg.baseline_val_frames or None,
     )
     for name, r in res.items():
         m = r["test"]

@@ -163,6 +163,8 @@ def _run(args) -> int:
             ids=ids,
             show_progress=show,
             candidates=cfg.baseline_candidates,
+            fixed=cfg.baseline_kwargs,
+            val_max_frames=cfg.baseline_val_frames or None,
         )
         for name, b in base.items():
             methods[name] = b["test"]

@@ -205,6 +205,36 @@ def traj_affinity(pc, flow, n_clusters, **kw):
     return cluster_affinity(aff, n_clusters)
 
 
+def _ssc_features(pc, flow, motion_weight):
+    """Unit-norm trajectory vectors (N, 3 (T+1) + 1) of `ssc_affinity_matrix`."""
+    n = len(pc)
+    centre = pc.mean(axis=0)
+    radius = max(np.linalg.norm(pc - centre, axis=1).max(), 1e-12)
+    # [p(0), w (p(1) - p(0)), ..., w (p(T) - p(T-1)), 1]: an invertible linear map of the
+    # stacked positions, so subspaces are unchanged; w > 1 makes the codes weigh motion more.
+    feat = np.concatenate([pc[None] - centre, motion_weight * flow], axis=0) / radius
+    x = np.concatenate([feat.transpose(1, 0, 2).reshape(n, -1), np.ones((n, 1))], axis=1)
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def _ssc_codes(x, nbr, alpha):
+    """Lasso codes (N, m): row i minimises 1/(2d)|x_i - x[nbr_i]^T c|^2 + alpha |c|_1."""
+    from sklearn.linear_model import lars_path_gram
+
+    dico = x[nbr]                                                           # (N, m, d)
+    gram = dico @ dico.transpose(0, 2, 1)                                   # (N, m, m)
+    xy = (dico @ x[:, :, None])[..., 0]                                     # (N, m)
+    coef = np.empty(nbr.shape)
+    with warnings.catch_warnings():
+        # duplicate points give collinear dictionary atoms; LARS warns and still returns a code
+        warnings.simplefilter("ignore")
+        for i in range(len(x)):
+            _, _, path = lars_path_gram(Xy=xy[i], Gram=gram[i], n_samples=x.shape[1],
+                                        alpha_min=alpha, method="lasso")
+            coef[i] = path[:, -1]
+    return coef
+
+
 def ssc_affinity_matrix(pc, flow, alpha=1e-2, n_neighbors=96, motion_weight=10.0):
     """SSC affinity: sparse subspace clustering of point trajectories (Elhamifar & Vidal 2013,
     applied to 3D motion segmentation as in Nunes et al. 2018).
@@ -223,8 +253,6 @@ def ssc_affinity_matrix(pc, flow, alpha=1e-2, n_neighbors=96, motion_weight=10.0
     neighbours keeps N = 512 fast and makes codes local).
     Returns the affinity |C| + |C|^T, a symmetric sparse (N, N) CSR matrix.
     """
-    from sklearn.linear_model import lars_path_gram
-
     pc, flow = _check_pc(pc, flow)
     check_positive("alpha", alpha)
     check_positive("motion_weight", motion_weight)
@@ -232,25 +260,9 @@ def ssc_affinity_matrix(pc, flow, alpha=1e-2, n_neighbors=96, motion_weight=10.0
     n = len(pc)
     if n < 2:
         return csr_matrix((n, n))
-    centre = pc.mean(axis=0)
-    radius = max(np.linalg.norm(pc - centre, axis=1).max(), 1e-12)
-    # [p(0), w (p(1) - p(0)), ..., w (p(T) - p(T-1)), 1]: an invertible linear map of the
-    # stacked positions, so subspaces are unchanged; w > 1 makes the codes weigh motion more.
-    feat = np.concatenate([pc[None] - centre, motion_weight * flow], axis=0) / radius
-    x = np.concatenate([feat.transpose(1, 0, 2).reshape(n, -1), np.ones((n, 1))], axis=1)
-    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    x = _ssc_features(pc, flow, motion_weight)
     _, nbr = _knn_graph(pc, n_neighbors)
-    dico = x[nbr]                                                           # (N, m, d)
-    gram = dico @ dico.transpose(0, 2, 1)                                   # (N, m, m)
-    xy = (dico @ x[:, :, None])[..., 0]                                     # (N, m)
-    coef = np.empty(nbr.shape)
-    with warnings.catch_warnings():
-        # duplicate points give collinear dictionary atoms; LARS warns and still returns a code
-        warnings.simplefilter("ignore")
-        for i in range(n):
-            _, _, path = lars_path_gram(Xy=xy[i], Gram=gram[i], n_samples=x.shape[1],
-                                        alpha_min=alpha, method="lasso")
-            coef[i] = path[:, -1]
+    coef = _ssc_codes(x, nbr, alpha)
     rows = np.repeat(np.arange(n), nbr.shape[1])
     c = csr_matrix((np.abs(coef).reshape(-1), (rows, nbr.reshape(-1))), shape=(n, n))
     # A point coded by nobody and coding with nothing would be an isolated node.

@@ -143,3 +143,25 @@ def test_select_params_affinity_cache_matches_direct_runs():
     for cand, res in table:
         direct = B.evaluate("traj_affinity", frames, n_clusters=cand, n_neighbors=12)
         assert res == direct
+
+
+def test_ssc_codes_solve_the_sklearn_lasso():
+    """The LARS codes minimise the same objective as sklearn's Lasso (coordinate descent)."""
+    from sklearn.linear_model import Lasso
+
+    pc, flow, _ = scene(0.6, seed=5)
+    pc, flow = pc[::8].astype(np.float64), flow[::8].astype(np.float64)[None]
+    x = B._ssc_features(pc, flow, 10.0)
+    _, nbr = B._knn_graph(pc, 12)
+    alpha = 1e-2
+    codes = B._ssc_codes(x, nbr, alpha)
+    d = x.shape[1]
+
+    def objective(i, c):
+        return 0.5 / d * np.sum((x[i] - x[nbr[i]].T @ c) ** 2) + alpha * np.abs(c).sum()
+
+    cd = Lasso(alpha=alpha, fit_intercept=False, tol=1e-12, max_iter=100000)
+    for i in range(0, len(x), 5):
+        ref = cd.fit(x[nbr[i]].T, x[i]).coef_
+        assert objective(i, codes[i]) <= objective(i, ref) + 1e-9
+        np.testing.assert_allclose(codes[i], ref, atol=1e-4)

@@ -69,9 +69,9 @@ __all__ = [
 
 @dataclass(frozen=True)
 class FlowConfig:
-    normal_k: int = 6  # neighbours of the covariance that gives a normal (with its own point)
+    normal_k: int = 12  # neighbours of the covariance that gives a normal (with its own point)
     robust_normals: bool = True  # take the most planar neighbouring plane through the point (edges)
-    n_seeds: int = 24  # seed regions -> motion hypotheses (plus one for the whole cloud)
+    n_seeds: int = 12  # seed regions -> motion hypotheses (plus one for the whole cloud)
     region_k: int = 64  # points per seed region (~1/8 of a 512-point object)
     hyp_iters: int = 20  # ICP iterations of every hypothesis from the identity
     refit_iters: int = 8  # ICP iterations of each re-fit (local optimisation, EM)
@@ -81,22 +81,40 @@ class FlowConfig:
     tau: float = 0.02  # truncation of the surface distance in the selection / assignment cost
     alpha: float = 0.1  # weight of the squared point-to-point distance inside the cost
     smooth_k: int = 8  # kNN graph of pc1 over which costs are averaged
-    penalty: float = 10.0  # a new motion must explain this many points' worth of truncated cost
+    penalty: float = 40.0  # a new motion must explain this many points' worth of truncated cost
     max_motions: int = 8  # at most this many rigid motions per pair
-    n_em: int = 3  # assign / re-fit rounds
-    symmetric: bool = True  # EM re-fits also pull frame 2 onto frame 1 (cancels edge bias)
+    n_em: int = 2  # assign / re-fit rounds
+    symmetric: bool = False  # EM re-fits also pull frame 2 onto frame 1 (cancels edge bias)
     beta: float = 2.0  # mean-field Potts weight of the assignment (0: independent argmin)
     mf_iters: int = 10  # mean-field iterations
     point_to_plane: bool = True  # False: point-to-point residuals everywhere (ablation)
+    trim: float = 0.5  # trimmed ICP: fraction of each hypothesis' best matches that is used
+    mode: str = "regions"  # "regions": hypotheses from seed regions; "sequential": see below
+    explained: float = 0.03  # a point is explained by a motion when its distance is below this
+    min_points: int = 12  # stop adding motions when fewer unexplained points remain (either frame)
+    search_degrees: float = 40.0  # exhaustive rotation search about x, y, z up to +-this angle
+    search_deg_step: float = 5.0  # ... in steps of this many degrees
+    search_radius: float = 0.2  # translation grid half-width (centred on the centroid offset)
+    search_step: float = 0.04  # translation grid step
+    df_step: float = 0.02  # voxel size of the distance field of frame 2
+    search_keep: int = 6  # best grid poses refined by ICP
+    chamfer_cap: float = 0.1  # truncation of the distances of the search / two-sided Chamfer
 
 
 PRESETS = {
+    # the measured best on sapien_tiny (docs/flow.md): multi-motion from seed regions, strict
+    # model selection, trimmed one-sided ICP, larger normal neighbourhoods (thin plates)
     "default": FlowConfig(),
-    # ~2x faster: fewer hypotheses and one-sided ICP
-    "fast": FlowConfig(n_seeds=12, symmetric=False, n_em=2),
-    # ablations of the table above
-    "single_rigid": FlowConfig(n_seeds=0, max_motions=1, beta=0.0),
-    "pca_one_sided": FlowConfig(robust_normals=False, normal_k=10, symmetric=False, beta=0.0),
+    # fewer hypotheses and EM rounds (tests, quick looks)
+    "fast": FlowConfig(n_seeds=6, n_em=1),
+    # one rigid motion for the whole object (trimmed ICP): nearly as good on sapien_tiny, 3x faster
+    "rigid": FlowConfig(n_seeds=0, max_motions=1, beta=0.0),
+    # motions one at a time, each by exhaustive pose search between the unexplained points
+    "sequential": FlowConfig(mode="sequential", trim=0.6, normal_k=6),
+    # the first version, tuned on box-only scratch pairs (see the table)
+    "boxes": FlowConfig(normal_k=6, n_seeds=24, symmetric=True, n_em=3, penalty=10.0, trim=1.0),
+    # ablations
+    "pca_one_sided": FlowConfig(robust_normals=False, normal_k=10, beta=0.0, penalty=10.0, trim=1.0),
     "point_to_point": FlowConfig(point_to_plane=False),
 }
 
@@ -164,19 +182,27 @@ def _transform(R, t, pc):
 def _icp(pc1, pc2, n1, n2, W, R, t, n_iter, dmax, cfg, symmetric=False):
     """Weighted point-to-plane ICP (Gauss-Newton, small-angle step) for H hypotheses at once.
 
-    pc1 (N,3), pc2 (M,3), n1/n2 their normals; W (H,N) point weights; R (H,3,3), t (H,3) start.
+    pc1 (N,3) shared or (H,n,3) one set per hypothesis; pc2 (M,3); n1/n2 normals; W (H,n) point
+    weights; R (H,3,3), t (H,3) start.
     symmetric: add the pc2 -> transformed-pc1 terms (normals of pc1), weighted by W of the match.
     """
     H = W.shape[0]
     eye6 = np.eye(6)
+    shared = pc1.ndim == 2
     for it in range(n_iter):
         dm = dmax[0] * (dmax[1] / dmax[0]) ** (it / max(n_iter - 1, 1))
-        q = _transform(R, t, pc1)
+        q = _transform(R, t, pc1) if shared else np.einsum("hij,hnj->hni", R, pc1) + t[:, None]
         d, j = _nn(q, pc2)
         y = pc2[j]
-        nn = n2[j] if cfg.point_to_plane else None
         w = W * (d < dm)
+        if cfg.trim < 1.0:
+            # trimmed ICP: only the best-matching fraction of each hypothesis' points pulls
+            dd = np.where(W > 0, d, np.inf)
+            keep = np.maximum(1, (cfg.trim * (W > 0).sum(1)).astype(int))
+            cut = np.take_along_axis(np.sort(dd, 1), (keep - 1)[:, None], 1)
+            w = w * (d <= cut)
         if cfg.point_to_plane:
+            nn = n2[j]
             r = np.einsum("hni,hni->hn", q - y, nn)
             a = np.concatenate([np.cross(q, nn), nn], -1)  # d r / d (omega, delta)
             w = w * np.minimum(1.0, cfg.huber / np.maximum(np.abs(r), 1e-12))
@@ -194,7 +220,7 @@ def _icp(pc1, pc2, n1, n2, W, R, t, n_iter, dmax, cfg, symmetric=False):
                 a = np.concatenate([np.cross(q, u), np.broadcast_to(u, q.shape)], -1)
                 A += np.einsum("hn,hni,hnj->hij", w, a, a)
                 b += np.einsum("hn,hni,hn->hi", w, a, e[..., ax])
-        if symmetric and cfg.point_to_plane:
+        if symmetric and cfg.point_to_plane and shared:
             m1 = np.einsum("hij,nj->hni", R, n1)
             for h in range(H):
                 d2, j2 = _nn(pc2, q[h])
@@ -214,6 +240,100 @@ def _icp(pc1, pc2, n1, n2, W, R, t, n_iter, dmax, cfg, symmetric=False):
     return R, t
 
 
+def _rotation_starts(degrees):
+    """Identity plus rotations by +-each angle about x, y and z: (1 + 6 len(degrees), 3, 3)."""
+    w = [np.zeros(3)]
+    for ax in range(3):
+        for a in degrees:
+            for sgn in (-1.0, 1.0):
+                v = np.zeros(3)
+                v[ax] = sgn * np.deg2rad(a)
+                w.append(v)
+    return _rotvec_to_matrix(np.stack(w))
+
+
+def _unexplained(p1, p2, n2, R, t, c):
+    """Boolean masks of the points of pc1 / pc2 that no motion (R, t) explains within c.explained."""
+    e1 = _surface_distance(p1, p2, n2, R, t, c).min(0)
+    q = _transform(R, t, p1)  # (K, N, 3): frame 2 is explained where some warped frame-1 point is
+    e2 = np.stack([_nn(p2, q[k])[0] for k in range(len(q))]).min(0)
+    return e1 > c.explained, e2 > c.explained
+
+
+def _distance_field(pc, step, margin):
+    """Euclidean distance transform of the voxels of pc (M, 3): (field, origin, step)."""
+    from scipy import ndimage
+
+    lo = pc.min(0) - margin
+    shape = np.ceil((pc.max(0) + margin - lo) / step).astype(int) + 1
+    free = np.ones(shape, bool)
+    free[tuple(np.round((pc - lo) / step).astype(int).T)] = False
+    return ndimage.distance_transform_edt(free) * step, lo, step
+
+
+def _field_at(df, q):
+    field, lo, step = df
+    ijk = np.clip(np.round((q - lo) / step).astype(int), 0, np.array(field.shape) - 1)
+    return field[ijk[..., 0], ijk[..., 1], ijk[..., 2]]
+
+
+def _search_motion(x, y, ny, c):
+    """Best rigid motion taking points x (n, 3) onto points y (m, 3), by exhaustive search.
+
+    Rotations about the centroid of x (identity, and every axis x/y/z with angles up to
+    c.search_degrees), each with the best translation on a grid against the distance field of y;
+    the `c.search_keep` best poses are refined by trimmed point-to-plane ICP and the one with the
+    smallest two-sided truncated distance between the moved x and y wins.
+    """
+    cx = x.mean(0)
+    angles = np.arange(c.search_deg_step, c.search_degrees + 1e-9, c.search_deg_step)
+    starts = _rotation_starts(tuple(angles))
+    df = _distance_field(y, c.df_step, c.search_radius + 0.05)
+    g = np.arange(-c.search_radius, c.search_radius + 1e-9, c.search_step)
+    T = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3) + (y.mean(0) - cx)
+    sub = x[:: max(1, len(x) // 48)]
+    q = np.einsum("hij,nj->hni", starts, sub - cx) + cx  # (A, n, 3)
+    cost = np.empty((len(starts), len(T)))
+    for k in range(0, len(T), 128):
+        d = _field_at(df, q[:, None] + T[None, k : k + 128, None])
+        cost[:, k : k + 128] = (np.minimum(d, c.chamfer_cap) ** 2).mean(-1)
+    best_t = np.argmin(cost, 1)
+    order = np.argsort(cost[np.arange(len(starts)), best_t])[: c.search_keep]
+    R0 = starts[order]
+    t0 = cx - np.einsum("hij,j->hi", R0, cx) + T[best_t[order]]
+    K = len(R0)
+    cfg = replace(c, trim=min(c.trim, 0.8))
+    Rk, tk = _icp(np.broadcast_to(x, (K,) + x.shape), y, None, ny, np.ones((K, len(x))), R0, t0,
+                  c.refit_iters, c.dmax_refit, cfg)
+    # choose among grid poses and refined poses by the two-sided squared Chamfer distance: unlike
+    # a tightly truncated or point-to-plane cost it sees a part's extent (plates slide in-plane)
+    Rk, tk = np.concatenate([R0, Rk]), np.concatenate([t0, tk])
+    moved = np.einsum("hij,nj->hni", Rk, x) + tk[:, None]
+    cap2 = c.chamfer_cap**2
+    fwd = np.minimum(_nn(moved, y)[0] ** 2, cap2).mean(1)
+    bwd = np.array([np.minimum(_nn(y, moved[k])[0] ** 2, cap2).mean() for k in range(len(Rk))])
+    b = int(np.argmin(fwd + bwd))
+    return Rk[b : b + 1], tk[b : b + 1]
+
+
+def _sequential_motions(p1, p2, n2, c):
+    """Rigid motions one at a time (sequential RANSAC-like): the global motion first (trimmed ICP),
+    then each new motion found by `_search_motion` from the frame-1 points that no motion explains
+    yet to the frame-2 points that no motion explains yet."""
+    N = len(p1)
+    R, t = _icp(p1, p2, None, n2, np.ones((1, N)), np.eye(3)[None], np.zeros((1, 3)), c.hyp_iters, c.dmax, c)
+    while len(R) < c.max_motions:
+        u1, u2 = _unexplained(p1, p2, n2, R, t, c)
+        if u1.sum() < c.min_points or u2.sum() < c.min_points:
+            break
+        # start from the motion of the base: parts move relative to it
+        x = p1[u1] @ R[0].T + t[0]
+        Rk, tk = _search_motion(x, p2[u2], n2[u2], c)
+        Rk, tk = Rk @ R[0], np.einsum("hij,j->hi", Rk, t[0]) + tk
+        R, t = np.concatenate([R, Rk]), np.concatenate([t, tk])
+    return R, t
+
+
 def _surface_distance(pc1, pc2, n2, R, t, cfg):
     """(H, N): sqrt(plane^2 + alpha point^2) of each transformed pc1 point to frame 2."""
     q = _transform(R, t, pc1)
@@ -222,6 +342,23 @@ def _surface_distance(pc1, pc2, n2, R, t, cfg):
         return d
     r = np.einsum("hni,hni->hn", q - pc2[j], n2[j])
     return np.sqrt(r**2 + cfg.alpha * d**2)
+
+
+def _region_hypotheses(p1, p2, n1, n2, c):
+    """Seed regions + the whole cloud, ICP from the identity, then re-fitted on their inliers."""
+    N = len(p1)
+    S = min(c.n_seeds, N)
+    W = np.ones((1, N))
+    if S > 0:
+        seeds = furthest_point_sample(p1[None], S)[0]
+        region = knn(min(c.region_k, N), p1[seeds][None], p1[None], method="tree")[1][0]
+        Wr = np.zeros((S, N))
+        Wr[np.arange(S)[:, None], region] = 1.0
+        W = np.concatenate([Wr, W])
+    H = len(W)
+    R, t = _icp(p1, p2, n1, n2, W, np.tile(np.eye(3), (H, 1, 1)), np.zeros((H, 3)), c.hyp_iters, c.dmax, c)
+    inl = (_surface_distance(p1, p2, n2, R, t, c) < c.tau).astype(np.float64)
+    return _icp(p1, p2, n1, n2, inl, R, t, c.refit_iters, c.dmax_refit, c)
 
 
 def _select(C, penalty, max_motions):
@@ -275,34 +412,25 @@ def estimate(pc1, pc2, *, seed=0, **cfg):
     n1 = surface_normals(p1, c.normal_k, c.robust_normals)
     n2 = surface_normals(p2, c.normal_k, c.robust_normals)
 
-    # 2. hypotheses: seed regions + the whole cloud, ICP from the identity, then local optimisation
-    S = min(c.n_seeds, N)
-    W = np.ones((1, N))
-    if S > 0:
-        seeds = furthest_point_sample(p1[None], S)[0]
-        region = knn(min(c.region_k, N), p1[seeds][None], p1[None], method="tree")[1][0]
-        Wr = np.zeros((S, N))
-        Wr[np.arange(S)[:, None], region] = 1.0
-        W = np.concatenate([Wr, W])
-    H = len(W)
-    R = np.tile(np.eye(3), (H, 1, 1))
-    t = np.zeros((H, 3))
-    R, t = _icp(p1, p2, n1, n2, W, R, t, c.hyp_iters, c.dmax, c)
-    inl = (_surface_distance(p1, p2, n2, R, t, c) < c.tau).astype(np.float64)
-    R, t = _icp(p1, p2, n1, n2, inl, R, t, c.refit_iters, c.dmax_refit, c)
-
-    # 3. selection on kNN-averaged truncated costs
     nbr = _knn_self(p1, min(c.smooth_k, N))
 
     def costs(R, t):
         e = np.minimum(_surface_distance(p1, p2, n2, R, t, c), c.tau) ** 2
         return e[:, nbr].mean(-1)
 
-    sel = _select(costs(R, t), c.penalty * c.tau**2, c.max_motions)
-    R, t = R[sel], t[sel]
+    if c.mode == "sequential":
+        # 2-3. motions fitted one at a time to what is still unexplained
+        R, t = _sequential_motions(p1, p2, n2, c)
+    elif c.mode == "regions":
+        R, t = _region_hypotheses(p1, p2, n1, n2, c)
+        # 3. selection on kNN-averaged truncated costs
+        sel = _select(costs(R, t), c.penalty * c.tau**2, c.max_motions)
+        R, t = R[sel], t[sel]
+    else:
+        raise ValueError(f"mode must be 'sequential' or 'regions', got {c.mode!r}")
 
     # 4. EM: assignment <-> per-motion re-fit
-    K = len(sel)
+    K = len(R)
     for _ in range(c.n_em):
         lab = _assign(costs(R, t), nbr, c.beta, c.mf_iters, c.tau**2)
         Wk = (lab[None] == np.arange(K)[:, None]).astype(np.float64)

@@ -113,8 +113,13 @@ def check_case(case: dict, arrays: dict) -> list[Row]:
     return rows
 
 
-def run_check(folder, only=None, exclude=None, out=sys.stdout) -> int:
+def _line(case, key, max_abs="", max_rel="", rtol="", atol="", result=""):
+    return f"{case:34s} {key:34s} {max_abs:>11s} {max_rel:>11s} {rtol:>7s} {atol:>7s}  {result}"
+
+
+def run_check(folder, only=None, exclude=None, out=None) -> int:
     """Check every case of `folder`; returns the process exit code (0 = all passed)."""
+    out = out or sys.stdout
     manifest = gformat.load_manifest(folder)
     only_set = expand_kinds(only) if only else None
     excl_set = expand_kinds(exclude) if exclude else set()
@@ -122,8 +127,7 @@ def run_check(folder, only=None, exclude=None, out=sys.stdout) -> int:
     left_out = 0
     unknown = []
     t0 = time.perf_counter()
-    header = f"{'case':34s} {'quantity':34s} {'max abs err':>11s} {'max rel err':>11s} {'rtol':>7s} {'atol':>7s}  result"
-    print(header, file=out)
+    print(_line("case", "quantity", "max abs err", "max rel err", "rtol", "atol", "result"), file=out)
     for case in manifest["cases"]:
         op = case["op"]
         if (only_set is not None and op not in only_set) or op in excl_set:
@@ -131,22 +135,19 @@ def run_check(folder, only=None, exclude=None, out=sys.stdout) -> int:
             continue
         if op not in ADAPTERS:
             unknown.append(case["name"])
-            print(f"{case['name']:34s} {'(op ' + op + ')':34s} {'':>11s} {'':>11s} {'':>7s} {'':>7s}  FAIL "
-                  "unknown case kind", file=out)
+            print(_line(case["name"], f"(op {op})", result="FAIL unknown case kind"), file=out)
             n_fail += 1
             continue
         try:
             rows = check_case(case, gformat.load_case(folder, case))
         except Exception as e:  # a crash in one case is a failure of that case, not of the run
-            print(f"{case['name']:34s} {'(error)':34s} {'':>11s} {'':>11s} {'':>7s} {'':>7s}  FAIL "
-                  f"{type(e).__name__}: {e}", file=out)
+            print(_line(case["name"], "(error)", result=f"FAIL {type(e).__name__}: {e}"), file=out)
             n_fail += 1
             continue
         for r in rows:
-            res = "PASS" if r.ok else "FAIL"
-            note = f" ({r.note})" if r.note else ""
-            print(f"{r.case:34s} {r.key:34s} {r.max_abs:11.3e} {r.max_rel:11.3e} {r.rtol:7.0e} {r.atol:7.0e}  "
-                  f"{res}{note}", file=out)
+            res = ("PASS" if r.ok else "FAIL") + (f" ({r.note})" if r.note else "")
+            nums = (f"{r.max_abs:11.3e}", f"{r.max_rel:11.3e}", f"{r.rtol:7.0e}", f"{r.atol:7.0e}")
+            print(_line(r.case, r.key, *nums, result=res), file=out)
             n_pass += r.ok
             n_fail += not r.ok
     dt = time.perf_counter() - t0

@@ -64,7 +64,8 @@ def export_case(case: dict, arrays: dict) -> tuple[dict, dict]:
     return new_case, out
 
 
-def run_export(out_dir, source, only=None, exclude=None, out=sys.stdout) -> int:
+def run_export(out_dir, source, only=None, exclude=None, out=None) -> int:
+    out = out or sys.stdout
     manifest = gformat.load_manifest(source)
     only_set = expand_kinds(only) if only else None
     excl_set = expand_kinds(exclude) if exclude else set()

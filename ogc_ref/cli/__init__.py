@@ -44,6 +44,9 @@ def main(argv=None) -> int:
     except (ValueError, FileNotFoundError, PermissionError) as e:
         print(f"ogc-ref {args.command}: error: {e}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # `ogc-ref ... | head`: the reader left; not an error of ours
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":

@@ -284,7 +284,8 @@ def _linear_group_norm_vjp(argnums, ans, args, kwargs):
         dt = g.dtype
         gu = g * (ans > 0) if do_relu else g
         s_g = _psum(gu)  # (B, C)
-        H64 = _pdot(gu, x)  # (B, C, Cin) = gu^T x
+        # gu^T x in one float32 matmul per sample: it only feeds gradients (chunking it is slow)
+        H64 = onp.matmul(onp.swapaxes(gu, 1, 2), x).astype(onp.float64)  # (B, C, Cin)
         s_gd = (H64 * W64[None]).sum(axis=2) - mu_c * s_g  # sum_p gu (z - mu)
         m1 = (s_g * gam).reshape(B, groups, cg).sum(axis=2) / n
         m2 = (s_gd * gam * rstd_c).reshape(B, groups, cg).sum(axis=2) / n
@@ -339,6 +340,9 @@ def max_pool(x):
 def _max_pool_vjp(ans, x):
     def vjp(g):
         R, S, C = x.shape
+        hit = x == ans[:, None, :]
+        if onp.count_nonzero(hit) == ans.size:  # no ties: the mask is the argmax (cheaper)
+            return hit * g[:, None, :]
         idx = x.argmax(axis=1)  # (R, C), first maximum
         gx = onp.zeros(x.shape, dtype=g.dtype)
         flat = (onp.arange(R)[:, None] * S + idx) * C + onp.arange(C)[None, :]

@@ -1,4 +1,4 @@
-"""Self-supervised scene flow at reduced scale: piecewise-rigid multi-motion point-to-plane ICP.
+"""Self-supervised scene flow at reduced scale: piecewise-rigid multi-motion ICP, no training.
 
 OGC learns from scene flow that no human labelled (paper Section 3.1: "any self-supervised motion
 estimator"); the paper uses FlowStep3D, a recurrent network too big to train on a CPU. This module
@@ -7,45 +7,61 @@ the data has: a few rigid parts, each moving with its own rigid motion.
 
     flow = estimate(pc1, pc2)      # pc1 (N, 3), pc2 (M, 3) -> (N, 3) float32
 
-The algorithm (one pair, all steps vectorised over motion hypotheses):
+The default algorithm (mode "regions"; one pair, every step vectorised over motion hypotheses):
 
-1. Surface normals of both frames from kNN covariances, made robust at box edges: each point takes
-   the plane of the most planar neighbourhood among its neighbours' that passes through it.
+1. Surface normals of both frames from kNN covariances (k = 12), made robust at edges: each point
+   takes the plane of the most planar neighbourhood among its neighbours' that passes through it.
 2. Hypotheses: `n_seeds` regions (the `region_k` nearest neighbours of furthest-point seeds) plus the
-   whole cloud, each aligned to frame 2 by point-to-plane ICP from the identity, then re-fitted
-   once on all points it explains ("local optimisation" as in LO-RANSAC).
-3. Selection: each hypothesis h gives every point i a cost C[h, i] = truncated squared surface
-   distance of R_h p_i + t_h to frame 2 (point-to-plane, plus a small point-to-point part),
-   averaged over the kNN graph of pc1. A greedy facility-location choice keeps the motions that
-   lower sum_i min_h C[h, i] by more than `penalty` points' worth of truncated cost.
-4. EM: assign points to motions (mean-field Potts smoothing over the kNN graph when `beta` > 0),
-   re-fit each motion on its points by (symmetric) point-to-plane ICP; `n_em` rounds.
-5. flow_i = R_{l(i)} p_i + t_{l(i)} - p_i.
+   whole cloud, each aligned to frame 2 by *trimmed* point-to-plane ICP from the identity (only the
+   best-matching half of the points pull: the dominant part wins instead of a compromise), then
+   re-fitted once on all points it explains (local optimisation, as in LO-RANSAC).
+3. Selection: hypothesis h gives point i the cost C[h, i] = truncated squared surface distance of
+   R_h p_i + t_h to frame 2 (point-to-plane plus a small point-to-point part), averaged over the kNN
+   graph of pc1; a greedy facility-location choice keeps motions that lower sum_i min_h C[h, i]
+   by more than `penalty` points' worth of truncated cost.
+4. EM: assign points to motions (mean-field Potts over the kNN graph; motions other than the first
+   pay a `margin`), re-fit each motion on its points by symmetric point-to-plane ICP.
+5. flow_i = R_l(i) p_i + t_l(i) - p_i.
 
-Why point-to-plane: the two frames are sampled independently (spacing ~0.03 at 512 points, mean
-motion 0.02-0.13), so a point-to-point objective (Chamfer) snaps each point to the other frame's
-nearest *sample* and is wrong by about half the spacing everywhere; the distance to the local
-tangent plane of frame 2 is ~0 under the true motion wherever the surface is flat.
+Mode "sequential" instead adds motions one at a time, each found by an exhaustive pose search
+(rotations about x/y/z up to 40 deg x a translation grid on a distance field, then ICP, ranked by
+the two-sided squared Chamfer distance) between the points that no motion explains yet.
 
-Measured variants (scratch generator: 2-4 touching boxes, sides 0.2-0.6, per-part rigid motion
-<= 10 deg + 0.02-0.1 translation, 512 independently resampled points, 30 pairs; zero flow:
-EPE3D 0.062, AccS 0.0 %, AccR 0.8 %, Outlier 100 %; threshold 0.01; 2 cores):
+Why surface distances: the two frames are sampled independently (spacing ~0.023-0.03 at 512
+points, mean motion ~0.05), so a point-to-point objective (Chamfer) snaps each point to the other
+frame's nearest *sample*. On flat faces the distance to the tangent plane of frame 2 is ~0 under the
+true motion. On sapien_tiny's thin plates (thickness 0.015-0.03, about one spacing) it is not: the
+two sides mix in every neighbourhood and the residual at the true motion is ~0.01.
 
-| variant                                   | EPE3D | AccS % | AccR % | Outl. % | s/pair |
-|-------------------------------------------|-------|--------|--------|---------|--------|
-| free flow, 0.75 Chamfer + 0.25 smooth [1] | worse than zero flow  |        |         |        |
-| NSFP-style MLP, squared Chamfer [1]       | ~zero | --     | 52-68  | --      | ~1     |
-| ICP with the true part labels (oracle)    | 0.009 | 75     | 92     | 53      | --     |
-| multi-motion, PCA normals, one-sided      | 0.032 | 43     | 57     | 71      | 0.5    |
-| + robust normals                          | 0.030 | 48     | 61     | 65      | 0.4    |
-| + symmetric ICP in the EM refit           | 0.029 | 53     | 63     | 58      | 0.8    |
-| + mean-field Potts assignment (beta 2)    | 0.027 | 56     | 65     | 57      | 1.1    |
+Measured (bundled sapien_tiny, train objects 0-7, 24 forward pairs, threshold 0.01, 2 cores;
+zero flow: EPE3D 0.0549, AccS 1.4 %, AccR 12.2 %, Outlier 100 %):
 
-[1] measured before this module in PyTorch (issue 5). The table of the final presets on the
-bundled `sapien_tiny` is in docs/flow.md. Where it fails: single-part ICP itself is limited to
-~0.003-0.007 by sampling (normals at box edges); the remaining error is (a) hypotheses for small
-parts (< 80 points) whose seed regions straddle a part boundary and (b) assignment on large flat
-faces that slide in-plane, where point-to-plane cannot tell two motions apart.
+| variant (preset)                                            | EPE3D  | AccS % | AccR % | Outl % | s/pair |
+|-------------------------------------------------------------|--------|--------|--------|--------|--------|
+| free flow, 0.75 Chamfer + 0.25 smooth (issue 5, PyTorch)    | worse than zero flow              |        |
+| NSFP-style MLP, squared Chamfer (issue 5, PyTorch)          | ~zero  |        | 52-68  |        | ~1     |
+| first version tuned on box-only pairs (`boxes`)             | 0.0616 | 13.2   | 30.0   | 97.9   | 0.96   |
+| PCA normals, one-sided, no trimming (`pca_one_sided`)       | 0.0613 | 17.0   | 26.8   | 97.3   | 0.57   |
+| sequential search, no margin                                | 0.0693 | 24.5   | 45.4   | 97.9   | 1.3    |
+| sequential search, margin 0.6, no EM (`sequential`)         | 0.0404 | 28.0   | 52.8   | 98.4   | 1.6    |
+| regions, 12 seeds, one-sided refits, no margin              | 0.0399 | 30.0   | 49.1   | 96.1   | 0.54   |
+| the same, point-to-point residuals                          | 0.0385 | 32.6   | 53.3   | 96.5   | 0.95   |
+| one rigid motion, trimmed + symmetric ICP (`rigid`)         | 0.0392 | 43.1   | 56.4   | 92.6   | 0.13   |
+| regions, 6 seeds, symmetric refits, margin 0.3 (`default`)  | 0.0357 | 45.5   | 58.4   | 91.9   | 0.45   |
+| oracle: true part labels, ICP from the identity             | 0.0427 | 43.8   | 60.0   | 95.5   |        |
+| oracle: true part labels, rotation starts + translation search | 0.0292 | 42.2 | 63.1   | 92.5   |        |
+
+Held-out check (val, 10 objects, 30 pairs; zero 0.0527): default 0.0340 / AccS 40.7 / AccR 57.3 /
+Outlier 87.9 at 0.46 s; rigid 0.0342 / 39.2 / 58.6 / 88.6 at 0.18 s. Full splits: docs/flow.md.
+The bars of issue 5 (EPE3D <= 0.5 x zero, AccR >= 60 %) are NOT met: ~0.65 x zero, AccR ~58 %.
+
+Where it fails: (a) moving parts rotate 10-40 deg per step, outside the basin of ICP from the
+identity, and one-sided costs cannot rank poses of a plate (it fits on any plate of frame 2); the
+two-sided squared Chamfer can (search between the true part point sets recovers most parts to
+0.003-0.05), but (b) the sets of unexplained points that should feed it have precision 0.5-0.75 and
+recall ~0.57, because moving parts overlap their old positions; (c) the residual base motion error
+after trimmed ICP is ~0.014. On box-only scratch pairs (2-4 touching boxes, 30 pairs, zero 0.062)
+the `boxes` preset reached EPE3D 0.027, AccR 65 %.
 """
 
 from __future__ import annotations
@@ -71,7 +87,7 @@ __all__ = [
 class FlowConfig:
     normal_k: int = 12  # neighbours of the covariance that gives a normal (with its own point)
     robust_normals: bool = True  # take the most planar neighbouring plane through the point (edges)
-    n_seeds: int = 12  # seed regions -> motion hypotheses (plus one for the whole cloud)
+    n_seeds: int = 6  # seed regions -> motion hypotheses (plus one for the whole cloud)
     region_k: int = 64  # points per seed region (~1/8 of a 512-point object)
     hyp_iters: int = 20  # ICP iterations of every hypothesis from the identity
     refit_iters: int = 8  # ICP iterations of each re-fit (local optimisation, EM)
@@ -83,14 +99,15 @@ class FlowConfig:
     smooth_k: int = 8  # kNN graph of pc1 over which costs are averaged
     penalty: float = 40.0  # a new motion must explain this many points' worth of truncated cost
     max_motions: int = 8  # at most this many rigid motions per pair
-    n_em: int = 2  # assign / re-fit rounds
-    symmetric: bool = False  # EM re-fits also pull frame 2 onto frame 1 (cancels edge bias)
+    n_em: int = 1  # assign / re-fit rounds
+    symmetric: bool = True  # EM re-fits also pull frame 2 onto frame 1 (cancels edge bias)
     beta: float = 2.0  # mean-field Potts weight of the assignment (0: independent argmin)
     mf_iters: int = 10  # mean-field iterations
+    margin: float = 0.3  # extra cost (in tau^2) of every motion but the first in the assignment
     point_to_plane: bool = True  # False: point-to-point residuals everywhere (ablation)
     trim: float = 0.5  # trimmed ICP: fraction of each hypothesis' best matches that is used
     mode: str = "regions"  # "regions": hypotheses from seed regions; "sequential": see below
-    explained: float = 0.03  # a point is explained by a motion when its distance is below this
+    explained: float = 0.04  # a point is explained when its kNN-averaged distance is below this
     min_points: int = 12  # stop adding motions when fewer unexplained points remain (either frame)
     search_degrees: float = 40.0  # exhaustive rotation search about x, y, z up to +-this angle
     search_deg_step: float = 5.0  # ... in steps of this many degrees
@@ -106,15 +123,17 @@ PRESETS = {
     # model selection, trimmed one-sided ICP, larger normal neighbourhoods (thin plates)
     "default": FlowConfig(),
     # fewer hypotheses and EM rounds (tests, quick looks)
-    "fast": FlowConfig(n_seeds=6, n_em=1),
+    "fast": FlowConfig(n_seeds=4, symmetric=False),
     # one rigid motion for the whole object (trimmed ICP): nearly as good on sapien_tiny, 3x faster
-    "rigid": FlowConfig(n_seeds=0, max_motions=1, beta=0.0),
+    "rigid": FlowConfig(n_seeds=0, max_motions=1, beta=0.0, n_em=3),
     # motions one at a time, each by exhaustive pose search between the unexplained points
-    "sequential": FlowConfig(mode="sequential", trim=0.6, normal_k=6),
+    "sequential": FlowConfig(mode="sequential", trim=0.6, normal_k=6, n_em=0, margin=0.6),
     # the first version, tuned on box-only scratch pairs (see the table)
-    "boxes": FlowConfig(normal_k=6, n_seeds=24, symmetric=True, n_em=3, penalty=10.0, trim=1.0),
+    "boxes": FlowConfig(normal_k=6, n_seeds=24, n_em=3, penalty=10.0, trim=1.0, margin=0.0),
     # ablations
-    "pca_one_sided": FlowConfig(robust_normals=False, normal_k=10, beta=0.0, penalty=10.0, trim=1.0),
+    "pca_one_sided": FlowConfig(
+        robust_normals=False, normal_k=10, beta=0.0, penalty=10.0, trim=1.0, symmetric=False, margin=0.0
+    ),
     "point_to_point": FlowConfig(point_to_plane=False),
 }
 
@@ -252,11 +271,16 @@ def _rotation_starts(degrees):
     return _rotvec_to_matrix(np.stack(w))
 
 
-def _unexplained(p1, p2, n2, R, t, c):
-    """Boolean masks of the points of pc1 / pc2 that no motion (R, t) explains within c.explained."""
-    e1 = _surface_distance(p1, p2, n2, R, t, c).min(0)
-    q = _transform(R, t, p1)  # (K, N, 3): frame 2 is explained where some warped frame-1 point is
+def _unexplained(p1, p2, R, t, c):
+    """Boolean masks of the points of pc1 / pc2 that no motion (R, t) explains: the distance to the
+    nearest point of the other (warped) frame, averaged over each point's kNN neighbourhood (single
+    distances are ~ the sampling spacing everywhere), exceeds c.explained."""
+    q = _transform(R, t, p1)  # (K, N, 3)
+    e1 = _nn(q, p2)[0].min(0)
     e2 = np.stack([_nn(p2, q[k])[0] for k in range(len(q))]).min(0)
+    k = c.smooth_k
+    e1 = e1[_knn_self(p1, min(k, len(p1)))].mean(1)
+    e2 = e2[_knn_self(p2, min(k, len(p2)))].mean(1)
     return e1 > c.explained, e2 > c.explained
 
 
@@ -323,7 +347,7 @@ def _sequential_motions(p1, p2, n2, c):
     N = len(p1)
     R, t = _icp(p1, p2, None, n2, np.ones((1, N)), np.eye(3)[None], np.zeros((1, 3)), c.hyp_iters, c.dmax, c)
     while len(R) < c.max_motions:
-        u1, u2 = _unexplained(p1, p2, n2, R, t, c)
+        u1, u2 = _unexplained(p1, p2, R, t, c)
         if u1.sum() < c.min_points or u2.sum() < c.min_points:
             break
         # start from the motion of the base: parts move relative to it
@@ -431,11 +455,13 @@ def estimate(pc1, pc2, *, seed=0, **cfg):
 
     # 4. EM: assignment <-> per-motion re-fit
     K = len(R)
+    # motions after the first (the global / dominant one) must beat it by a margin to take a point
+    prior = np.r_[0.0, np.full(K - 1, c.margin * c.tau**2)][:, None]
     for _ in range(c.n_em):
-        lab = _assign(costs(R, t), nbr, c.beta, c.mf_iters, c.tau**2)
+        lab = _assign(costs(R, t) + prior, nbr, c.beta, c.mf_iters, c.tau**2)
         Wk = (lab[None] == np.arange(K)[:, None]).astype(np.float64)
         R, t = _icp(p1, p2, n1, n2, Wk, R, t, c.refit_iters, c.dmax_refit, c, symmetric=c.symmetric)
-    lab = _assign(costs(R, t), nbr, c.beta, c.mf_iters, c.tau**2)
+    lab = _assign(costs(R, t) + prior, nbr, c.beta, c.mf_iters, c.tau**2)
     moved = np.einsum("nij,nj->ni", R[lab], p1) + t[lab]
     return (moved - p1).astype(out_dtype if out_dtype in (np.float32, np.float64) else np.float32)
 

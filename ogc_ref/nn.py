@@ -128,7 +128,7 @@ def _psq(a, b=None):
 # The forward's centred input `d` and per-channel 1/std are needed by the backward. Recomputing
 # them would cost four extra passes, so the raw forward leaves them here and the VJP maker,
 # which autograd calls right after the forward inside the same primitive call, takes them
-# (checking it got the array it expects; otherwise it recomputes). Untraced calls overwrite
+# (checking the id of the output it belongs to; otherwise it recomputes). Untraced calls overwrite
 # the slot, so it holds at most one array.
 _GN_SAVED: list = [None]
 
@@ -161,7 +161,7 @@ def group_norm(x, gamma, beta, groups=4, eps=GN_EPS, relu=False):
     y += beta
     if relu:
         onp.maximum(y, 0, out=y)
-    _GN_SAVED[0] = (y, d, rstd_c)
+    _GN_SAVED[0] = (id(y), d, rstd_c)
     return y
 
 
@@ -171,7 +171,7 @@ def _group_norm_vjp(argnums, ans, args, kwargs):
     eps = kwargs.get("eps", args[4] if len(args) > 4 else GN_EPS)
     do_relu = kwargs.get("relu", args[5] if len(args) > 5 else False)
     saved, _GN_SAVED[0] = _GN_SAVED[0], None
-    if saved is not None and saved[0] is ans:
+    if saved is not None and saved[0] == id(ans):
         d, rstd_c = saved[1], saved[2]
     else:  # not produced by the call just made (should not happen): recompute
         d, rstd = _gn_stats(x, groups, eps)
@@ -259,7 +259,7 @@ def linear_group_norm(x, W, gamma, beta, groups=4, eps=GN_EPS, relu=False):
     y += shift.astype(dt)[:, None, :]
     if relu:
         onp.maximum(y, 0, out=y)
-    _LGN_SAVED[0] = (y, sx, G, mu_c, rstd_c)
+    _LGN_SAVED[0] = (id(y), sx, G, mu_c, rstd_c)
     return y
 
 
@@ -269,7 +269,7 @@ def _linear_group_norm_vjp(argnums, ans, args, kwargs):
     eps = kwargs.get("eps", args[5] if len(args) > 5 else GN_EPS)
     do_relu = kwargs.get("relu", args[6] if len(args) > 6 else False)
     saved, _LGN_SAVED[0] = _LGN_SAVED[0], None
-    if saved is not None and saved[0] is ans:
+    if saved is not None and saved[0] == id(ans):
         sx, G, mu_c, rstd_c = saved[1:]
     else:  # not produced by the call just made (should not happen): recompute
         sx, G, mu_c, rstd_c = _lgn_stats(x, W, groups, eps)

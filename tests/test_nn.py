@@ -168,3 +168,24 @@ def test_linear_group_norm_grad_and_equivalence(relu):
         beta = beta + np.where(np.abs(u) < 0.05, 0.1, 0).max(axis=(0, 1))
     f = lambda x, W, g, b: nn.linear_group_norm(x, W, g, b, groups=4, relu=relu)  # noqa: E731
     check_grads(f, modes=["rev"], order=1)(x, W, gamma, beta)
+
+
+def test_saved_state_fallback_recomputes():
+    """The VJP makers recompute the forward statistics when the saved slot does not match."""
+    r = _rng()
+    x, W = r.normal(size=(2, 6, 5)), r.normal(size=(8, 5))
+    gamma, beta = r.normal(size=8), r.normal(size=8)
+    g = r.normal(size=(2, 6, 8))
+    z = nn.linear(x, W)
+    y = nn.group_norm(z, gamma, beta, groups=4)
+    a = nn._group_norm_vjp((0, 1, 2), y, (z, gamma, beta), {"groups": 4})(g)
+    nn._GN_SAVED[0] = None
+    b = nn._group_norm_vjp((0, 1, 2), y, (z, gamma, beta), {"groups": 4})(g)
+    for u, v in zip(a, b):
+        np.testing.assert_allclose(u, v, rtol=1e-12)
+    y = nn.linear_group_norm(x, W, gamma, beta, groups=4)
+    a = nn._linear_group_norm_vjp((0, 1, 2, 3), y, (x, W, gamma, beta), {"groups": 4})(g)
+    nn._LGN_SAVED[0] = None
+    b = nn._linear_group_norm_vjp((0, 1, 2, 3), y, (x, W, gamma, beta), {"groups": 4})(g)
+    for u, v in zip(a, b):
+        np.testing.assert_allclose(u, v, rtol=1e-12)

@@ -90,10 +90,11 @@ defvjp_argnums(linear, _linear_vjp)
 
 
 # --------------------------------------------------------------------------- accurate sums over P
-# Sums over the position axis of (B, P, C) maps run sequentially in float32 (numpy reduces a
-# non-contiguous axis row by row, BLAS accumulates along k), an error ~ sqrt(P) eps that reached
-# 1e-5 relative at P = 65536. Summing chunks of <= 1024 rows in float32 and the chunk totals in
-# float64 keeps it ~ 32 eps at the same cost.
+# numpy reduces a non-contiguous axis of (B, P, C) row by row, a sequential float32 sum whose
+# error (~ sqrt(P) eps) reached 1e-5 relative at P = 65536. Summing chunks of <= 1024 rows in
+# float32 and the chunk totals in float64 keeps it ~ 32 eps at the same cost. BLAS matmuls
+# already accumulate in blocks along k and are as accurate unchunked (checked on the golden
+# networks), so Gram matrices are one matmul per sample.
 _CHUNK = 1024
 
 
@@ -112,9 +113,8 @@ def _psum(a):
 
 
 def _pdot(a, b):
-    """sum_p a[b, p, i] b[b, p, j] -> (B, Ci, Cj) float64 (chunked batched matmul)."""
-    ca, cb = _chunked(a), _chunked(b)
-    return onp.matmul(onp.swapaxes(ca, 2, 3), cb).astype(onp.float64).sum(axis=1)
+    """sum_p a[b, p, i] b[b, p, j] -> (B, Ci, Cj) float64 (one matmul per sample)."""
+    return onp.matmul(onp.swapaxes(a, 1, 2), b).astype(onp.float64)
 
 
 def _psq(a, b=None):
@@ -284,8 +284,7 @@ def _linear_group_norm_vjp(argnums, ans, args, kwargs):
         dt = g.dtype
         gu = g * (ans > 0) if do_relu else g
         s_g = _psum(gu)  # (B, C)
-        # gu^T x in one float32 matmul per sample: it only feeds gradients (chunking it is slow)
-        H64 = onp.matmul(onp.swapaxes(gu, 1, 2), x).astype(onp.float64)  # (B, C, Cin)
+        H64 = _pdot(gu, x)  # (B, C, Cin) = gu^T x
         s_gd = (H64 * W64[None]).sum(axis=2) - mu_c * s_g  # sum_p gu (z - mu)
         m1 = (s_g * gam).reshape(B, groups, cg).sum(axis=2) / n
         m2 = (s_gd * gam * rstd_c).reshape(B, groups, cg).sum(axis=2) / n

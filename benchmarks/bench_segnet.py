@@ -205,6 +205,12 @@ def main(argv=None):
         torch.set_num_threads(args.threads)
     except ImportError:
         pass
+    try:  # the same thread count for NumPy's BLAS
+        from threadpoolctl import threadpool_limits
+
+        threadpool_limits(args.threads)
+    except ImportError:
+        pass
     rng = np.random.default_rng(0)
     for name in args.configs.split(","):
         bench(name, args.batch, args.points, args.repeat, not args.no_official, rng)

@@ -46,13 +46,16 @@ zero flow: EPE3D 0.0549, AccS 1.4 %, AccR 12.2 %, Outlier 100 %):
 | sequential search, margin 0.6, no EM (`sequential`)         | 0.0404 | 28.0   | 52.8   | 98.4   | 1.6    |
 | regions, 12 seeds, one-sided refits, no margin              | 0.0399 | 30.0   | 49.1   | 96.1   | 0.54   |
 | the same, point-to-point residuals                          | 0.0385 | 32.6   | 53.3   | 96.5   | 0.95   |
+| default + 4 searched hypotheses (`search_regions=4`)        | 0.0363 | 46.7   | 59.3   | 91.4   | 1.5    |
 | one rigid motion, trimmed + symmetric ICP (`rigid`)         | 0.0392 | 43.1   | 56.4   | 92.6   | 0.13   |
 | regions, 6 seeds, symmetric refits, margin 0.3 (`default`)  | 0.0357 | 45.5   | 58.4   | 91.9   | 0.45   |
 | oracle: true part labels, ICP from the identity             | 0.0427 | 43.8   | 60.0   | 95.5   |        |
 | oracle: true part labels, rotation starts + translation search | 0.0292 | 42.2 | 63.1   | 92.5   |        |
 
 Held-out check (val, 10 objects, 30 pairs; zero 0.0527): default 0.0340 / AccS 40.7 / AccR 57.3 /
-Outlier 87.9 at 0.46 s; rigid 0.0342 / 39.2 / 58.6 / 88.6 at 0.18 s. Full splits: docs/flow.md.
+Outlier 87.9 at 0.46 s; rigid 0.0342 / 39.2 / 58.6 / 88.6 at 0.18 s. All rows of every object
+(`ogc-ref flow`, default): train 0.0366 vs zero 0.0584 (AccR 54.9 %), val 0.0326 vs 0.0524
+(58.3 %), test 0.0371 vs 0.0566 (53.0 %), ~0.48 s per pair. Details: docs/flow.md.
 The bars of issue 5 (EPE3D <= 0.5 x zero, AccR >= 60 %) are NOT met: ~0.65 x zero, AccR ~58 %.
 
 Where it fails: (a) moving parts rotate 10-40 deg per step, outside the basin of ICP from the
@@ -116,6 +119,8 @@ class FlowConfig:
     df_step: float = 0.02  # voxel size of the distance field of frame 2
     search_keep: int = 6  # best grid poses refined by ICP
     chamfer_cap: float = 0.1  # truncation of the distances of the search / two-sided Chamfer
+    search_two_sided: bool = True  # rank searched poses by the two-sided (else one-sided) Chamfer
+    search_regions: int = 0  # regions mode: searched hypotheses from unexplained seed regions
 
 
 PRESETS = {
@@ -336,6 +341,8 @@ def _search_motion(x, y, ny, c):
     cap2 = c.chamfer_cap**2
     fwd = np.minimum(_nn(moved, y)[0] ** 2, cap2).mean(1)
     bwd = np.array([np.minimum(_nn(y, moved[k])[0] ** 2, cap2).mean() for k in range(len(Rk))])
+    if not c.search_two_sided:
+        bwd = 0.0 * bwd
     b = int(np.argmin(fwd + bwd))
     return Rk[b : b + 1], tk[b : b + 1]
 
@@ -383,6 +390,26 @@ def _region_hypotheses(p1, p2, n1, n2, c):
     R, t = _icp(p1, p2, n1, n2, W, np.tile(np.eye(3), (H, 1, 1)), np.zeros((H, 3)), c.hyp_iters, c.dmax, c)
     inl = (_surface_distance(p1, p2, n2, R, t, c) < c.tau).astype(np.float64)
     return _icp(p1, p2, n1, n2, inl, R, t, c.refit_iters, c.dmax_refit, c)
+
+
+def _searched_hypotheses(p1, p2, n2, Rg, tg, c):
+    """Extra hypotheses for parts that moved far: seed regions among the frame-1 points that the
+    global motion (Rg, tg) leaves unexplained, each searched (`_search_motion`) against the
+    unexplained points of frame 2."""
+    u1, u2 = _unexplained(p1, p2, Rg, tg, c)
+    if u1.sum() < c.min_points or u2.sum() < c.min_points:
+        return np.zeros((0, 3, 3)), np.zeros((0, 3))
+    x_all = p1[u1]
+    S = min(c.search_regions, len(x_all))
+    seeds = furthest_point_sample(x_all[None], S)[0]
+    region = knn(min(c.region_k, len(x_all)), x_all[seeds][None], x_all[None], method="tree")[1][0]
+    out_R, out_t = [], []
+    for s in range(S):
+        x = x_all[region[s]] @ Rg[0].T + tg[0]
+        Rk, tk = _search_motion(x, p2[u2], n2[u2], replace(c, search_two_sided=False))
+        out_R.append(Rk @ Rg[0])
+        out_t.append(np.einsum("hij,j->hi", Rk, tg[0]) + tk)
+    return np.concatenate(out_R), np.concatenate(out_t)
 
 
 def _select(C, penalty, max_motions):
@@ -447,6 +474,9 @@ def estimate(pc1, pc2, *, seed=0, **cfg):
         R, t = _sequential_motions(p1, p2, n2, c)
     elif c.mode == "regions":
         R, t = _region_hypotheses(p1, p2, n1, n2, c)
+        if c.search_regions > 0:
+            Rs, ts = _searched_hypotheses(p1, p2, n2, R[-1:], t[-1:], c)
+            R, t = np.concatenate([R, Rs]), np.concatenate([t, ts])
         # 3. selection on kNN-averaged truncated costs
         sel = _select(costs(R, t), c.penalty * c.tau**2, c.max_motions)
         R, t = R[sel], t[sel]

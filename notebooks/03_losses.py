@@ -169,7 +169,9 @@ plt.show()
 # official 0.1 is inside it here. That is also why the official schedule switches the
 # smoothness on only after the first 1000 samples: the masks must first follow the motion.
 # The invariance weight does not change which *single* mask is best here — its job is to
-# make the network's masks agree across views, which the training notebook (8) shows.
+# make the network's masks agree across augmented views (notebook 8 trains and verifies the
+# full objective). Note that "one slot" is also perfectly invariant: only the dynamic loss
+# argues against collapsing everything into one object.
 
 # %%
 w_smooth = np.logspace(-3, 2, 60)

@@ -256,14 +256,16 @@ def results_markdown(r) -> str:
     ]
     for name in ("zero", "estimated"):
         f = r["flow"][name]
+        label = name if name == "zero" or flow_note == "estimated" else f"training flow `{flow_note}`"
         lines.append(
-            f"| {name} | "
+            f"| {label} | "
             + " | ".join(f"{f[k]:.4f}" if k == "EPE3D" else f"{f[k]:.1f}" for k in FLOW_METRICS)
             + " | | |"
         )
     for rd in r["rounds"]:
         f = rd["flow"]
-        what = "estimated" if rd["round"] == 1 else f"after OA-ICP of round {rd['round'] - 1}"
+        src = "estimated" if flow_note == "estimated" else flow_note
+        what = src if rd["round"] == 1 else f"after OA-ICP of round {rd['round'] - 1}"
         lines.append(
             f"| round {rd['round']} training flow ({what}) | "
             + " | ".join(f"{f[k]:.4f}" if k == "EPE3D" else f"{f[k]:.1f}" for k in FLOW_METRICS)

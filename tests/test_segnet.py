@@ -235,3 +235,14 @@ def test_official_model_parity_kitti_and_lite_shapes():
     with torch.no_grad():
         ref = net(torch.from_numpy(pc), torch.from_numpy(pc)).numpy()
     np.testing.assert_allclose(segnet.apply(params, pc, cfg), ref, atol=2e-5)
+
+
+def test_odd_sizes_and_coincident_points_finite():
+    rng = np.random.default_rng(9)
+    cfg = dataclasses.replace(TINY, n_slot=4)
+    params = segnet.init(rng, cfg)
+    for pc in (_cloud(rng, 1, 37), np.zeros((2, 16, 3), np.float32)):
+        mask = segnet.apply(params, pc, cfg)
+        np.testing.assert_allclose(mask.sum(-1), 1, atol=1e-5)
+        g = grad(lambda p, pc=pc: anp.sum(segnet.apply(p, pc, cfg)[..., 0]))(params)
+        assert all(np.all(np.isfinite(v)) for v in g.values())

@@ -342,7 +342,8 @@ def _max_pool_vjp(ans, x):
         hit = x == ans[:, None, :]
         if onp.count_nonzero(hit) == ans.size:  # no ties: the mask is the argmax (cheaper)
             return hit * g[:, None, :]
-        idx = x.argmax(axis=1)  # (R, C), first maximum
+        # ties (common: neighbours beyond the radius are duplicates of the nearest one)
+        idx = hit.argmax(axis=1)  # (R, C), first maximum; faster on bool than on x
         gx = onp.zeros(x.shape, dtype=g.dtype)
         flat = (onp.arange(R)[:, None] * S + idx) * C + onp.arange(C)[None, :]
         gx.reshape(-1)[flat.reshape(-1)] = g.reshape(-1)

@@ -121,6 +121,9 @@ class FlowConfig:
     chamfer_cap: float = 0.1  # truncation of the distances of the search / two-sided Chamfer
     search_two_sided: bool = True  # rank searched poses by the two-sided (else one-sided) Chamfer
     search_regions: int = 0  # regions mode: searched hypotheses from unexplained seed regions
+    seq_search: bool = False  # regions mode: one more searched hypothesis, all unexplained points
+    sym_select: bool = False  # selection also counts frame-2 points (pulled back by T^-1)
+    cosegment: int = 0  # rounds of two-frame co-segmentation (label-restricted costs) after EM
 
 
 PRESETS = {
@@ -140,6 +143,11 @@ PRESETS = {
         robust_normals=False, normal_k=10, beta=0.0, penalty=10.0, trim=1.0, symmetric=False, margin=0.0
     ),
     "point_to_point": FlowConfig(point_to_plane=False),
+    # default + two rounds of co-segmenting both frames (a point labelled k must land on frame-2
+    # points labelled k, and back), each after re-searching every moving part's motion
+    "cosegment": FlowConfig(cosegment=2),
+    # the same + searched hypotheses and a selection that also counts frame 2 (slower)
+    "cosegment_search": FlowConfig(cosegment=2, search_regions=4, seq_search=True, sym_select=True),
 }
 
 
@@ -412,6 +420,63 @@ def _searched_hypotheses(p1, p2, n2, Rg, tg, c):
     return np.concatenate(out_R), np.concatenate(out_t)
 
 
+def _inverse(R, t):
+    Ri = np.swapaxes(R, -1, -2)
+    return Ri, -np.einsum("hij,hj->hi", Ri, t)
+
+
+def _restricted_costs(pa, pb, nb, lab_b, R, t, c):
+    """(K, N): truncated squared surface distance of T_k pa_i to the points of pb labelled k only
+    (tau^2 where fewer than 3 points carry label k). Restricting the target set is what separates
+    a moving part from the base where the part overlaps its old position: a door point near the
+    hinge lands on *some* surface under the base motion, but not on a base-labelled one."""
+    q = _transform(R, t, pa)
+    out = np.full((len(R), len(pa)), c.tau**2)
+    for k in range(len(R)):
+        sel = np.flatnonzero(lab_b == k)
+        if len(sel) < 3:
+            continue
+        d, j = _nn(q[k], pb[sel])
+        j = sel[j]
+        if c.point_to_plane:
+            d = np.sqrt(np.einsum("ni,ni->n", q[k] - pb[j], nb[j]) ** 2 + c.alpha * d**2)
+        out[k] = np.minimum(d, c.tau) ** 2
+    return out
+
+
+def _two_sided(x, y, cap):
+    """Mean capped squared Chamfer distance between point sets x and y, both ways."""
+    if len(x) < 3 or len(y) < 3:
+        return np.inf
+    return (np.minimum(_nn(x, y)[0], cap) ** 2).mean() + (np.minimum(_nn(y, x)[0], cap) ** 2).mean()
+
+
+def _cosegment(p1, p2, n1, n2, nb1, nb2, R, t, prior, l1, l2, c, min_points=10):
+    """Two-frame co-segmentation: labels l1 (N,) of frame 1 and l2 (M,) of frame 2 that share the
+    motions (R, t) (K of them, motion 0 = the base). Each round: (a) every moving label's motion is
+    re-searched (`_search_motion`, relative to the base) between its points of frame 1 and of
+    frame 2, kept if it lowers their two-sided Chamfer; (b) both frames are re-assigned (mean-field
+    Potts) with costs restricted to the other frame's points of the same label."""
+    R, t = R.copy(), t.copy()
+    K = len(R)
+    for _ in range(c.cosegment):
+        for k in range(1, K):
+            s1, s2 = l1 == k, l2 == k
+            if s1.sum() < min_points or s2.sum() < min_points:
+                continue
+            Rk, tk = _search_motion(p1[s1] @ R[0].T + t[0], p2[s2], n2[s2], c)
+            Rn, tn = Rk[0] @ R[0], Rk[0] @ t[0] + tk[0]
+            x, y, cap = p1[s1], p2[s2], c.chamfer_cap
+            if _two_sided(x @ Rn.T + tn, y, cap) < _two_sided(x @ R[k].T + t[k], y, cap):
+                R[k], t[k] = Rn, tn
+        C1 = _restricted_costs(p1, p2, n2, l2, R, t, c)[:, nb1].mean(-1)
+        Ri, ti = _inverse(R, t)
+        C2 = _restricted_costs(p2, p1, n1, l1, Ri, ti, c)[:, nb2].mean(-1)
+        l1 = _assign(C1 + prior, nb1, c.beta, c.mf_iters, c.tau**2)
+        l2 = _assign(C2 + prior, nb2, c.beta, c.mf_iters, c.tau**2)
+    return R, t, l1
+
+
 def _select(C, penalty, max_motions):
     """Greedy facility location over hypotheses: C (H, N) costs -> list of kept rows."""
     sel = [int(np.argmin(C.sum(1)))]
@@ -469,16 +534,34 @@ def estimate(pc1, pc2, *, seed=0, **cfg):
         e = np.minimum(_surface_distance(p1, p2, n2, R, t, c), c.tau) ** 2
         return e[:, nbr].mean(-1)
 
+    nbr2 = _knn_self(p2, min(c.smooth_k, len(p2)))
+
+    def back_costs(R, t):
+        # frame 2 pulled back onto frame 1 by each T^-1 (the symmetric half)
+        Ri, ti = _inverse(R, t)
+        e = np.minimum(_surface_distance(p2, p1, n1, Ri, ti, c), c.tau) ** 2
+        return e[:, nbr2].mean(-1)
+
     if c.mode == "sequential":
         # 2-3. motions fitted one at a time to what is still unexplained
         R, t = _sequential_motions(p1, p2, n2, c)
     elif c.mode == "regions":
         R, t = _region_hypotheses(p1, p2, n1, n2, c)
+        Rg, tg = R[-1:], t[-1:]
         if c.search_regions > 0:
-            Rs, ts = _searched_hypotheses(p1, p2, n2, R[-1:], t[-1:], c)
+            Rs, ts = _searched_hypotheses(p1, p2, n2, Rg, tg, c)
             R, t = np.concatenate([R, Rs]), np.concatenate([t, ts])
-        # 3. selection on kNN-averaged truncated costs
-        sel = _select(costs(R, t), c.penalty * c.tau**2, c.max_motions)
+        if c.seq_search:
+            u1, u2 = _unexplained(p1, p2, Rg, tg, c)
+            if u1.sum() >= c.min_points and u2.sum() >= c.min_points:
+                Rk, tk = _search_motion(p1[u1] @ Rg[0].T + tg[0], p2[u2], n2[u2], c)
+                R = np.concatenate([R, Rk @ Rg[0]])
+                t = np.concatenate([t, np.einsum("hij,j->hi", Rk, tg[0]) + tk])
+        # 3. selection on kNN-averaged truncated costs (of frame 2 too, if sym_select)
+        C = costs(R, t)
+        if c.sym_select:
+            C = np.concatenate([C, back_costs(R, t)], 1)
+        sel = _select(C, c.penalty * c.tau**2, c.max_motions)
         R, t = R[sel], t[sel]
     else:
         raise ValueError(f"mode must be 'sequential' or 'regions', got {c.mode!r}")
@@ -492,6 +575,9 @@ def estimate(pc1, pc2, *, seed=0, **cfg):
         Wk = (lab[None] == np.arange(K)[:, None]).astype(np.float64)
         R, t = _icp(p1, p2, n1, n2, Wk, R, t, c.refit_iters, c.dmax_refit, c, symmetric=c.symmetric)
     lab = _assign(costs(R, t) + prior, nbr, c.beta, c.mf_iters, c.tau**2)
+    if c.cosegment > 0 and K > 1:
+        lab2 = _assign(back_costs(R, t) + prior, nbr2, c.beta, c.mf_iters, c.tau**2)
+        R, t, lab = _cosegment(p1, p2, n1, n2, nbr, nbr2, R, t, prior, lab, lab2, c)
     moved = np.einsum("nij,nj->ni", R[lab], p1) + t[lab]
     return (moved - p1).astype(out_dtype if out_dtype in (np.float32, np.float64) else np.float32)
 

@@ -59,6 +59,9 @@ USE_TORCH = os.environ.get("OGC_REF_NO_TORCH", "0") != "1"  # 1 forces the golde
 MAX_OBJECTS = 3 if FAST else 10  # objects per split (train / val / test)
 EPOCHS = 4 if FAST else 10  # epochs per round
 INVARIANCE_EPOCHS = 0  # last epochs of the last round trained on two augmented views + l_invariant
+# the preset's lr 1e-3 and smoothness after 200 samples; the fast setting (36 samples per round)
+# needs a larger step and an earlier smoothness start to get anywhere
+LR, SMOOTH_START = (3e-3, 24) if FAST else (1e-3, 200)
 ROUNDS = 2  # R
 # Stage 0: the fast setting uses the ground truth + noise as a stand-in for the estimator
 # (estimating 6 flow rows per object takes ~1-4 s each); the full setting runs ogc_ref.flow.
@@ -99,7 +102,7 @@ print("training flow:", spec)
 # ## Stages 1 and 2, for R rounds
 #
 # The `tiny` preset (the `lite` network on 128-point subsamples, batches of 4, the official
-# loss weights and schedule shape), `EPOCHS` epochs per round, object-aware ICP with 20
+# loss weights and schedule shape, lr 1e-3), `EPOCHS` epochs per round, object-aware ICP with 20
 # iterations after round 1. The invariance loss is implemented (and verified below), but
 # switched off here (`INVARIANCE_EPOCHS = 0`) as in the `tiny` preset: at this budget, adding it
 # for the last 2 of 6 epochs lowered test F1 from 45.6 to 38.6 (measured, `ogc_ref.train`); the
@@ -110,7 +113,7 @@ print("training flow:", spec)
 cfg = train.preset("tiny")
 cfg.rounds = ROUNDS
 cfg.train = dataclasses.replace(cfg.train, epochs=EPOCHS, aug_transform_epoch=EPOCHS - INVARIANCE_EPOCHS,
-                                start_steps=[0, 24, 0], lr=3e-3)
+                                start_steps=[0, SMOOTH_START, 0], lr=LR)
 test_frames = list(ds.frames("test", max_objects=MAX_OBJECTS))
 rounds = train.run_ogc(ds, cfg, work / "runs", flow=spec, flow_root=flow_root, max_objects=MAX_OBJECTS,
                        test_frames=test_frames, show_progress=False, log=print,

@@ -127,9 +127,12 @@ class FlowConfig:
 
 
 PRESETS = {
-    # the measured best on sapien_tiny (docs/flow.md): multi-motion from seed regions, strict
-    # model selection, trimmed one-sided ICP, larger normal neighbourhoods (thin plates)
-    "default": FlowConfig(),
+    # the measured best on held-out sapien_tiny (docs/flow.md): "regions" + two rounds of
+    # two-frame co-segmentation (val 0.0316 vs 0.0326 EPE3D, AccR 58.9 vs 58.3 %)
+    "default": FlowConfig(cosegment=2),
+    # the previous default: multi-motion from seed regions, strict model selection, trimmed
+    # one-sided ICP, larger normal neighbourhoods (thin plates)
+    "regions": FlowConfig(),
     # fewer hypotheses and EM rounds (tests, quick looks)
     "fast": FlowConfig(n_seeds=4, symmetric=False),
     # one rigid motion for the whole object (trimmed ICP): nearly as good on sapien_tiny, 3x faster

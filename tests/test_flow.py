@@ -129,3 +129,27 @@ def test_flow_preds_round_trip(tmp_path):
     np.testing.assert_array_equal(p["flow2"], arr[sel.index([2, 1])])
     np.testing.assert_array_equal(p["flow1"], flow.estimate(p["pc1"], p["pc2"], preset="fast", n_seeds=4,
                                                             hyp_iters=8, refit_iters=4, n_em=1))
+
+
+def test_restricted_costs_only_see_points_of_the_same_label():
+    rng = np.random.default_rng(3)
+    pa = rng.uniform(-0.5, 0.5, (40, 3))
+    pb = pa + np.array([0.005, 0.0, 0.0])
+    nb = np.tile([1.0, 0.0, 0.0], (40, 1))
+    c = flow._config({})
+    R, t = np.tile(np.eye(3), (2, 1, 1)), np.zeros((2, 3))
+    same = flow._restricted_costs(pa, pb, nb, np.zeros(40, int), R, t, c)
+    # every target labelled 0: label 0 sees the whole frame (plane + alpha point residual),
+    # label 1 sees no point and pays the truncation
+    expect = np.minimum(np.sqrt(0.005**2 * (1 + c.alpha)), c.tau) ** 2
+    np.testing.assert_allclose(same[0], expect, rtol=0.2)
+    np.testing.assert_allclose(same[1], c.tau**2)
+    half = np.r_[np.zeros(20, int), np.ones(20, int)]
+    split = flow._restricted_costs(pa, pb, nb, half, R, t, c)
+    # a point of the first half, measured against label 1, cannot use its own shifted copy
+    assert (split[1, :20] > same[0, :20]).mean() > 0.9
+    np.testing.assert_allclose(split[0, :20], same[0, :20], rtol=0.2)
+
+
+def test_default_preset_is_cosegmentation():
+    assert flow.PRESETS["default"].cosegment > 0 and flow.PRESETS["regions"].cosegment == 0

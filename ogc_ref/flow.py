@@ -128,8 +128,8 @@ class FlowConfig:
 
 PRESETS = {
     # the measured best on held-out sapien_tiny (docs/flow.md): "regions" + two rounds of
-    # two-frame co-segmentation (val 0.0316 vs 0.0326 EPE3D, AccR 58.9 vs 58.3 %)
-    "default": FlowConfig(cosegment=2),
+    # two-frame co-segmentation, a smaller margin for the moving motions (tuned on 24 train pairs)
+    "default": FlowConfig(cosegment=2, margin=0.15),
     # the previous default: multi-motion from seed regions, strict model selection, trimmed
     # one-sided ICP, larger normal neighbourhoods (thin plates)
     "regions": FlowConfig(),
@@ -146,7 +146,7 @@ PRESETS = {
         robust_normals=False, normal_k=10, beta=0.0, penalty=10.0, trim=1.0, symmetric=False, margin=0.0
     ),
     "point_to_point": FlowConfig(point_to_plane=False),
-    # default + two rounds of co-segmenting both frames (a point labelled k must land on frame-2
+    # "regions" + two rounds of co-segmenting both frames (a point labelled k must land on frame-2
     # points labelled k, and back), each after re-searching every moving part's motion
     "cosegment": FlowConfig(cosegment=2),
     # the same + searched hypotheses and a selection that also counts frame 2 (slower)

@@ -130,9 +130,9 @@ plt.show()
 #
 # Frame 1 coloured by the end-point error of `flow.estimate` (clipped at 0.05), and the EPE
 # of the estimate against zero flow on `N_PAIRS` validation pairs. Honest caveat: the estimator
-# is far from FlowStep3D's quality; on some pairs it picks a wrong motion for a whole part and
-# does worse than zero flow (`docs/train.md` has its numbers on the whole set). Notebook 8
-# therefore also trains on noisy ground-truth flow.
+# is far from FlowStep3D's quality, and it can pick a wrong motion for a whole part — with the
+# `fast` preset (the fast setting) some pairs end worse than zero flow (`docs/flow.md` and
+# `docs/train.md` have its numbers on the whole set).
 
 # %%
 rows_epe = []

@@ -55,7 +55,9 @@ def check_array(
                 raise ValueError(f"{name} must be {_fmt(spec)}, got {shape}")
         elif want in dims and dims[want] != got:
             bound = ", ".join(f"{k}={v}" for k, v in dims.items() if k in spec)
-            raise ValueError(f"{name} must be {_fmt(spec)} with {bound} as in the other arguments, got {shape}")
+            raise ValueError(
+                f"{name} must be {_fmt(spec)} with {bound} as in the other arguments, got {shape}"
+            )
     for want, got in zip(spec, shape):
         if isinstance(want, str):
             dims.setdefault(want, got)

@@ -16,23 +16,21 @@ from .train import (
     add_config_args,
     add_data_args,
     blas_threads,
-    build_config,
     log,
-    open_data,
     prepare_flow,
-    read_ids,
+    start_run,
 )
 
 METRICS = ("AP", "PQ", "F1", "Pre", "Rec", "mIoU", "RI")
 FLOW_METRICS = ("EPE3D", "AccS", "AccR", "Outlier")
-# Paper Table 1 (SAPIEN), for reference in results.md.
+# Paper Table 1 (SAPIEN): AP, PQ, F1, Pre, Rec, mIoU, RI, for reference in results.md.
 PAPER_TABLE1 = {
-    "WardLinkage": [17.4, 26.8, 40.1, 36.9, 43.9, 46.9, 54.7],
-    "DBSCAN": [6.3, 13.4, 20.4, 13.9, 37.9, 34.7, 51.4],
-    "SSC": [9.5, 20.4, 28.2, 23.6, 35.2, 46.0, 59.3],
-    "TrajAffn": [6.2, 14.7, 22.0, 16.7, 32.1, 45.6, 56.8],
-    "OGC": [55.6, 50.6, 65.1, 65.0, 65.3, 60.5, 71.8],
-    "OGC_sup": [63.8, 58.0, 62.0, 74.3, 53.4, 63.4, 75.1],
+    "WardLinkage": [17.4, 26.8, 40.1, 36.9, 43.9, 49.4, 62.2],
+    "DBSCAN": [6.3, 13.4, 20.4, 13.9, 37.9, 34.2, 51.4],
+    "SSC": [9.5, 20.4, 28.2, 20.9, 43.5, 50.6, 65.9],
+    "TrajAffn": [6.2, 14.7, 22.0, 16.3, 34.0, 45.7, 60.1],
+    "OGC": [55.6, 50.6, 65.1, 65.0, 65.2, 60.9, 73.4],
+    "OGC_sup": [66.1, 48.7, 62.0, 54.6, 71.7, 66.8, 77.1],
 }
 ORDER = ["WardLinkage", "DBSCAN", "SSC", "TrajAffn", "OGC_sup", "OGC"]
 
@@ -73,16 +71,11 @@ def run(args) -> int:
 def _run(args) -> int:
     from ogc_ref import train as T
 
-    cfg = build_config(args)
-    if args.print_config:
-        print(json.dumps(T.config_to_dict(cfg), indent=2))
-        return 0
     t_all = time.perf_counter()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    T.save_config(out / "config.json", cfg)
-    ds = open_data(args)
-    ids = read_ids(args.ids)
+    started = start_run(args)
+    if started is None:
+        return 0
+    cfg, out, ds, ids = started
     show = not args.quiet
     stages = {}
     flow_root = Path(args.flow_root) if args.flow_root else out / "flow_preds"

@@ -17,7 +17,7 @@ def add_parser(sub):
         "Exits 1 if anything fails, including a case of a kind ogc_ref does not know.",
     )
     c.add_argument("dir", type=Path, help="folder with manifest.json, e.g. tiny_data/golden/official")
-    c.add_argument("--only", nargs="+", metavar="KIND", help="check only these case kinds (ops, or 'network')")
+    c.add_argument("--only", nargs="+", metavar="KIND", help="check only these kinds (ops, or 'network')")
     c.add_argument("--exclude", nargs="+", metavar="KIND", help="leave these case kinds out")
     c.set_defaults(func=_check)
 

@@ -152,6 +152,23 @@ def blas_threads():
     return threadpool_limits(int(os.environ.get("OGC_REF_BLAS_THREADS", "1")))
 
 
+def start_run(args):
+    """The common start of `train` and `demo`: config, output folder (with config.json), data, ids.
+
+    Returns None after printing the configuration when --print-config is given.
+    """
+    from ogc_ref import train as T
+
+    cfg = build_config(args)
+    if args.print_config:
+        print(json.dumps(T.config_to_dict(cfg), indent=2))
+        return None
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    T.save_config(out / "config.json", cfg)
+    return cfg, out, open_data(args), read_ids(args.ids)
+
+
 def log(msg):
     print(msg, file=sys.stderr, flush=True)
 
@@ -244,15 +261,10 @@ def _run(args) -> int:
 
     from ogc_ref import train as T
 
-    cfg = build_config(args)
-    if args.print_config:
-        print(json.dumps(T.config_to_dict(cfg), indent=2))
+    started = start_run(args)
+    if started is None:
         return 0
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    T.save_config(out / "config.json", cfg)
-    ds = open_data(args)
-    ids = read_ids(args.ids)
+    cfg, out, ds, ids = started
     show = not args.quiet
     test = None if args.no_test else ds.frames("test", **T.subset(ds, "test", args.max_objects, ids))
     t0 = time.perf_counter()

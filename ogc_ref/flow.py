@@ -21,7 +21,14 @@ The default algorithm (mode "regions"; one pair, every step vectorised over moti
    by more than `penalty` points' worth of truncated cost.
 4. EM: assign points to motions (mean-field Potts over the kNN graph; motions other than the first
    pay a `margin`), re-fit each motion on its points by symmetric point-to-plane ICP.
-5. flow_i = R_l(i) p_i + t_l(i) - p_i.
+5. Two-frame co-segmentation (`cosegment` rounds, when more than one motion survives): frame 2
+   gets labels too (frame 2 pulled back by each T^-1 onto frame 1), and from then on a point of
+   frame 1 labelled k is scored only against the frame-2 points labelled k, and back. Under the
+   base motion a moving part that overlaps its old position lands on *some* surface of frame 2,
+   but not on a base-labelled one. Each round first re-searches every moving label's motion
+   (`_search_motion`, relative to the base) between its points in the two frames, kept if it
+   lowers their two-sided Chamfer, then re-assigns both frames (mean-field Potts).
+6. flow_i = R_l(i) p_i + t_l(i) - p_i.
 
 Mode "sequential" instead adds motions one at a time, each found by an exhaustive pose search
 (rotations about x/y/z up to 40 deg x a translation grid on a distance field, then ICP, ranked by
@@ -51,12 +58,40 @@ zero flow: EPE3D 0.0549, AccS 1.4 %, AccR 12.2 %, Outlier 100 %):
 | regions, 6 seeds, symmetric refits, margin 0.3 (`default`)  | 0.0357 | 45.5   | 58.4   | 91.9   | 0.45   |
 | oracle: true part labels, ICP from the identity             | 0.0427 | 43.8   | 60.0   | 95.5   |        |
 | oracle: true part labels, rotation starts + translation search | 0.0292 | 42.2 | 63.1   | 92.5   |        |
+| --- second engineer (co-segmentation; machine loaded, timings pessimistic) --- |  |  |  |  |     |
+| `regions` (the previous default, re-run)                    | 0.0357 | 45.5   | 58.4   | 91.9   | 0.47   |
+| co-segmentation, 4 rounds, restricted ICP re-fits, no search | 0.0368 | 43.0  | 56.2   | 93.1   | 0.60   |
+| co-segmentation, 2 rounds, per-label re-search (`cosegment`) | 0.0350 | 45.5  | 58.5   | 91.7   | 0.56   |
+| the same, 4 rounds                                          | 0.0347 | 45.5   | 58.6   | 91.7   | 1.1    |
+| the same + one label seeded with all unexplained points     | 0.0373 | 45.5   | 58.6   | 91.6   | 0.98   |
+| + propose/verify labels from unexplained components (energy) | 0.0350 | 45.5  | 58.5   | 91.7   | 2.2    |
+| selection also counting frame 2 (`sym_select`) only         | 0.0360 | 46.8   | 57.6   | 91.5   | 0.43   |
+| sym_select + 4 searched + 1 all-unexplained hypothesis, no coseg | 0.0383 | 47.6 | 58.3 | 91.3  | 2.5    |
+| the same + co-segmentation (`cosegment_search`)             | 0.0354 | 48.9   | 60.0   | 90.9   | 3.4    |
+| PEARL-like: all 7 hypotheses as labels, coseg + label drop  | 0.0375 | 38.6   | 56.4   | 95.0   | 0.53   |
+| co-segmentation, margin 0                                   | 0.0346 | 45.9   | 59.7   | 92.2   | 0.87   |
+| co-segmentation, margin 0.08                                | 0.0342 | 46.0   | 59.9   | 92.2   | 0.94   |
+| co-segmentation, margin 0.2                                 | 0.0344 | 45.6   | 59.2   | 91.7   | 0.81   |
+| co-segmentation, margin 0.15, penalty 20                    | 0.0387 | 47.7   | 60.4   | 91.3   | 1.8    |
+| **co-segmentation, margin 0.15 (`default`)**                | 0.0338 | 46.0   | 61.4   | 91.8   | 0.97   |
+| the same, 3 rounds                                          | 0.0337 | 47.1   | 61.8   | 90.6   | 1.1    |
+| the same (2 rounds), 8 seed regions                         | 0.0334 | 44.6   | 59.3   | 91.2   | 1.1    |
+| oracle: true labels in BOTH frames, search relative to base | 0.0155 | -      | 75.0   | -      |        |
 
-Held-out check (val, 10 objects, 30 pairs; zero 0.0527): default 0.0340 / AccS 40.7 / AccR 57.3 /
-Outlier 87.9 at 0.46 s; rigid 0.0342 / 39.2 / 58.6 / 88.6 at 0.18 s. All rows of every object
-(`ogc-ref flow`, default): train 0.0366 vs zero 0.0584 (AccR 54.9 %), val 0.0326 vs 0.0524
-(58.3 %), test 0.0371 vs 0.0566 (53.0 %), ~0.48 s per pair. Details: docs/flow.md.
-The bars of issue 5 (EPE3D <= 0.5 x zero, AccR >= 60 %) are NOT met: ~0.65 x zero, AccR ~58 %.
+Held-out check (val, 10 objects, 30 forward pairs; zero 0.0527): previous default (`regions`)
+0.0340 / AccS 40.7 / AccR 57.3 / Outlier 87.9 at 0.46 s; rigid 0.0342 / 39.2 / 58.6 / 88.6 at
+0.18 s; `cosegment` 0.0332 / 40.7 / 57.3 / 87.9; `cosegment_search` 0.0326 / 41.0 / 57.5 / 89.4
+at 3.1 s; default (coseg, margin 0.15) 0.0315 / 42.1 / 59.2 / 86.7 at 0.81 s.
+All rows of every object (`ogc-ref flow`, default; zero flow in brackets): train 0.0343 (0.0584)
+AccR 56.0 %, val 0.0309 (0.0524) AccR 60.6 %, test 0.0343 (0.0566) AccR 54.7 %, 0.45-0.75 s per
+pair (previous default: 0.0366 / 0.0326 / 0.0371; AccR 54.9 / 58.3 / 53.0 %; docs/flow.md).
+Bars of issue 5: EPE3D <= 0.5 x zero NOT met (0.59-0.61 x); AccR >= 60 % met on val only.
+
+Where co-segmentation stops: the hypotheses. On the 45 moving parts of the 24 tuning pairs the
+global motion is off by 0.077 on the part, the best of the 7 region hypotheses by 0.057, the best
+searched one by 0.164; only 7 % of parts have any hypothesis within 0.02 (searches from 8-12
+seed regions of 48-110 points, relative to the base: 2-7 %). With the true labels in both
+frames the same search reaches 0.28 x zero flow, AccR 75 %: finding the parts is what is missing.
 
 Where it fails: (a) moving parts rotate 10-40 deg per step, outside the basin of ICP from the
 identity, and one-sided costs cannot rank poses of a plate (it fits on any plate of frame 2); the

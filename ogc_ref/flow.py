@@ -159,12 +159,17 @@ class FlowConfig:
     seq_search: bool = False  # regions mode: one more searched hypothesis, all unexplained points
     sym_select: bool = False  # selection also counts frame-2 points (pulled back by T^-1)
     cosegment: int = 0  # rounds of two-frame co-segmentation (label-restricted costs) after EM
+    start_degrees: tuple = ()  # extra hypotheses: each seed region also starts rotated by +-these
+    start_dmax: tuple = (0.08, 0.03)  # ... about x, y, z through its centroid (ICP cut-offs)
 
 
 PRESETS = {
-    # the measured best on held-out sapien_tiny (docs/flow.md): "regions" + two rounds of
-    # two-frame co-segmentation, a smaller margin for the moving motions (tuned on 24 train pairs)
-    "default": FlowConfig(cosegment=2, margin=0.15),
+    # the measured best on held-out sapien_tiny (docs/flow.md): "regions" + rotated starts of
+    # every seed region (stricter selection), two rounds of two-frame co-segmentation, a smaller
+    # margin for the moving motions (tuned on 24 train pairs, chosen on val)
+    "default": FlowConfig(cosegment=2, margin=0.15, start_degrees=(15.0, 30.0), penalty=80.0),
+    # the same without the rotated starts (2x faster)
+    "cosegment_fast": FlowConfig(cosegment=2, margin=0.15),
     # the previous default: multi-motion from seed regions, strict model selection, trimmed
     # one-sided ICP, larger normal neighbourhoods (thin plates)
     "regions": FlowConfig(),
@@ -434,6 +439,17 @@ def _region_hypotheses(p1, p2, n1, n2, c):
         W = np.concatenate([Wr, W])
     H = len(W)
     R, t = _icp(p1, p2, n1, n2, W, np.tile(np.eye(3), (H, 1, 1)), np.zeros((H, 3)), c.hyp_iters, c.dmax, c)
+    if S > 0 and c.start_degrees:
+        # parts rotate 10-40 deg per step, outside the basin of ICP from the identity: start each
+        # region also rotated about its centroid (hinges are near the camera axes)
+        rot = _rotation_starts(tuple(c.start_degrees))[1:]
+        cen = p1[region].mean(1)  # (S, 3)
+        R0 = np.tile(rot, (S, 1, 1))
+        cs = np.repeat(cen, len(rot), 0)
+        t0 = cs - np.einsum("hij,hj->hi", R0, cs)
+        Ws = np.repeat(Wr, len(rot), 0)
+        Rs, ts = _icp(p1, p2, n1, n2, Ws, R0, t0, c.hyp_iters, c.start_dmax, c)
+        R, t, W = np.concatenate([Rs, R]), np.concatenate([ts, t]), np.concatenate([Ws, W])
     inl = (_surface_distance(p1, p2, n2, R, t, c) < c.tau).astype(np.float64)
     return _icp(p1, p2, n1, n2, inl, R, t, c.refit_iters, c.dmax_refit, c)
 

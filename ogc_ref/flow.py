@@ -14,7 +14,10 @@ The default algorithm (mode "regions"; one pair, every step vectorised over moti
 2. Hypotheses: `n_seeds` regions (the `region_k` nearest neighbours of furthest-point seeds) plus the
    whole cloud, each aligned to frame 2 by *trimmed* point-to-plane ICP from the identity (only the
    best-matching half of the points pull: the dominant part wins instead of a compromise), then
-   re-fitted once on all points it explains (local optimisation, as in LO-RANSAC).
+   re-fitted once on all points it explains (local optimisation, as in LO-RANSAC). Default: each
+   region also starts rotated by +-15 and +-30 deg about x, y and z through its centroid (parts
+   rotate 10-40 deg per step, outside the basin of ICP from the identity; hinges are near the
+   camera axes), 6 x 12 more hypotheses.
 3. Selection: hypothesis h gives point i the cost C[h, i] = truncated squared surface distance of
    R_h p_i + t_h to frame 2 (point-to-plane plus a small point-to-point part), averaged over the kNN
    graph of pc1; a greedy facility-location choice keeps motions that lower sum_i min_h C[h, i]
@@ -73,15 +76,21 @@ zero flow: EPE3D 0.0549, AccS 1.4 %, AccR 12.2 %, Outlier 100 %):
 | co-segmentation, margin 0.08                                | 0.0342 | 46.0   | 59.9   | 92.2   | 0.94   |
 | co-segmentation, margin 0.2                                 | 0.0344 | 45.6   | 59.2   | 91.7   | 0.81   |
 | co-segmentation, margin 0.15, penalty 20                    | 0.0387 | 47.7   | 60.4   | 91.3   | 1.8    |
-| **co-segmentation, margin 0.15 (`default`)**                | 0.0338 | 46.0   | 61.4   | 91.8   | 0.97   |
+| co-segmentation, margin 0.15 (`cosegment_fast`)             | 0.0338 | 46.0   | 61.4   | 91.8   | 0.97   |
 | the same, 3 rounds                                          | 0.0337 | 47.1   | 61.8   | 90.6   | 1.1    |
 | the same (2 rounds), 8 seed regions                         | 0.0334 | 44.6   | 59.3   | 91.2   | 1.1    |
+| + rotated starts 15/30 deg per seed region                  | 0.0379 | 47.3   | 63.1   | 92.4   | 1.9    |
+| the same + sym_select                                       | 0.0392 | 49.0   | 58.5   | 93.0   | 2.1    |
+| rotated starts, margin 0.3                                  | 0.0357 | 47.7   | 62.8   | 91.3   | 1.8    |
+| rotated starts 20 deg only, penalty 80                      | 0.0351 | 45.0   | 59.9   | 92.7   | 0.86   |
+| **rotated starts 15/30, penalty 80 (120 the same) (`default`)** | 0.0343 | 45.3 | 63.2 | 92.8  | 1.6    |
 | oracle: true labels in BOTH frames, search relative to base | 0.0155 | -      | 75.0   | -      |        |
 
 Held-out check (val, 10 objects, 30 forward pairs; zero 0.0527): previous default (`regions`)
 0.0340 / AccS 40.7 / AccR 57.3 / Outlier 87.9 at 0.46 s; rigid 0.0342 / 39.2 / 58.6 / 88.6 at
 0.18 s; `cosegment` 0.0332 / 40.7 / 57.3 / 87.9; `cosegment_search` 0.0326 / 41.0 / 57.5 / 89.4
-at 3.1 s; default (coseg, margin 0.15) 0.0315 / 42.1 / 59.2 / 86.7 at 0.81 s.
+at 3.1 s; `cosegment_fast` (margin 0.15) 0.0315 / 42.1 / 59.2 / 86.7 at 0.81 s; default (+ rotated
+starts) 0.0295 / 45.6 / 63.1 / 85.7 at 1.7 s.
 All rows of every object (`ogc-ref flow`, default; zero flow in brackets): train 0.0343 (0.0584)
 AccR 56.0 %, val 0.0309 (0.0524) AccR 60.6 %, test 0.0343 (0.0566) AccR 54.7 %, 0.45-0.75 s per
 pair (previous default: 0.0366 / 0.0326 / 0.0371; AccR 54.9 / 58.3 / 53.0 %; docs/flow.md).
@@ -90,8 +99,10 @@ Bars of issue 5: EPE3D <= 0.5 x zero NOT met (0.59-0.61 x); AccR >= 60 % met on 
 Where co-segmentation stops: the hypotheses. On the 45 moving parts of the 24 tuning pairs the
 global motion is off by 0.077 on the part, the best of the 7 region hypotheses by 0.057, the best
 searched one by 0.164; only 7 % of parts have any hypothesis within 0.02 (searches from 8-12
-seed regions of 48-110 points, relative to the base: 2-7 %). With the true labels in both
-frames the same search reaches 0.28 x zero flow, AccR 75 %: finding the parts is what is missing.
+seed regions of 48-110 points, relative to the base: 2-7 %; ICP from rotated starts of 8 regions:
+18 %, 42 % within 0.03, but a region's own cost ranks the right start first for only 4 %).
+With the true labels in both frames the same search reaches 0.28 x zero flow, AccR 75 %: finding
+the parts is what is missing.
 
 Where it fails: (a) moving parts rotate 10-40 deg per step, outside the basin of ICP from the
 identity, and one-sided costs cannot rank poses of a plate (it fits on any plate of frame 2); the

@@ -79,7 +79,7 @@ zero flow: EPE3D 0.0549, AccS 1.4 %, AccR 12.2 %, Outlier 100 %):
 | **co-segmentation, margin 0.15 (`default`)**                | 0.0338 | 46.0   | 61.4   | 91.8   | 0.97   |
 | the same, 3 rounds                                          | 0.0337 | 47.1   | 61.8   | 90.6   | 1.1    |
 | the same (2 rounds), 8 seed regions                         | 0.0334 | 44.6   | 59.3   | 91.2   | 1.1    |
-| + rotated starts 15/30 deg per seed region                  | 0.0379 | 47.3   | 63.1   | 92.4   | 1.9    |
+| default + rotated starts 15/30 deg per seed region         | 0.0379 | 47.3   | 63.1   | 92.4   | 1.9    |
 | the same + sym_select                                       | 0.0392 | 49.0   | 58.5   | 93.0   | 2.1    |
 | rotated starts, margin 0.3                                  | 0.0357 | 47.7   | 62.8   | 91.3   | 1.8    |
 | rotated starts 20 deg only, penalty 80                      | 0.0351 | 45.0   | 59.9   | 92.7   | 0.86   |

@@ -150,9 +150,10 @@ def _tiny() -> ExperimentConfig:
     (the paper's 1e-3 for OGC_sup): on the estimated flow, lr 1e-3 collapsed every point into one
     slot once the smoothness loss started (train loss frozen at 0.2087 from epoch 3, the failure
     the paper's A.4 describes), while 3e-4 trained on (round-1 test F1 43.5; smoothness delayed to
-    1000 samples at lr 1e-3 instead: 36.4). The invariance loss is implemented but switched off here: added for the last 2 of 6
-    epochs it lowered test F1 from 45.6 to 38.6 (the paper also notes it slows convergence and trains
-    20 epochs without it first); `--set train.aug_transform_epoch=4` turns it on.
+    1000 samples at lr 1e-3 instead: 36.4). The invariance loss is implemented but switched off
+    here: added for the last 2 of 6 epochs it lowered test F1 from 45.6 to 38.6 (the paper also
+    notes it slows convergence and trains 20 epochs without it first);
+    `--set train.aug_transform_epoch=4` turns it on.
     """
     tr = TrainConfig(
         segnet="lite",

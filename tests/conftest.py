@@ -1,5 +1,7 @@
 """Shared fixtures: the bundled golden set and seeded generators."""
 
+import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -7,6 +9,24 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = ROOT / "tiny_data" / "golden" / "official"
+
+# The official OGC source and the CPU oracle (development aids, never required): the tests that
+# compare live with the official code skip without them (and without torch). Defaults: beside
+# the checkout, where the development machines keep them.
+OGC_SRC = Path(os.environ.get("OGC_SRC", ROOT.parent / "ogc_src"))
+ORACLE = Path(os.environ.get("OGC_ORACLE", ROOT.parent / "shared" / "oracle"))
+
+
+def load_official(module: str):
+    """An official OGC module run through the CPU oracle, or pytest.skip when unavailable."""
+    pytest.importorskip("torch")
+    if not (OGC_SRC.is_dir() and ORACLE.is_dir()):
+        pytest.skip(f"official source ({OGC_SRC}) or oracle ({ORACLE}) not available")
+    if str(ORACLE) not in sys.path:
+        sys.path.insert(0, str(ORACLE))
+    import official
+
+    return official.load(str(OGC_SRC))(module)
 
 
 @pytest.fixture

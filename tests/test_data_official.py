@@ -4,9 +4,7 @@ Needs torch, pyquaternion, the official source (OGC_SRC, default /work/ogc_src) 
 oracle shim (OGC_ORACLE, default /work/shared/oracle); skipped otherwise.
 """
 
-import os
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,10 +12,12 @@ import pytest
 from ogc_ref.data import open_dataset
 from ogc_ref.paths import tiny_data
 
+from .conftest import OGC_SRC
+from .conftest import ORACLE as _ORACLE
+
 pytestmark = pytest.mark.torch
 
-SRC = Path(os.environ.get("OGC_SRC", "/work/ogc_src"))
-ORACLE = Path(os.environ.get("OGC_ORACLE", "/work/shared/oracle"))
+SRC, ORACLE = OGC_SRC, _ORACLE
 
 
 @pytest.fixture(scope="module")

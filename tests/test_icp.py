@@ -9,6 +9,8 @@ from scipy.spatial.transform import Rotation
 
 from ogc_ref.icp import interpolate_mask_by_flow, object_aware_icp, weighted_kabsch_flow
 
+from .conftest import load_official
+
 
 def _box_surface(rng, n, centre, size):
     """n points on the surface of an axis-aligned box."""
@@ -93,17 +95,7 @@ def test_weighted_kabsch_flow_exact_for_rigid_parts(rng):
 
 @pytest.fixture(scope="module")
 def official_icp():
-    pytest.importorskip("torch")
-    import sys
-    from pathlib import Path
-
-    oracle, src = Path("/work/shared/oracle"), Path("/work/ogc_src")
-    if not (oracle.exists() and src.exists()):
-        pytest.skip("official code not available")
-    sys.path.insert(0, str(oracle))
-    import official
-
-    return official.load(str(src))("oa_icp")
+    return load_official("oa_icp")
 
 
 def test_weighted_kabsch_flow_matches_official(rng, official_icp):

@@ -9,6 +9,8 @@ from scipy.spatial.transform import Rotation
 
 from ogc_ref.kabsch import apply_transform, weighted_kabsch
 
+from .conftest import load_official
+
 
 def _rot(rng, B):
     return Rotation.random(B, random_state=int(rng.integers(1 << 31))).as_matrix()
@@ -235,16 +237,7 @@ def test_bad_inputs():
 
 def test_torch_parity_with_official(rng):
     torch = pytest.importorskip("torch")
-    import sys
-    from pathlib import Path
-
-    oracle, src = Path("/work/shared/oracle"), Path("/work/ogc_src")
-    if not (oracle.exists() and src.exists()):
-        pytest.skip("official code not available")
-    sys.path.insert(0, str(oracle))
-    import official
-
-    L = official.load(str(src))("losses.seg_loss_unsup")
+    L = load_official("losses.seg_loss_unsup")
     B, N = 4, 50
     pc1 = rng.normal(size=(B, N, 3))
     pc2 = np.einsum("bij,bnj->bni", _rot(rng, B), pc1) + 0.2 * rng.normal(size=(B, N, 3))

@@ -14,8 +14,11 @@ import pytest
 
 from ogc_ref import losses as L
 
+from .conftest import OGC_SRC as _OGC_SRC
+from .conftest import ORACLE as _ORACLE
+
 torch = pytest.importorskip("torch")
-ORACLE, OGC_SRC = "/work/shared/oracle", "/work/ogc_src"
+ORACLE, OGC_SRC = str(_ORACLE), str(_OGC_SRC)
 if not (os.path.isdir(ORACLE) and os.path.isdir(OGC_SRC)):
     pytest.skip("official source / oracle not available", allow_module_level=True)
 sys.path.insert(0, ORACLE)

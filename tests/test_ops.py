@@ -19,6 +19,9 @@ from autograd.test_util import check_grads
 
 from ogc_ref import ops
 
+from .conftest import OGC_SRC as _OGC_SRC
+from .conftest import ORACLE as _ORACLE
+
 F32 = np.float32
 
 
@@ -408,8 +411,7 @@ def test_dtypes_follow_input():
 # ----------------------------------------------------------------------------------------------
 # live parity with the official Python wrappers on the CPU shim (development aid, optional)
 # ----------------------------------------------------------------------------------------------
-ORACLE = "/work/shared/oracle"
-OGC_SRC = "/work/ogc_src"
+ORACLE, OGC_SRC = str(_ORACLE), str(_OGC_SRC)
 
 
 @pytest.mark.torch

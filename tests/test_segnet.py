@@ -14,9 +14,11 @@ from ogc_ref import paths, segnet
 from ogc_ref.golden import check as gcheck
 from ogc_ref.golden import format as gformat
 
+from .conftest import OGC_SRC as _OGC_SRC
+from .conftest import ORACLE as _ORACLE
+
 GOLDEN = paths.tiny_data() / "golden" / "official"
-ORACLE = "/work/shared/oracle"
-OGC_SRC = "/work/ogc_src"
+ORACLE, OGC_SRC = str(_ORACLE), str(_OGC_SRC)
 
 TINY = segnet.SegNetConfig(
     n_slot=3,

@@ -90,7 +90,7 @@ Held-out check (val, 10 objects, 30 forward pairs; zero 0.0527): previous defaul
 0.0340 / AccS 40.7 / AccR 57.3 / Outlier 87.9 at 0.46 s; rigid 0.0342 / 39.2 / 58.6 / 88.6 at
 0.18 s; `cosegment` 0.0332 / 40.7 / 57.3 / 87.9; `cosegment_search` 0.0326 / 41.0 / 57.5 / 89.4
 at 3.1 s; default (margin 0.15) 0.0315 / 42.1 / 59.2 / 86.7 at 0.81 s; `starts` 0.0295 / 45.6 /
-63.1 / 85.7 at 1.7 s (but worse on the full test split, so not the default; docs/flow.md).
+63.1 / 85.7 at 1.7 s (but worse on the full test and train splits: not the default; docs/flow.md).
 All rows of every object (`ogc-ref flow`, default; zero flow in brackets): train 0.0343 (0.0584)
 AccR 56.0 %, val 0.0309 (0.0524) AccR 60.6 %, test 0.0343 (0.0566) AccR 54.7 %, 0.45-0.75 s per
 pair (previous default: 0.0366 / 0.0326 / 0.0371; AccR 54.9 / 58.3 / 53.0 %; docs/flow.md).

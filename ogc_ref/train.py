@@ -784,6 +784,25 @@ def round_config(cfg: ExperimentConfig, r: int) -> tuple[TrainConfig, bool]:
     return cfg.train, r == cfg.rounds
 
 
+def train_sup(ds, cfg, out_dir, *, max_objects=None, ids=None, resume=False, show_progress=True, log=None):
+    """OGC_sup (official train_seg_sup.py): the same network on the ground-truth masks.
+
+    ds: a Dataset; cfg: ExperimentConfig (its `sup` part is used); pairs of the train and val
+    splits (optionally the first `max_objects` objects or the objects `ids`). Returns TrainResult.
+    """
+    sel_tr, sel_va = subset(ds, "train", max_objects, ids), subset(ds, "val", max_objects, ids)
+    return train_model(
+        ds.pairs("train", view_sel=cfg.sup.view_sels, **sel_tr),
+        ds.pairs("val", view_sel=cfg.sup.view_sels, **sel_va) or None,
+        cfg.sup,
+        out_dir=out_dir,
+        resume=resume,
+        desc="OGC_sup",
+        show_progress=show_progress,
+        log=log,
+    )
+
+
 def run_ogc(
     ds,
     cfg: ExperimentConfig,

@@ -123,16 +123,9 @@ def _run(args) -> int:
     # 3. OGC_sup: the same network on ground-truth masks
     if not args.no_sup:
         t0 = time.perf_counter()
-        sel_va = T.subset(ds, "val", args.max_objects, ids)
-        sup = T.train_model(
-            ds.pairs("train", view_sel=cfg.sup.view_sels, **sel_tr),
-            ds.pairs("val", view_sel=cfg.sup.view_sels, **sel_va) or None,
-            cfg.sup,
-            out_dir=out / "ogc_sup",
-            resume=args.resume,
-            desc="OGC_sup",
-            show_progress=show,
-            log=log,
+        sup = T.train_sup(
+            ds, cfg, out / "ogc_sup", max_objects=args.max_objects, ids=ids, resume=args.resume,
+            show_progress=show, log=log,
         )
         methods["OGC_sup"] = T.evaluate_model(
             sup.params, sup.net_cfg, test, cfg.sup.val_batch_size, sup.n_points

@@ -269,19 +269,9 @@ def _run(args) -> int:
     test = None if args.no_test else ds.frames("test", **T.subset(ds, "test", args.max_objects, ids))
     t0 = time.perf_counter()
     if args.supervised:
-        sel_tr, sel_va = (
-            T.subset(ds, "train", args.max_objects, ids),
-            T.subset(ds, "val", args.max_objects, ids),
-        )
-        res = T.train_model(
-            ds.pairs("train", view_sel=cfg.sup.view_sels, **sel_tr),
-            ds.pairs("val", view_sel=cfg.sup.view_sels, **sel_va) or None,
-            cfg.sup,
-            out_dir=out / "sup",
-            resume=args.resume,
-            desc="OGC_sup",
-            show_progress=show,
-            log=log,
+        res = T.train_sup(
+            ds, cfg, out / "sup", max_objects=args.max_objects, ids=ids, resume=args.resume,
+            show_progress=show, log=log,
         )
         summary = {
             "method": "OGC_sup",

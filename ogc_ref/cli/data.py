@@ -48,10 +48,12 @@ def add_parser(sub):
     i.set_defaults(func=_info)
 
 
-def _synth_sapien(args) -> int:
-    from ogc_ref.data import synth_sapien
+def _synth(module_name, args) -> int:
+    """Run `ogc_ref.data.<module_name>.generate` with the shared split-size arguments."""
+    import importlib
 
-    meta = synth_sapien.generate(
+    gen = importlib.import_module(f"ogc_ref.data.{module_name}")
+    splits = gen.generate(
         args.out,
         seed=args.seed,
         n_train=args.n_train,
@@ -59,23 +61,16 @@ def _synth_sapien(args) -> int:
         n_test=args.n_test,
         n_points=args.n_points,
     )
-    print(f"wrote {args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in meta.items()))
+    print(f"wrote {args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in splits.items()))
     return 0
+
+
+def _synth_sapien(args) -> int:
+    return _synth("synth_sapien", args)
 
 
 def _synth_room(args) -> int:
-    from ogc_ref.data import synth_room
-
-    lists = synth_room.generate(
-        args.out,
-        seed=args.seed,
-        n_train=args.n_train,
-        n_val=args.n_val,
-        n_test=args.n_test,
-        n_points=args.n_points,
-    )
-    print(f"wrote {args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in lists.items()))
-    return 0
+    return _synth("synth_room", args)
 
 
 def _info(args) -> int:

@@ -7,7 +7,7 @@ Floors (each imports only from below):
 1. ops, kabsch, matching, metrics, data, viz
 2. nn, losses, icp
 3. segnet, flow
-4. train, baselines, golden
+4. train, optim, baselines, golden
 5. cli
 """
 
@@ -17,7 +17,7 @@ __version__ = "0.1.0"
 
 _SUBMODULES = {
     "ops", "kabsch", "matching", "metrics", "data", "viz", "nn", "losses", "icp",
-    "segnet", "flow", "train", "baselines", "golden", "paths",
+    "segnet", "flow", "train", "optim", "progress", "baselines", "golden", "paths",
 }
 
 

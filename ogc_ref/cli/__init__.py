@@ -23,13 +23,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMANDS:
-        try:
-            mod = importlib.import_module(f"ogc_ref.cli.{name}")
-        except ModuleNotFoundError as e:
-            if e.name == f"ogc_ref.cli.{name}":
-                continue  # command not built yet
-            raise
-        mod.add_parser(sub)
+        importlib.import_module(f"ogc_ref.cli.{name}").add_parser(sub)
     return parser
 
 

@@ -153,3 +153,25 @@ def test_restricted_costs_only_see_points_of_the_same_label():
 
 def test_default_preset_is_cosegmentation():
     assert flow.PRESETS["default"].cosegment > 0 and flow.PRESETS["regions"].cosegment == 0
+
+
+def test_flow_command_writes_layout_and_metrics(tmp_path, capsys):
+    import json
+
+    from ogc_ref.cli import main
+
+    out = tmp_path / "m.json"
+    rc = main(["flow", "--data", "sapien_tiny", "--split", "val", "--out", "cli_est", "--flow-root",
+               str(tmp_path), "--max-objects", "1", "--preset", "fast", "--json", str(out), "--quiet"])
+    assert rc == 0
+    cap = capsys.readouterr()
+    assert "flow val" not in cap.err  # --quiet: no progress bar
+    assert "estimated" in cap.out and "zero" in cap.out and "s per pair" in cap.out
+    m = json.loads(out.read_text())
+    assert set(m) == {"estimated", "zero", "seconds_per_pair"} and m["seconds_per_pair"] > 0
+    for k in ("estimated", "zero"):
+        assert set(m[k]) == {"EPE3D", "AccS", "AccR", "Outlier"}
+        assert 0 <= m[k]["AccR"] <= 100  # percent, EPE3D in scene units
+    assert m["zero"]["Outlier"] == 100.0 and m["estimated"]["EPE3D"] < m["zero"]["EPE3D"]
+    assert (tmp_path / "cli_est.json").is_file() and len(list((tmp_path / "cli_est").glob("*.npy"))) == 1
+    assert main(["flow", "--data", str(tmp_path / "missing"), "--out", "x"]) == 2

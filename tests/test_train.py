@@ -165,3 +165,20 @@ def test_run_ogc_two_rounds_writes_refined_flow(ds, tmp_path):
     assert set(q) == {"before", "after"} and np.isfinite(q["after"]["EPE3D"])
     assert 0 <= rounds[1]["OGC"]["F1"] <= 100
     assert not (ds.root / "flow_preds" / "flowstep3d_R1").exists()  # never inside the bundled data
+
+
+def test_estimated_flow_written_by_the_flow_command_is_reused(ds, tmp_path):
+    # `ogc-ref flow --out estimated` then `ogc-ref train --flow estimated`: no second estimation
+    from ogc_ref import flow as F
+    from ogc_ref.cli.train import prepare_flow
+
+    cfg = T.preset("tiny")
+    assert cfg.flow == "estimated" and cfg.flow_name != F.ESTIMATED
+    for split in ("train", "val", "test"):
+        flows = {n: np.zeros((6, 512, 3), np.float32) for n in ds.names(split, max_objects=1)}
+        ds.write_flow_preds(F.ESTIMATED, split, flows, flow_root=tmp_path)
+    spec, root, metrics, secs = prepare_flow(ds, cfg, tmp_path, max_objects=1, show_progress=False)
+    assert (spec, root, metrics) == (F.ESTIMATED, tmp_path, None)
+    assert not (tmp_path / f"{cfg.flow_name}.json").exists()
+    pair = ds.pairs("train", flow=spec, flow_root=root, max_objects=1)[0]
+    assert not pair["flow1"].any()

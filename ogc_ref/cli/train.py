@@ -177,8 +177,9 @@ def prepare_flow(
     ds, cfg, flow_root, *, max_objects=None, ids=None, show_progress=True, splits=None, flow_cfg=None
 ):
     """The round-1 training flow spec. `estimated` -> the scene-flow estimator's predictions, named
-    cfg.flow_name, reused from flow_root or the dataset's own flow_preds/ if present, otherwise
-    estimated now into flow_root. Returns (spec, flow_root, metrics per split or None, seconds)."""
+    cfg.flow_name, reused from flow_root or the dataset's own flow_preds/ if present (or the set
+    `ogc-ref flow --out estimated` wrote into flow_root), otherwise estimated now into flow_root.
+    Returns (spec, flow_root, metrics per split or None, seconds)."""
     import time
 
     from ogc_ref import train as T
@@ -188,18 +189,27 @@ def prepare_flow(
     name = cfg.flow_name
     splits = splits or ("train", "val", "test")
 
-    def complete(root, split):
+    def complete_as(root, split, set_name):
         sel = T.subset(ds, split, max_objects, ids)
         names = ds.names(split, **sel)
-        return (Path(root) / f"{name}.json").is_file() and all(
-            ds.flow_pred_path(name, n, root).is_file() for n in names
+        return (Path(root) / f"{set_name}.json").is_file() and all(
+            ds.flow_pred_path(set_name, n, root).is_file() for n in names
         )
+
+    def complete(root, split):
+        return complete_as(root, split, name)
 
     own = ds.root / "flow_preds"
     if all(complete(own, s) for s in splits) and Path(flow_root) != own:
         log(f"flow: using the dataset's own {name!r} predictions in {own}")
         return name, own, None, 0.0
     from ogc_ref import flow as F
+
+    # `ogc-ref flow --out estimated` (flow.ESTIMATED, what flow.flow_source("estimated") reads)
+    # wrote the estimator's flows under another name: use them rather than estimate again
+    if name != F.ESTIMATED and all(complete_as(flow_root, s, F.ESTIMATED) for s in splits):
+        log(f"flow: using the {F.ESTIMATED!r} predictions in {flow_root} (written by `ogc-ref flow`)")
+        return F.ESTIMATED, Path(flow_root), None, 0.0
 
     t0 = time.perf_counter()
     metrics = {}

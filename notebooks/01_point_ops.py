@@ -33,8 +33,6 @@
 # interpolation.
 
 # %%
-import os
-
 import matplotlib.pyplot as plt
 import numpy as np
 from autograd import grad
@@ -43,25 +41,16 @@ from ogc_ref import ops, paths
 from ogc_ref.data import open_dataset
 from ogc_ref.golden import check as gcheck
 from ogc_ref.golden import format as gformat
+from ogc_ref.viz import notebook_setup
 
 # %% tags=["parameters"]
 # Parameters. The test suite runs every notebook with OGC_REF_FAST=1 (and once more with
 # OGC_REF_NO_TORCH=1 to force the golden-only verification path).
-FAST = os.environ.get("OGC_REF_FAST", "0") == "1"
-USE_TORCH = os.environ.get("OGC_REF_NO_TORCH", "0") != "1"
+FAST, HAVE_TORCH = notebook_setup(torch_threads=2)  # OGC_REF_FAST, OGC_REF_NO_TORCH
 N_SAMPLE = 64  # FPS centres to show
 K = 16  # neighbours per centre
-plt.rcParams.update({"figure.dpi": 72, "savefig.dpi": 72})
-HAVE_TORCH = False
-if USE_TORCH:
-    try:
-        import torch
-
-        torch.set_num_threads(2)
-        HAVE_TORCH = True
-    except ImportError:
-        pass
-print("fast setting:", FAST, "| verification:", "live torch + golden" if HAVE_TORCH else "golden only")
+if HAVE_TORCH:
+    import torch
 
 # %% [markdown]
 # ## A SAPIEN-like object

@@ -34,7 +34,6 @@
 
 # %%
 import dataclasses
-import os
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -45,24 +44,15 @@ from ogc_ref import nn, paths, segnet, train
 from ogc_ref.data import open_dataset
 from ogc_ref.golden import check as gcheck
 from ogc_ref.golden import format as gformat
+from ogc_ref.viz import notebook_setup
 
 # %% tags=["parameters"]
-FAST = os.environ.get("OGC_REF_FAST", "0") == "1"  # fast setting (the test suite sets it)
-USE_TORCH = os.environ.get("OGC_REF_NO_TORCH", "0") != "1"  # 1 forces the golden-only path
+FAST, HAVE_TORCH = notebook_setup(torch_threads=1)  # OGC_REF_FAST, OGC_REF_NO_TORCH
 N_OBJECTS = 2 if FAST else 6  # training objects (3 view pairs each) for the brief training
 EPOCHS = 8 if FAST else 25
-plt.rcParams.update({"figure.dpi": 72, "savefig.dpi": 72})
 threadpool_limits(1)  # one BLAS thread: faster for these thin matmuls on 2 cores (docs/train.md)
-HAVE_TORCH = False
-if USE_TORCH:
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-        HAVE_TORCH = True
-    except ImportError:
-        pass
-print("fast setting:", FAST, "| verification:", "live torch + golden" if HAVE_TORCH else "golden only")
+if HAVE_TORCH:
+    import torch
 
 # %% [markdown]
 # ## Shapes through every stage

@@ -42,8 +42,6 @@
 # per frame, then averaged (as the official test script).
 
 # %%
-import os
-
 import matplotlib.pyplot as plt
 import numpy as np
 from scipy.optimize import linear_sum_assignment
@@ -53,22 +51,14 @@ from ogc_ref.data import open_dataset
 from ogc_ref.golden import check as gcheck
 from ogc_ref.golden import format as gformat
 from ogc_ref.metrics import segmentation_metrics
+from ogc_ref.viz import notebook_setup
 
 # %% tags=["parameters"]
-FAST = os.environ.get("OGC_REF_FAST", "0") == "1"  # fast setting (the test suite sets it)
-USE_TORCH = os.environ.get("OGC_REF_NO_TORCH", "0") != "1"  # 1 forces the golden-only path
+FAST, HAVE_TORCH = notebook_setup(torch_threads=0)  # OGC_REF_FAST, OGC_REF_NO_TORCH
 K = 8
 N_FRAMES = 6 if FAST else 24  # test frames for the live comparison
-plt.rcParams.update({"figure.dpi": 72, "savefig.dpi": 72})
-HAVE_TORCH = False
-if USE_TORCH:
-    try:
-        import torch
-
-        HAVE_TORCH = True
-    except ImportError:
-        pass
-print("fast setting:", FAST, "| verification:", "live torch + golden" if HAVE_TORCH else "golden only")
+if HAVE_TORCH:
+    import torch
 
 # %% [markdown]
 # ## Hand-made predictions with obvious answers

@@ -40,8 +40,6 @@
 # barely better than no flow at all.
 
 # %%
-import os
-
 import matplotlib.pyplot as plt
 import numpy as np
 from autograd import value_and_grad
@@ -51,24 +49,15 @@ from ogc_ref.data import open_dataset
 from ogc_ref.golden import check as gcheck
 from ogc_ref.golden import format as gformat
 from ogc_ref.metrics import eval_flow
+from ogc_ref.viz import notebook_setup
 
 # %% tags=["parameters"]
-FAST = os.environ.get("OGC_REF_FAST", "0") == "1"  # fast setting (the test suite sets it)
-USE_TORCH = os.environ.get("OGC_REF_NO_TORCH", "0") != "1"  # 1 forces the golden-only path
+FAST, HAVE_TORCH = notebook_setup(torch_threads=2)  # OGC_REF_FAST, OGC_REF_NO_TORCH
 N_PAIRS = 2 if FAST else 8  # pairs to estimate
 GD_STEPS = 60 if FAST else 200  # gradient steps on the self-supervised objective
 PRESET = "fast" if FAST else "default"  # ogc_ref.flow preset
-plt.rcParams.update({"figure.dpi": 72, "savefig.dpi": 72})
-HAVE_TORCH = False
-if USE_TORCH:
-    try:
-        import torch
-
-        torch.set_num_threads(2)
-        HAVE_TORCH = True
-    except ImportError:
-        pass
-print("fast setting:", FAST, "| verification:", "live torch + golden" if HAVE_TORCH else "golden only")
+if HAVE_TORCH:
+    import torch
 
 # %% [markdown]
 # ## The objective on one pair

@@ -36,7 +36,6 @@
 
 # %%
 import dataclasses
-import os
 import tempfile
 import time
 from pathlib import Path
@@ -52,10 +51,10 @@ from ogc_ref import baselines, flow, losses, paths, train, viz
 from ogc_ref.data import augment_transform, open_dataset
 from ogc_ref.golden import check as gcheck
 from ogc_ref.golden import format as gformat
+from ogc_ref.viz import notebook_setup
 
 # %% tags=["parameters"]
-FAST = os.environ.get("OGC_REF_FAST", "0") == "1"  # fast setting (the test suite sets it)
-USE_TORCH = os.environ.get("OGC_REF_NO_TORCH", "0") != "1"  # 1 forces the golden-only path
+FAST, HAVE_TORCH = notebook_setup(torch_threads=1)  # OGC_REF_FAST, OGC_REF_NO_TORCH
 MAX_OBJECTS = 3 if FAST else 10  # objects per split (train / val / test)
 EPOCHS = 4 if FAST else 10  # epochs per round
 INVARIANCE_EPOCHS = 0  # last epochs of the last round trained on two augmented views + l_invariant
@@ -66,18 +65,9 @@ ROUNDS = 2  # R
 # Stage 0: the fast setting uses the ground truth + noise as a stand-in for the estimator
 # (estimating 6 flow rows per object takes ~1-4 s each); the full setting runs ogc_ref.flow.
 STAGE0 = "gt+noise:0.01" if FAST else "estimate"
-plt.rcParams.update({"figure.dpi": 72, "savefig.dpi": 72})
 threadpool_limits(1)  # one BLAS thread: faster for these thin matmuls on 2 cores (docs/train.md)
-HAVE_TORCH = False
-if USE_TORCH:
-    try:
-        import torch
-
-        torch.set_num_threads(1)
-        HAVE_TORCH = True
-    except ImportError:
-        pass
-print("fast setting:", FAST, "| verification:", "live torch + golden" if HAVE_TORCH else "golden only")
+if HAVE_TORCH:
+    import torch
 T0 = time.perf_counter()
 
 # %% [markdown]

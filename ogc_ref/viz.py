@@ -142,3 +142,31 @@ def plot_segmentations(pcs, label_sets, titles, out, *, match_to=0, dpi=110, nco
     fig.savefig(out, dpi=dpi)
     plt.close(fig)
     return out
+
+
+def notebook_setup(torch_threads=2, dpi=72):
+    """The settings every notebook starts from; returns (fast, have_torch).
+
+    fast: the environment's OGC_REF_FAST == "1" (the test suite's fast setting: fewer pairs,
+    shorter runs). have_torch: torch is importable and OGC_REF_NO_TORCH is not "1" (which forces
+    the golden-only verification path); torch then uses `torch_threads` threads (0: its default).
+    Figures are drawn at `dpi`, small enough for the committed .ipynb outputs.
+    """
+    import os
+
+    fast = os.environ.get("OGC_REF_FAST", "0") == "1"
+    have_torch = False
+    if os.environ.get("OGC_REF_NO_TORCH", "0") != "1":
+        try:
+            import torch
+
+            if torch_threads:
+                torch.set_num_threads(torch_threads)
+            have_torch = True
+        except ImportError:
+            pass
+    import matplotlib  # rcParams only: the notebook keeps its own (inline) backend
+
+    matplotlib.rcParams.update({"figure.dpi": dpi, "savefig.dpi": dpi})
+    print("fast setting:", fast, "| verification:", "live torch + golden" if have_torch else "golden only")
+    return fast, have_torch

@@ -41,3 +41,21 @@ def test_plot_segmentations_and_matching(tmp_path):
     np.testing.assert_array_equal(match_labels(gt, pred), gt)
     out = plot_segmentations(pc, [gt, pred], ["gt", "pred"], tmp_path / "seg.png")
     assert (tmp_path / "seg.png").stat().st_size > 10000 and out == tmp_path / "seg.png"
+
+
+def test_notebook_setup_reads_the_environment(monkeypatch, capsys):
+    import importlib.util
+
+    import matplotlib
+
+    from ogc_ref.viz import notebook_setup
+
+    monkeypatch.setenv("OGC_REF_FAST", "1")
+    monkeypatch.setenv("OGC_REF_NO_TORCH", "1")
+    assert notebook_setup(dpi=50) == (True, False)  # torch disabled even when installed
+    assert matplotlib.rcParams["figure.dpi"] == 50
+    assert "golden only" in capsys.readouterr().out
+    monkeypatch.setenv("OGC_REF_FAST", "0")
+    monkeypatch.delenv("OGC_REF_NO_TORCH")
+    fast, have_torch = notebook_setup(torch_threads=0)
+    assert not fast and have_torch == (importlib.util.find_spec("torch") is not None)

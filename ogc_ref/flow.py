@@ -127,6 +127,7 @@ __all__ = [
     "PRESETS",
     "estimate",
     "estimate_dataset",
+    "estimate_pair",
     "flow_source",
     "surface_normals",
 ]
@@ -172,13 +173,15 @@ class FlowConfig:
     cosegment: int = 0  # rounds of two-frame co-segmentation (label-restricted costs) after EM
     start_degrees: tuple = ()  # extra hypotheses: each seed region also starts rotated by +-these
     start_dmax: tuple = (0.08, 0.03)  # ... about x, y, z through its centroid (ICP cut-offs)
+    both_ways: bool = False  # solve pc1->pc2 and pc2->pc1, keep the lower two-frame energy
 
 
 PRESETS = {
     # the measured best on held-out sapien_tiny (docs/flow.md): "regions" + two rounds of
     # two-frame co-segmentation, a smaller margin for the moving motions (tuned on 24 train pairs,
-    # checked on val; the same as "cosegment_fast")
-    "default": FlowConfig(cosegment=2, margin=0.15),
+    # checked on val), solved from both frames, the lower two-frame energy kept
+    "default": FlowConfig(cosegment=2, margin=0.15, both_ways=True),
+    # the previous default: the same solved from frame 1 only
     "cosegment_fast": FlowConfig(cosegment=2, margin=0.15),
     # + rotated starts of every seed region (stricter selection): better on val, worse on test,
     # 2-3x slower (docs/flow.md)
@@ -541,7 +544,20 @@ def _cosegment(p1, p2, n1, n2, nb1, nb2, R, t, prior, l1, l2, c, min_points=10):
         C2 = _restricted_costs(p2, p1, n1, l1, Ri, ti, c)[:, nb2].mean(-1)
         l1 = _assign(C1 + prior, nb1, c.beta, c.mf_iters, c.tau**2)
         l2 = _assign(C2 + prior, nb2, c.beta, c.mf_iters, c.tau**2)
-    return R, t, l1
+    return R, t, l1, l2
+
+
+def _energy(p1, p2, n1, n2, nb1, nb2, R, t, l1, l2, c):
+    """Two-frame energy of a solution (motions R, t (K, ...), labels l1 (N,), l2 (M,)): the
+    label-restricted costs of both frames (as in the co-segmentation), the margin of the moving
+    motions, and `penalty` per label in use. Lower is better; it is what `both_ways` compares."""
+    K = len(R)
+    prior = np.r_[0.0, np.full(K - 1, c.margin * c.tau**2)]
+    C1 = _restricted_costs(p1, p2, n2, l2, R, t, c)[:, nb1].mean(-1)
+    Ri, ti = _inverse(R, t)
+    C2 = _restricted_costs(p2, p1, n1, l1, Ri, ti, c)[:, nb2].mean(-1)
+    data = (C1[l1, np.arange(len(l1))] + prior[l1]).sum() + (C2[l2, np.arange(len(l2))] + prior[l2]).sum()
+    return float(data + c.penalty * c.tau**2 * len(np.unique(l1)))
 
 
 def _select(C, penalty, max_motions):
@@ -571,14 +587,7 @@ def _assign(C, nbr, beta, n_iter, scale):
     return np.argmax(L, 0)
 
 
-def estimate(pc1, pc2, *, seed=0, **cfg):
-    """Scene flow of one pair by piecewise-rigid multi-motion ICP (see the module docstring).
-
-    pc1: (N, 3) float32/float64 frame 1.  pc2: (M, 3) frame 2 (sampled independently, M may differ).
-    seed: kept for the interface; the method is deterministic (FPS seeds start at point 0).
-    cfg: `preset=` one of PRESETS and/or any FlowConfig field.
-    Returns flow (N, 3) in the dtype of pc1 (float32 by default) so that pc1 + flow lies on frame 2.
-    """
+def _check_pair(pc1, pc2, cfg):
     dims: dict = {}
     check_array("pc1", pc1, ("N", 3), dims)
     check_array("pc2", pc2, ("M", 3), dims)
@@ -587,21 +596,27 @@ def estimate(pc1, pc2, *, seed=0, **cfg):
     check_positive("max_motions", c.max_motions, integer=True)
     if dims["N"] < 4 or dims["M"] < 4:
         raise ValueError(f"pc1 and pc2 need at least 4 points, got N={dims['N']}, M={dims['M']}")
-    del seed  # deterministic
-    out_dtype = np.asarray(pc1).dtype
-    p1 = np.asarray(pc1, np.float64)
-    p2 = np.asarray(pc2, np.float64)
-    N = len(p1)
-    n1 = surface_normals(p1, c.normal_k, c.robust_normals)
-    n2 = surface_normals(p2, c.normal_k, c.robust_normals)
+    dt = np.asarray(pc1).dtype
+    out_dtype = dt if dt in (np.float32, np.float64) else np.float32
+    return np.asarray(pc1, np.float64), np.asarray(pc2, np.float64), c, out_dtype
 
-    nbr = _knn_self(p1, min(c.smooth_k, N))
+
+def _frame(p, c):
+    """What every solve needs of one frame: robust normals (N, 3) and its kNN graph (N, k)."""
+    return surface_normals(p, c.normal_k, c.robust_normals), _knn_self(p, min(c.smooth_k, len(p)))
+
+
+def _solve(p1, p2, f1, f2, c):
+    """One solve from the side of frame 1 (steps 2-5 of the module docstring).
+
+    p1 (N, 3), p2 (M, 3) float64; f1, f2 = `_frame` of each. Returns motions R (K, 3, 3), t (K, 3)
+    taking frame 1 to frame 2 (motion 0 = the base) and labels l1 (N,), l2 (M,) of both frames.
+    """
+    (n1, nbr), (n2, nbr2) = f1, f2
 
     def costs(R, t):
         e = np.minimum(_surface_distance(p1, p2, n2, R, t, c), c.tau) ** 2
         return e[:, nbr].mean(-1)
-
-    nbr2 = _knn_self(p2, min(c.smooth_k, len(p2)))
 
     def back_costs(R, t):
         # frame 2 pulled back onto frame 1 by each T^-1 (the symmetric half)
@@ -642,11 +657,59 @@ def estimate(pc1, pc2, *, seed=0, **cfg):
         Wk = (lab[None] == np.arange(K)[:, None]).astype(np.float64)
         R, t = _icp(p1, p2, n1, n2, Wk, R, t, c.refit_iters, c.dmax_refit, c, symmetric=c.symmetric)
     lab = _assign(costs(R, t) + prior, nbr, c.beta, c.mf_iters, c.tau**2)
+    lab2 = _assign(back_costs(R, t) + prior, nbr2, c.beta, c.mf_iters, c.tau**2)
     if c.cosegment > 0 and K > 1:
-        lab2 = _assign(back_costs(R, t) + prior, nbr2, c.beta, c.mf_iters, c.tau**2)
-        R, t, lab = _cosegment(p1, p2, n1, n2, nbr, nbr2, R, t, prior, lab, lab2, c)
-    moved = np.einsum("nij,nj->ni", R[lab], p1) + t[lab]
-    return (moved - p1).astype(out_dtype if out_dtype in (np.float32, np.float64) else np.float32)
+        R, t, lab, lab2 = _cosegment(p1, p2, n1, n2, nbr, nbr2, R, t, prior, lab, lab2, c)
+    return R, t, lab, lab2
+
+
+def _solve_pair(p1, p2, c):
+    """The solution of a pair (R, t, l1, l2) in the frame-1 -> frame-2 direction: the solve from
+    frame 1, or with `both_ways` also the solve from frame 2 (inverted), whichever has the lower
+    two-frame energy. The two solves start from different seed regions, so they fail on different
+    pairs (docs/flow.md)."""
+    f1, f2 = _frame(p1, c), _frame(p2, c)
+    sol = _solve(p1, p2, f1, f2, c)
+    if not c.both_ways:
+        return sol
+    Rb, tb, lb2, lb1 = _solve(p2, p1, f2, f1, c)
+    back = (*_inverse(Rb, tb), lb1, lb2)
+    e = [_energy(p1, p2, f1[0], f2[0], f1[1], f2[1], *s, c) for s in (sol, back)]
+    return sol if e[0] <= e[1] else back
+
+
+def _apply(R, t, lab, p):
+    return np.einsum("nij,nj->ni", R[lab], p) + t[lab] - p
+
+
+def estimate(pc1, pc2, *, seed=0, **cfg):
+    """Scene flow of one pair by piecewise-rigid multi-motion ICP (see the module docstring).
+
+    pc1: (N, 3) float32/float64 frame 1.  pc2: (M, 3) frame 2 (sampled independently, M may differ).
+    seed: kept for the interface; the method is deterministic (FPS seeds start at point 0).
+    cfg: `preset=` one of PRESETS and/or any FlowConfig field.
+    Returns flow (N, 3) in the dtype of pc1 (float32 by default) so that pc1 + flow lies on frame 2.
+    For both directions of a pair use `estimate_pair` (one solution, half the work).
+    """
+    p1, p2, c, out_dtype = _check_pair(pc1, pc2, cfg)
+    del seed  # deterministic
+    R, t, l1, _ = _solve_pair(p1, p2, c)
+    return _apply(R, t, l1, p1).astype(out_dtype)
+
+
+def estimate_pair(pc1, pc2, *, seed=0, **cfg):
+    """Both flows of a pair from one piecewise-rigid solution: frame 1's points follow their
+    motion, frame 2's points the inverse of theirs (co-segmentation labels both frames).
+
+    pc1: (N, 3), pc2: (M, 3) float32/float64; cfg as for `estimate`.
+    Returns (flow12 (N, 3), flow21 (M, 3)) in the dtype of pc1: pc1 + flow12 lies on frame 2 and
+    pc2 + flow21 on frame 1. flow12 equals `estimate(pc1, pc2, **cfg)`.
+    """
+    p1, p2, c, out_dtype = _check_pair(pc1, pc2, cfg)
+    del seed  # deterministic
+    R, t, l1, l2 = _solve_pair(p1, p2, c)
+    Ri, ti = _inverse(R, t)
+    return _apply(R, t, l1, p1).astype(out_dtype), _apply(Ri, ti, l2, p2).astype(out_dtype)
 
 
 # -- flow sources and the dataset driver ---------------------------------------------------------
@@ -692,11 +755,11 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
     dataset: an `ogc_ref.data.Dataset`.  split: 'train' | 'val' | 'test'.  name: flow_preds name.
     Rows per item follow `dataset.flow_pred_view_sel` (SAPIEN: the 6 official rows
     [[0,1],[1,0],[1,2],[2,1],[2,3],[3,2]] that training and the iterative optimisation read);
-    both directions of a view pair are estimated separately (pc1 -> pc2 and pc2 -> pc1).
-    cfg: FlowConfig fields / `preset=` for `estimate`.
-    Returns {"estimated": metrics, "zero": metrics, "seconds_per_pair": float, "n_pairs": int,
-    "path": str}, metrics from `ogc_ref.metrics.eval_flow` (threshold 0.01) pooled over all
-    estimated rows, as fractions.
+    both directions of a view pair come from one `estimate_pair` solution (the two flows are
+    inverse motions of the same labels). cfg: FlowConfig fields / `preset=` for `estimate`.
+    Returns {"estimated": metrics, "zero": metrics, "seconds_per_pair": float (per estimated
+    row), "n_pairs": int (estimated rows), "path": str}, metrics from `ogc_ref.metrics.eval_flow`
+    (threshold 0.01) pooled over all estimated rows, as fractions.
     """
     import time
 
@@ -714,17 +777,16 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
         p = pairs[k]
         i, j = p["view_sel"]
         out = flows_by_item.setdefault(p["name"], {})
-        both = ((i, j, p["pc1"], p["pc2"], p["flow1"]), (j, i, p["pc2"], p["pc1"], p["flow2"]))
-        for a, b, src, dst, gt in both:
-            if [a, b] not in rows:
-                continue
-            t0 = time.perf_counter()
-            f = estimate(src, dst, **cfg)
-            secs += time.perf_counter() - t0
-            out[(a, b)] = f
-            gts.append(gt)
-            ests.append(f)
-            bar.update(1)
+        need = [(a, b) for a, b in ((i, j), (j, i)) if [a, b] in rows]
+        t0 = time.perf_counter()
+        f12, f21 = estimate_pair(p["pc1"], p["pc2"], **cfg)
+        secs += time.perf_counter() - t0
+        for (a, b), f, gt in (((i, j), f12, p["flow1"]), ((j, i), f21, p["flow2"])):
+            if (a, b) in need:
+                out[(a, b)] = f
+                gts.append(gt)
+                ests.append(f)
+                bar.update(1)
     bar.close()
     full = {it: d for it, d in flows_by_item.items() if len(d) == len(rows)}
     written = {it: np.stack([d[tuple(s)] for s in rows]) for it, d in full.items()}

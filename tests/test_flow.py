@@ -41,7 +41,7 @@ def test_recovers_rigid_motion_of_one_part():
     assert np.linalg.norm(gt, axis=1).mean() > 5 * epe
 
 
-def _articulated(seed):
+def _articulated(seed, degrees=8.0):
     rng = np.random.default_rng(seed)
     base_size, lid_size = (0.5, 0.3, 0.4), (0.5, 0.06, 0.4)
     lid_c = np.array([0.0, 0.18, 0.0])
@@ -55,7 +55,7 @@ def _articulated(seed):
     p1, l1 = sample(512)
     p2, l2 = sample(512)
     hinge = np.array([0.0, 0.15, -0.2])
-    Rl = _rot([1, 0, 0], -8.0)  # the lid opens about a hinge on its back edge
+    Rl = _rot([1, 0, 0], -degrees)  # the lid opens about a hinge on its back edge
     tb = np.array([0.02, 0.0, 0.01])  # the whole object shifts a little (camera)
 
     def move(p, lab):
@@ -175,3 +175,73 @@ def test_flow_command_writes_layout_and_metrics(tmp_path, capsys):
     assert m["zero"]["Outlier"] == 100.0 and m["estimated"]["EPE3D"] < m["zero"]["EPE3D"]
     assert (tmp_path / "cli_est.json").is_file() and len(list((tmp_path / "cli_est").glob("*.npy"))) == 1
     assert main(["flow", "--data", str(tmp_path / "missing"), "--out", "x"]) == 2
+
+
+def test_estimate_pair_gives_both_directions_of_one_solution():
+    rng = np.random.default_rng(4)
+    size = (0.5, 0.35, 0.25)
+    a, b = _box(rng, 400, size), _box(rng, 450, size)  # N != M
+    R, t = _rot([0.3, 1, 0.2], 7.0), np.array([0.03, 0.02, -0.04])
+    pc1, pc2 = a.astype(np.float32), (b @ R.T + t).astype(np.float32)
+    f12, f21 = flow.estimate_pair(pc1, pc2)
+    assert f12.shape == (400, 3) and f21.shape == (450, 3) and f21.dtype == np.float32
+    np.testing.assert_array_equal(f12, flow.estimate(pc1, pc2))
+    gt21 = b - (b @ R.T + t)  # frame 2's points go back to where they were in frame 1
+    assert np.linalg.norm(f21 - gt21, axis=1).mean() < 0.2 * 0.03
+    # one rigid motion: the backward flow is exactly its inverse applied to frame 2
+    Re = np.linalg.lstsq(np.c_[a, np.ones(400)], a + f12, rcond=None)[0][:3].T
+    off = pc2 + f21 - pc2 @ np.linalg.inv(Re).T  # constant (the inverse translation) for every point
+    np.testing.assert_allclose(off, np.broadcast_to(off.mean(0), off.shape), atol=1e-4)
+
+
+def test_both_ways_keeps_the_solve_of_lower_two_frame_energy():
+    pc1, pc2, gt = _articulated(5)
+    c = flow._config({})
+    assert c.both_ways  # the default solves from both frames
+    p1, p2 = pc1.astype(np.float64), pc2.astype(np.float64)
+    f1, f2 = flow._frame(p1, c), flow._frame(p2, c)
+    fwd = flow._solve(p1, p2, f1, f2, c)
+    Rb, tb, lb2, lb1 = flow._solve(p2, p1, f2, f1, c)
+    back = (*flow._inverse(Rb, tb), lb1, lb2)
+    e = [flow._energy(p1, p2, f1[0], f2[0], f1[1], f2[1], *s, c) for s in (fwd, back)]
+    best = (fwd, back)[int(np.argmin(e))]
+    f12, f21 = flow.estimate_pair(pc1, pc2)
+    np.testing.assert_allclose(f12, flow._apply(best[0], best[1], best[2], p1), atol=1e-6)
+    Ri, ti = flow._inverse(best[0], best[1])
+    np.testing.assert_allclose(f21, flow._apply(Ri, ti, best[3], p2), atol=1e-6)
+    # one way only: the solve from frame 1
+    one = flow.estimate(pc1, pc2, both_ways=False)
+    np.testing.assert_allclose(one, flow._apply(fwd[0], fwd[1], fwd[2], p1), atol=1e-6)
+    assert eval_flow(gt[None], f12[None])["EPE3D"] < 0.75 * eval_flow(gt[None], 0 * gt[None])["EPE3D"]
+
+
+@pytest.mark.parametrize("degrees", [8.0, 25.0])
+def test_energy_prefers_the_true_solution(degrees):
+    pc1, pc2, gt = _articulated(6, degrees)
+    p1, p2 = pc1.astype(np.float64), pc2.astype(np.float64)
+    c = flow._config({})
+    f1, f2 = flow._frame(p1, c), flow._frame(p2, c)
+    # the true two-motion solution (labels of frame 2 by the nearest true-labelled point) ...
+    lab1 = (np.linalg.norm(gt - gt[0], axis=1) > 1e-6).astype(int)
+    R, t = [], []
+    for k in (0, 1):
+        A = np.c_[p1[lab1 == k], np.ones((lab1 == k).sum())]
+        M = np.linalg.lstsq(A, (p1 + gt)[lab1 == k], rcond=None)[0]
+        R.append(M[:3].T)
+        t.append(M[3])
+    R, t = np.stack(R), np.stack(t)
+    Ri, ti = flow._inverse(R, t)
+    back = np.einsum("kij,nj->kni", Ri, p2) + ti[:, None]
+    lab2 = np.argmin(np.stack([flow._nn(back[k], p1[lab1 == k])[0] for k in (0, 1)]), 0)
+    # ... vs the best single rigid motion of the whole object
+    rig = flow._solve(p1, p2, f1, f2, flow._config({"preset": "rigid"}))
+
+    def energy(sol, **kw):
+        ck = flow._config(kw)
+        return flow._energy(p1, p2, f1[0], f2[0], f1[1], f2[1], *sol, ck)
+
+    # the data term always prefers the truth; with the model-selection terms (a penalty per
+    # motion, a margin per moving point) a small articulation may not pay for its motion
+    assert energy((R, t, lab1, lab2), penalty=0.0, margin=0.0) < energy(rig, penalty=0.0, margin=0.0)
+    if degrees > 20:
+        assert energy((R, t, lab1, lab2)) < energy(rig)

@@ -146,6 +146,28 @@ ax.legend()
 plt.show()
 
 # %% [markdown]
+# ## Both directions from one solution
+#
+# A view pair needs two flows (frame 1 -> 2 and frame 2 -> 1; the official `flow_preds` rows
+# `[i, j]` and `[j, i]`). The estimator labels *both* frames with the same rigid motions, so
+# `flow.estimate_pair` returns both: frame 1's points follow their label's motion $T_k$,
+# frame 2's points its inverse $T_k^{-1}$. With `both_ways` (default and `fast`) the pair is
+# solved from each frame and the solution with the lower two-frame energy is kept (the two
+# solves start from different seed regions and fail on different pairs; `docs/flow.md`).
+# Below: the backward flow of the same validation pairs, from one solve and from both.
+
+# %%
+rows_pair = []
+for p in [pairs[i] for i in range(N_PAIRS)]:
+    one = flow.estimate_pair(p["pc1"], p["pc2"], preset=PRESET, both_ways=False)
+    two = flow.estimate_pair(p["pc1"], p["pc2"], preset=PRESET)
+    rows_pair.append([eval_flow(p["flow2"][None], f[1][None])["EPE3D"] for f in (one, two)]
+                     + [eval_flow(p["flow2"][None], 0 * p["flow2"][None])["EPE3D"]])
+rows_pair = np.array(rows_pair)
+print("backward EPE3D, one way / both ways / zero flow (mean):", np.round(rows_pair.mean(0), 4))
+f12, f21 = flow.estimate_pair(pair["pc1"], pair["pc2"], preset=PRESET)
+
+# %% [markdown]
 # ## Verification
 #
 # **Live PyTorch**: $\ell_{chamfer}$ and $\ell_{smooth}$ written in torch from the equations above
@@ -213,6 +235,8 @@ for r in rows:
 assert len(rows) >= 10 and all(r.ok for r in rows), [r for r in rows if not r.ok]
 assert hist_loss[-1] < float(objective(GT))  # the objective prefers snapping to samples
 assert eval_flow(GT, est)["EPE3D"] < eval_flow(GT, 0 * GT)["EPE3D"]  # the estimate beats no flow
+np.testing.assert_array_equal(f12, est[0])  # estimate_pair's forward flow is estimate's
+assert (rows_pair[:, 1] < rows_pair[:, 2]).mean() >= 0.5  # both ways: most backward flows beat zero
 if HAVE_TORCH:
     assert all(v < 1e-9 for v in checks.values()), checks
 print("all checks passed")

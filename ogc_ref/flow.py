@@ -5,7 +5,8 @@ estimator"); the paper uses FlowStep3D, a recurrent network too big to train on 
 estimates the flow of one pair of frames, without labels and without training, from the structure
 the data has: a few rigid parts, each moving with its own rigid motion.
 
-    flow = estimate(pc1, pc2)      # pc1 (N, 3), pc2 (M, 3) -> (N, 3) float32
+    flow = estimate(pc1, pc2)                # pc1 (N, 3), pc2 (M, 3) -> (N, 3) float32
+    flow12, flow21 = estimate_pair(pc1, pc2)   # both directions from one solution
 
 The default algorithm (mode "regions"; one pair, every step vectorised over motion hypotheses):
 
@@ -31,7 +32,12 @@ The default algorithm (mode "regions"; one pair, every step vectorised over moti
    but not on a base-labelled one. Each round first re-searches every moving label's motion
    (`_search_motion`, relative to the base) between its points in the two frames, kept if it
    lowers their two-sided Chamfer, then re-assigns both frames (mean-field Potts).
-6. flow_i = R_l(i) p_i + t_l(i) - p_i.
+6. Both ways (`both_ways`, presets default and fast): steps 2-5 also run from frame 2 (then
+   inverted); the solution of lower two-frame energy (`_energy`: label-restricted costs of both
+   frames + margins + `penalty` per label) is kept. The two solves start from different seed
+   regions and fail on different pairs.
+7. flow_i = R_l(i) p_i + t_l(i) - p_i for frame 1; frame 2's points take the inverse motion of
+   their label (`estimate_pair`, which `estimate_dataset` uses for the two rows of a view pair).
 
 Mode "sequential" instead adds motions one at a time, each found by an exhaustive pose search
 (rotations about x/y/z up to 40 deg x a translation grid on a distance field, then ICP, ranked by
@@ -91,10 +97,14 @@ Held-out check (val, 10 objects, 30 forward pairs; zero 0.0527): previous defaul
 0.18 s; `cosegment` 0.0332 / 40.7 / 57.3 / 87.9; `cosegment_search` 0.0326 / 41.0 / 57.5 / 89.4
 at 3.1 s; default (margin 0.15) 0.0315 / 42.1 / 59.2 / 86.7 at 0.81 s; `starts` 0.0295 / 45.6 /
 63.1 / 85.7 at 1.7 s (but worse on the full test and train splits: not the default; docs/flow.md).
-All rows of every object (`ogc-ref flow`, default; zero flow in brackets): train 0.0343 (0.0584)
-AccR 56.0 %, val 0.0309 (0.0524) AccR 60.6 %, test 0.0343 (0.0566) AccR 54.7 %, 0.45-0.75 s per
-pair (previous default: 0.0366 / 0.0326 / 0.0371; AccR 54.9 / 58.3 / 53.0 %; docs/flow.md).
-Bars of issue 5: EPE3D <= 0.5 x zero NOT met (0.59-0.61 x); AccR >= 60 % met on val only.
+All rows of every object (`ogc-ref flow`, default = both ways; zero flow in brackets): train
+0.0320 (0.0584) AccR 58.0 %, val 0.0284 (0.0524) AccR 65.1 %, test 0.0331 (0.0566) AccR 56.1 %,
+0.4-0.5 s per row (solved one way, `cosegment_fast`: 0.0343 / 0.0309 / 0.0343, AccR 56.0 / 60.6 /
+54.7 %; before co-segmentation: 0.0366 / 0.0326 / 0.0371; docs/flow.md has the third session's
+table: choosing among more solves, fusion, other choice scores).
+Bars of issue 5: EPE3D <= 0.5 x zero NOT met (0.54-0.58 x, 0.56 pooled); AccR >= 60 % met on val
+only (58.3 % pooled). The limit is now the objective: the true solution has the lower two-frame
+energy than the kept one in only 10 % of train pairs (docs/flow.md).
 
 Where co-segmentation stops: the hypotheses. On the 45 moving parts of the 24 tuning pairs the
 global motion is off by 0.077 on the part, the best of the 7 region hypotheses by 0.057, the best
@@ -174,6 +184,8 @@ class FlowConfig:
     start_degrees: tuple = ()  # extra hypotheses: each seed region also starts rotated by +-these
     start_dmax: tuple = (0.08, 0.03)  # ... about x, y, z through its centroid (ICP cut-offs)
     both_ways: bool = False  # solve pc1->pc2 and pc2->pc1, keep the lower two-frame energy
+    joint_rows: bool = True  # estimate_dataset: both rows of a view pair from one solution (else
+    # each direction is solved on its own, from its own first frame; OGC trains better on that)
 
 
 PRESETS = {
@@ -189,8 +201,9 @@ PRESETS = {
     # the previous default: multi-motion from seed regions, strict model selection, trimmed
     # one-sided ICP, larger normal neighbourhoods (thin plates)
     "regions": FlowConfig(),
-    # fewer hypotheses and EM rounds (tests, quick looks)
-    "fast": FlowConfig(n_seeds=4, symmetric=False),
+    # fewer hypotheses, one-sided re-fits, no co-segmentation, each direction on its own (the
+    # demo's: OGC trained on it beats OGC trained on the both-ways flows; docs/flow.md)
+    "fast": FlowConfig(n_seeds=4, symmetric=False, joint_rows=False),
     # one rigid motion for the whole object (trimmed ICP): nearly as good on sapien_tiny, 3x faster
     "rigid": FlowConfig(n_seeds=0, max_motions=1, beta=0.0, n_em=3),
     # motions one at a time, each by exhaustive pose search between the unexplained points
@@ -756,7 +769,8 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
     Rows per item follow `dataset.flow_pred_view_sel` (SAPIEN: the 6 official rows
     [[0,1],[1,0],[1,2],[2,1],[2,3],[3,2]] that training and the iterative optimisation read);
     both directions of a view pair come from one `estimate_pair` solution (the two flows are
-    inverse motions of the same labels). cfg: FlowConfig fields / `preset=` for `estimate`.
+    inverse motions of the same labels), or with `joint_rows=False` from two `estimate` solves,
+    each from its own first frame. cfg: FlowConfig fields / `preset=` for `estimate`.
     Returns {"estimated": metrics, "zero": metrics, "seconds_per_pair": float (per estimated
     row), "n_pairs": int (estimated rows), "path": str}, metrics from `ogc_ref.metrics.eval_flow`
     (threshold 0.01) pooled over all estimated rows, as fractions.
@@ -766,6 +780,7 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
     from ogc_ref.metrics import eval_flow
     from ogc_ref.progress import Progress
 
+    joint = _config(dict(cfg)).joint_rows
     rows = [list(map(int, s)) for s in dataset.flow_pred_view_sel]
     fwd = [s for s in rows if s[0] < s[1] or [s[1], s[0]] not in rows]
     pairs = dataset.pairs(split, view_sel=fwd, flow="gt", max_objects=max_objects)
@@ -779,7 +794,11 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
         out = flows_by_item.setdefault(p["name"], {})
         need = [(a, b) for a, b in ((i, j), (j, i)) if [a, b] in rows]
         t0 = time.perf_counter()
-        f12, f21 = estimate_pair(p["pc1"], p["pc2"], **cfg)
+        if joint:
+            f12, f21 = estimate_pair(p["pc1"], p["pc2"], **cfg)
+        else:
+            f12 = estimate(p["pc1"], p["pc2"], **cfg) if (i, j) in need else None
+            f21 = estimate(p["pc2"], p["pc1"], **cfg) if (j, i) in need else None
         secs += time.perf_counter() - t0
         for (a, b), f, gt in (((i, j), f12, p["flow1"]), ((j, i), f21, p["flow2"])):
             if (a, b) in need:

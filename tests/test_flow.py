@@ -127,8 +127,22 @@ def test_flow_preds_round_trip(tmp_path):
     p = pairs[0]
     np.testing.assert_array_equal(p["flow1"], arr[sel.index([1, 2])])
     np.testing.assert_array_equal(p["flow2"], arr[sel.index([2, 1])])
-    np.testing.assert_array_equal(p["flow1"], flow.estimate(p["pc1"], p["pc2"], preset="fast", n_seeds=4,
-                                                            hyp_iters=8, refit_iters=4, n_em=1))
+    kw = dict(preset="fast", n_seeds=4, hyp_iters=8, refit_iters=4, n_em=1)
+    np.testing.assert_array_equal(p["flow1"], flow.estimate(p["pc1"], p["pc2"], **kw))
+    # `fast` solves each direction on its own (joint_rows=False)
+    np.testing.assert_array_equal(p["flow2"], flow.estimate(p["pc2"], p["pc1"], **kw))
+
+
+def test_joint_rows_come_from_one_solution(tmp_path):
+    from ogc_ref.data import open_dataset
+
+    ds = open_dataset("sapien_tiny")
+    kw = dict(preset="fast", hyp_iters=8, refit_iters=4, joint_rows=True)
+    flow.estimate_dataset(ds, "val", "t_joint", flow_root=tmp_path, progress=False, max_objects=1, **kw)
+    p = ds.pairs("val", view_sel=[[2, 3]], flow="t_joint", max_objects=1, flow_root=tmp_path)[0]
+    f12, f21 = flow.estimate_pair(p["pc1"], p["pc2"], **kw)
+    np.testing.assert_array_equal(p["flow1"], f12)
+    np.testing.assert_array_equal(p["flow2"], f21)
 
 
 def test_restricted_costs_only_see_points_of_the_same_label():

@@ -102,8 +102,10 @@ print("training flow:", spec)
 # %%
 cfg = train.preset("tiny")
 cfg.rounds = ROUNDS
+# one seed per round: the preset's restarts (3 seeds probed, the lowest validation loss kept; not
+# part of the paper) would triple the cost of these short rounds
 cfg.train = dataclasses.replace(cfg.train, epochs=EPOCHS, aug_transform_epoch=EPOCHS - INVARIANCE_EPOCHS,
-                                start_steps=[0, SMOOTH_START, 0], lr=LR)
+                                start_steps=[0, SMOOTH_START, 0], lr=LR, restarts=1)
 test_frames = list(ds.frames("test", max_objects=MAX_OBJECTS))
 rounds = train.run_ogc(ds, cfg, work / "runs", flow=spec, flow_root=flow_root, max_objects=MAX_OBJECTS,
                        test_frames=test_frames, show_progress=False, log=print,

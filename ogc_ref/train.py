@@ -103,6 +103,11 @@ class TrainConfig:
     ball_q_loss_norm: int = 1
     invariance_loss_norm: int = 2
     sup_ce: str = "bce"  # OGC_sup cross-entropy: "bce" | "focal" (use_focal: False)
+    # Not in the official code: at small scale the seed decides much of the result (docs/train.md).
+    # With restarts > 1, networks from seeds seed, seed+1, ... train for restart_epochs epochs
+    # each and the one with the lowest validation loss (no labels) continues to `epochs`.
+    restarts: int = 1
+    restart_epochs: int = 5
     val_batch_size: int = 32  # batch size for validation / inference (no effect on results)
 
 
@@ -154,6 +159,10 @@ def _tiny() -> ExperimentConfig:
     F1 36.4 instead. The invariance loss is implemented but switched off here: added for the last
     2 of 6 epochs it lowered test F1 from 45.6 to 38.6 (the paper also notes it slows convergence
     and trains 20 epochs without it first); `--set train.aug_transform_epoch=4` turns it on.
+    At this scale the seed decides much of the result: round-1 test F1 over seeds 0-4 on the same
+    flow was 49.8, 49.0, 37.8, 60.4, 38.5, in the order of their best validation losses. So OGC
+    probes 3 seeds for 5 epochs and continues the one of lowest validation loss (restarts;
+    docs/train.md). `--set train.restarts=1` turns that off.
     """
     tr = TrainConfig(
         segnet="lite",
@@ -168,8 +177,10 @@ def _tiny() -> ExperimentConfig:
         aug_transform_epoch=15,  # = epochs: no invariance views within this budget (measured: -7 F1)
         n_points=128,
         val_batch_size=32,
+        restarts=3,  # seeds 0, 1, 2 probed for 5 epochs; the lowest validation loss continues
+        restart_epochs=5,
     )
-    sup = dataclasses.replace(tr, objective="sup", weights=[2.0, 0.0], lr=1e-3)
+    sup = dataclasses.replace(tr, objective="sup", weights=[2.0, 0.0], lr=1e-3, restarts=1)
     return ExperimentConfig(train=tr, sup=sup, rounds=2, flow_preset="fast")
 
 
@@ -502,6 +513,7 @@ class TrainResult:
     skipped_steps: int  # steps whose gradient was not finite (not applied)
     seconds: float
     n_points: int = 0  # inference subsample size (TrainConfig.n_points)
+    restarts: list = field(default_factory=list)  # [{"seed", "val_loss"}] of the probed seeds
 
 
 def _batches(order, bs):
@@ -541,7 +553,10 @@ def train_model(
     from stack_pairs. `invariance=False` never adds the augmented views (rounds before the last).
     out_dir gets current.npz (after every epoch, for --resume) and best.npz (lowest validation loss).
     on_epoch(record, params): called after each epoch (e.g. to measure test F1 against time); a dict
-    it returns is merged into the epoch's history record.
+    it returns is merged into the epoch's history record (not during the probe of `cfg.restarts`).
+    cfg.restarts > 1 (needs val_pairs): probe seeds cfg.seed, cfg.seed + 1, ... for
+    cfg.restart_epochs epochs each and continue the one of lowest validation loss; its history
+    includes its probe epochs, and `TrainResult.restarts` lists every probed seed's loss.
     """
     from . import segnet
 
@@ -555,85 +570,117 @@ def train_model(
     use_inv = invariance and cfg.objective == "unsup" and cfg.weights[2] > 0
     out_dir = Path(out_dir) if out_dir is not None else None
 
-    rng = numpy.random.default_rng(cfg.seed)
-    params = segnet.init(rng, net_cfg)
-    opt = adam_init(params)
-    st = {"epoch": 0, "it": 0, "samples": 0, "skipped": 0, "best_val": math.inf, "history": []}
-    best_params = params
-    if resume and out_dir is not None and (out_dir / "current.npz").exists():
-        params, saved_cfg, opt, st = load_checkpoint(out_dir / "current.npz")
-        if config_to_dict(saved_cfg) != config_to_dict(cfg):
-            raise ValueError(f"cannot resume {out_dir}: its checkpoint was trained with a different config")
-        rng.bit_generator.state = st["rng"]
-        st["best_val"] = st["best_val"] if st["best_val"] is not None else math.inf
-        best_params = load_checkpoint(out_dir / "best.npz")[0] if (out_dir / "best.npz").exists() else params
-        log(f"{desc}: resumed after epoch {st['epoch']}")
+    def fresh(seed):
+        rng = numpy.random.default_rng(seed)
+        params = segnet.init(rng, net_cfg)
+        st = {"epoch": 0, "it": 0, "samples": 0, "skipped": 0, "best_val": math.inf, "history": [],
+              "seed": seed}
+        return {"params": params, "opt": adam_init(params), "rng": rng, "st": st, "best": params}
 
     vg = autograd.value_and_grad(_objective)
     n_train = len(tr[0])
     n_batches = -(-n_train // cfg.batch_size)
-    for epoch in range(st["epoch"] + 1, cfg.epochs + 1):
-        t0 = time.perf_counter()
-        aug = use_inv and epoch >= cfg.aug_transform_epoch + 1
-        if use_inv and epoch == cfg.aug_transform_epoch + 1:
-            st["best_val"] = math.inf  # the loss changes with the invariance term (official reset)
-        sums, nb, skipped0 = {}, 0, st["skipped"]
-        bar = Progress(n_batches, f"{desc} epoch {epoch}/{cfg.epochs}", enabled=show_progress)
-        for idx in _batches(rng.permutation(n_train), cfg.batch_size):
-            pcs, flows, segms = tr[0][idx], tr[1][idx], tr[2][idx]
-            if aug:
-                pcs, flows = _augment_batch(pcs, flows, rng, cfg)
-                segms = numpy.concatenate([segms, segms], axis=1)
-            batch = {"pcs": pcs, "flows": flows, "segms": segms}
-            lr = lr_at(
-                st["samples"],
-                lr=cfg.lr,
-                lr_decay=cfg.lr_decay,
-                decay_step=cfg.decay_step,
-                lr_clip=cfg.lr_clip,
-            )
-            terms = {}
-            loss, grads = vg(params, batch, st["samples"], net_cfg, cfg, True, terms)
-            if numpy.isfinite(loss) and tree_all_finite(grads):
-                params, opt = adam_update(params, grads, opt, lr, weight_decay=cfg.weight_decay)
-            else:
-                st["skipped"] += 1
-            st["it"] += 1
-            st["samples"] += len(idx)
-            terms["loss"] = float(loss)
-            for k, v in terms.items():
-                sums[k] = sums.get(k, 0.0) + v
-            nb += 1
-            bar.update(loss=float(loss))
-        bar.close()
-        rec = {"epoch": epoch, "lr": lr, "invariance": aug, "skipped": st["skipped"] - skipped0}
-        rec.update({f"train_{k}": v / nb for k, v in sums.items()})
-        is_best = True
-        if va is not None:
-            vloss, vterms = validation_loss(params, net_cfg, cfg, *va)
-            rec["val_loss"] = vloss
-            rec.update({f"val_{k}": v for k, v in vterms.items()})
-            is_best = vloss < st["best_val"]
-            st["best_val"] = min(st["best_val"], vloss)
+
+    def save(S, is_best):
+        st_json = dict(S["st"], rng=S["rng"].bit_generator.state)
+        st_json["best_val"] = None if math.isinf(S["st"]["best_val"]) else S["st"]["best_val"]
         if is_best:
-            best_params = params
-        rec["seconds"] = time.perf_counter() - t0
-        if on_epoch is not None:
-            rec.update(on_epoch(rec, params) or {})
-        st["history"].append(rec)
-        st["epoch"] = epoch
-        log(
-            f"{desc} epoch {epoch}: train loss {rec['train_loss']:.4f}"
-            + (f", val loss {rec['val_loss']:.4f}" if "val_loss" in rec else "")
-            + (" (best)" if is_best else "")
-            + (f", {rec['skipped']} non-finite steps skipped" if rec["skipped"] else "")
-        )
-        if out_dir is not None:
-            st_json = dict(st, rng=rng.bit_generator.state)
-            st_json["best_val"] = None if math.isinf(st["best_val"]) else st["best_val"]
+            save_checkpoint(out_dir / "best.npz", S["best"], cfg, state=st_json)
+        save_checkpoint(out_dir / "current.npz", S["params"], cfg, opt_state=S["opt"], state=st_json)
+
+    def run_epochs(S, last, checkpoints, tag=""):
+        params, opt, rng, st = S["params"], S["opt"], S["rng"], S["st"]
+        for epoch in range(st["epoch"] + 1, last + 1):
+            t0 = time.perf_counter()
+            aug = use_inv and epoch >= cfg.aug_transform_epoch + 1
+            if use_inv and epoch == cfg.aug_transform_epoch + 1:
+                st["best_val"] = math.inf  # the loss changes with the invariance term (official reset)
+            sums, nb, skipped0 = {}, 0, st["skipped"]
+            bar = Progress(n_batches, f"{desc}{tag} epoch {epoch}/{cfg.epochs}", enabled=show_progress)
+            for idx in _batches(rng.permutation(n_train), cfg.batch_size):
+                pcs, flows, segms = tr[0][idx], tr[1][idx], tr[2][idx]
+                if aug:
+                    pcs, flows = _augment_batch(pcs, flows, rng, cfg)
+                    segms = numpy.concatenate([segms, segms], axis=1)
+                batch = {"pcs": pcs, "flows": flows, "segms": segms}
+                lr = lr_at(
+                    st["samples"],
+                    lr=cfg.lr,
+                    lr_decay=cfg.lr_decay,
+                    decay_step=cfg.decay_step,
+                    lr_clip=cfg.lr_clip,
+                )
+                terms = {}
+                loss, grads = vg(params, batch, st["samples"], net_cfg, cfg, True, terms)
+                if numpy.isfinite(loss) and tree_all_finite(grads):
+                    params, opt = adam_update(params, grads, opt, lr, weight_decay=cfg.weight_decay)
+                else:
+                    st["skipped"] += 1
+                st["it"] += 1
+                st["samples"] += len(idx)
+                terms["loss"] = float(loss)
+                for k, v in terms.items():
+                    sums[k] = sums.get(k, 0.0) + v
+                nb += 1
+                bar.update(loss=float(loss))
+            bar.close()
+            rec = {"epoch": epoch, "lr": lr, "invariance": aug, "skipped": st["skipped"] - skipped0}
+            rec.update({f"train_{k}": v / nb for k, v in sums.items()})
+            is_best = True
+            if va is not None:
+                vloss, vterms = validation_loss(params, net_cfg, cfg, *va)
+                rec["val_loss"] = vloss
+                rec.update({f"val_{k}": v for k, v in vterms.items()})
+                is_best = vloss < st["best_val"]
+                st["best_val"] = min(st["best_val"], vloss)
             if is_best:
-                save_checkpoint(out_dir / "best.npz", params, cfg, state=st_json)
-            save_checkpoint(out_dir / "current.npz", params, cfg, opt_state=opt, state=st_json)
+                S["best"] = params
+            rec["seconds"] = time.perf_counter() - t0
+            if on_epoch is not None and checkpoints:
+                rec.update(on_epoch(rec, params) or {})
+            st["history"].append(rec)
+            st["epoch"] = epoch
+            log(
+                f"{desc}{tag} epoch {epoch}: train loss {rec['train_loss']:.4f}"
+                + (f", val loss {rec['val_loss']:.4f}" if "val_loss" in rec else "")
+                + (" (best)" if is_best else "")
+                + (f", {rec['skipped']} non-finite steps skipped" if rec["skipped"] else "")
+            )
+            S["params"], S["opt"] = params, opt
+            if out_dir is not None and checkpoints:
+                save(S, is_best)
+        return S
+
+    S = None
+    if resume and out_dir is not None and (out_dir / "current.npz").exists():
+        params, saved_cfg, opt, st = load_checkpoint(out_dir / "current.npz")
+        if config_to_dict(saved_cfg) != config_to_dict(cfg):
+            raise ValueError(f"cannot resume {out_dir}: its checkpoint was trained with a different config")
+        rng = numpy.random.default_rng(st.get("seed", cfg.seed))
+        rng.bit_generator.state = st["rng"]
+        del st["rng"]
+        st["best_val"] = st["best_val"] if st["best_val"] is not None else math.inf
+        best = load_checkpoint(out_dir / "best.npz")[0] if (out_dir / "best.npz").exists() else params
+        S = {"params": params, "opt": opt, "rng": rng, "st": st, "best": best}
+        log(f"{desc}: resumed after epoch {st['epoch']}")
+    elif cfg.restarts > 1 and va is not None:
+        # every candidate is deterministic, so an interrupted probe is simply run again on resume
+        probe = min(cfg.restart_epochs, cfg.epochs)
+        tried = []
+        for k in range(cfg.restarts):
+            c = run_epochs(fresh(cfg.seed + k), probe, False, tag=f" seed {cfg.seed + k}")
+            tried.append(c)
+        S = min(tried, key=lambda c: c["st"]["best_val"])
+        S["st"]["restarts"] = [{"seed": c["st"]["seed"], "val_loss": c["st"]["best_val"]} for c in tried]
+        log(f"{desc}: seed {S['st']['seed']} has the lowest validation loss after {probe} epochs: "
+            + ", ".join(f"{r['seed']}: {r['val_loss']:.4f}" for r in S["st"]["restarts"]))
+        del tried
+        if out_dir is not None:
+            save(S, True)
+    else:
+        S = fresh(cfg.seed)
+    S = run_epochs(S, cfg.epochs, True)
+    st, best_params = S["st"], S["best"]
     return TrainResult(
         params=best_params,
         net_cfg=net_cfg,
@@ -642,6 +689,7 @@ def train_model(
         skipped_steps=st["skipped"],
         seconds=time.perf_counter() - t_start,
         n_points=cfg.n_points,
+        restarts=st.get("restarts", []),
     )
 
 

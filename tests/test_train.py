@@ -116,6 +116,32 @@ def test_determinism_same_seed(data):
     assert any(not np.array_equal(a.params[k], c.params[k]) for k in a.params)
 
 
+def test_restarts_continue_the_seed_of_lowest_validation_loss(data, tmp_path):
+    tr, va = data
+    cfg = _cfg(epochs=2, seed=7, restarts=3, restart_epochs=1)
+    res = T.train_model(tr, va, cfg, out_dir=tmp_path / "r", show_progress=False)
+    seeds, losses = [r["seed"] for r in res.restarts], [r["val_loss"] for r in res.restarts]
+    assert seeds == [7, 8, 9] and len(set(losses)) == 3
+    chosen = seeds[int(np.argmin(losses))]
+    # the chosen network is exactly a plain run of its seed
+    plain = T.train_model(tr, va, _cfg(epochs=2, seed=chosen), show_progress=False)
+    for k in plain.params:
+        np.testing.assert_array_equal(plain.params[k], res.params[k])
+    assert [e["train_loss"] for e in plain.history] == [e["train_loss"] for e in res.history]
+    assert res.history[0]["val_loss"] == pytest.approx(min(losses))
+    # interrupted after the probe: resuming gives the same result
+    assert T.train_model(tr, va, cfg, out_dir=tmp_path / "p", show_progress=False,
+                         on_epoch=_stop_after(1)) is None
+    again = T.train_model(tr, va, cfg, out_dir=tmp_path / "p", resume=True, show_progress=False)
+    for k in res.params:
+        np.testing.assert_array_equal(again.params[k], res.params[k])
+    assert again.restarts == res.restarts
+    # without validation pairs there is nothing to choose by: one run of cfg.seed
+    lone = T.train_model(tr, None, _cfg(epochs=1, seed=7, restarts=3), show_progress=False)
+    ref = T.train_model(tr, None, _cfg(epochs=1, seed=7), show_progress=False)
+    assert lone.restarts == [] and all(np.array_equal(lone.params[k], ref.params[k]) for k in ref.params)
+
+
 def test_non_finite_step_is_skipped(data, monkeypatch):
     tr, va = data
     orig = T._objective

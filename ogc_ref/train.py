@@ -106,8 +106,8 @@ class TrainConfig:
     # Not in the official code: at small scale the seed decides much of the result (docs/train.md).
     # With restarts > 1, networks from seeds seed, seed+1, ... train for restart_epochs epochs
     # each and the one with the lowest validation loss (no labels) continues to `epochs`.
-    restarts: int = 1
-    restart_epochs: int = 5
+    restarts: int = 1  # networks (seeds) probed; 1 = the official single run
+    restart_epochs: int = 5  # epochs each probed network trains before the choice
     val_batch_size: int = 32  # batch size for validation / inference (no effect on results)
 
 
@@ -651,7 +651,6 @@ def train_model(
                 save(S, is_best)
         return S
 
-    S = None
     if resume and out_dir is not None and (out_dir / "current.npz").exists():
         params, saved_cfg, opt, st = load_checkpoint(out_dir / "current.npz")
         if config_to_dict(saved_cfg) != config_to_dict(cfg):

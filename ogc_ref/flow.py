@@ -82,7 +82,7 @@ zero flow: EPE3D 0.0549, AccS 1.4 %, AccR 12.2 %, Outlier 100 %):
 | co-segmentation, margin 0.08                                | 0.0342 | 46.0   | 59.9   | 92.2   | 0.94   |
 | co-segmentation, margin 0.2                                 | 0.0344 | 45.6   | 59.2   | 91.7   | 0.81   |
 | co-segmentation, margin 0.15, penalty 20                    | 0.0387 | 47.7   | 60.4   | 91.3   | 1.8    |
-| **co-segmentation, margin 0.15 (`default`)**                | 0.0338 | 46.0   | 61.4   | 91.8   | 0.97   |
+| co-segmentation, margin 0.15 (`cosegment_fast`, then default) | 0.0338 | 46.0   | 61.4   | 91.8   | 0.97   |
 | the same, 3 rounds                                          | 0.0337 | 47.1   | 61.8   | 90.6   | 1.1    |
 | the same (2 rounds), 8 seed regions                         | 0.0334 | 44.6   | 59.3   | 91.2   | 1.1    |
 | default + rotated starts 15/30 deg per seed region         | 0.0379 | 47.3   | 63.1   | 92.4   | 1.9    |

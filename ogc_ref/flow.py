@@ -534,6 +534,21 @@ def _two_sided(x, y, cap):
     return (np.minimum(_nn(x, y)[0], cap) ** 2).mean() + (np.minimum(_nn(y, x)[0], cap) ** 2).mean()
 
 
+def _prior(K, c):
+    """(K, 1) extra assignment cost: motions after the first (the base) pay `margin` tau^2."""
+    return np.r_[0.0, np.full(K - 1, c.margin * c.tau**2)][:, None]
+
+
+def _two_frame_costs(p1, p2, n1, n2, nb1, nb2, R, t, l1, l2, c):
+    """Label-restricted costs of both frames under motions (R, t): C1 (K, N) for frame 1 moved by
+    T_k onto frame 2's points labelled k, C2 (K, M) for frame 2 pulled back by T_k^-1 onto frame
+    1's points labelled k; each averaged over its frame's kNN graph (nb1, nb2)."""
+    C1 = _restricted_costs(p1, p2, n2, l2, R, t, c)[:, nb1].mean(-1)
+    Ri, ti = _inverse(R, t)
+    C2 = _restricted_costs(p2, p1, n1, l1, Ri, ti, c)[:, nb2].mean(-1)
+    return C1, C2
+
+
 def _cosegment(p1, p2, n1, n2, nb1, nb2, R, t, prior, l1, l2, c, min_points=10):
     """Two-frame co-segmentation: labels l1 (N,) of frame 1 and l2 (M,) of frame 2 that share the
     motions (R, t) (K of them, motion 0 = the base). Each round: (a) every moving label's motion is
@@ -552,9 +567,7 @@ def _cosegment(p1, p2, n1, n2, nb1, nb2, R, t, prior, l1, l2, c, min_points=10):
             x, y, cap = p1[s1], p2[s2], c.chamfer_cap
             if _two_sided(x @ Rn.T + tn, y, cap) < _two_sided(x @ R[k].T + t[k], y, cap):
                 R[k], t[k] = Rn, tn
-        C1 = _restricted_costs(p1, p2, n2, l2, R, t, c)[:, nb1].mean(-1)
-        Ri, ti = _inverse(R, t)
-        C2 = _restricted_costs(p2, p1, n1, l1, Ri, ti, c)[:, nb2].mean(-1)
+        C1, C2 = _two_frame_costs(p1, p2, n1, n2, nb1, nb2, R, t, l1, l2, c)
         l1 = _assign(C1 + prior, nb1, c.beta, c.mf_iters, c.tau**2)
         l2 = _assign(C2 + prior, nb2, c.beta, c.mf_iters, c.tau**2)
     return R, t, l1, l2
@@ -564,11 +577,8 @@ def _energy(p1, p2, n1, n2, nb1, nb2, R, t, l1, l2, c):
     """Two-frame energy of a solution (motions R, t (K, ...), labels l1 (N,), l2 (M,)): the
     label-restricted costs of both frames (as in the co-segmentation), the margin of the moving
     motions, and `penalty` per label in use. Lower is better; it is what `both_ways` compares."""
-    K = len(R)
-    prior = np.r_[0.0, np.full(K - 1, c.margin * c.tau**2)]
-    C1 = _restricted_costs(p1, p2, n2, l2, R, t, c)[:, nb1].mean(-1)
-    Ri, ti = _inverse(R, t)
-    C2 = _restricted_costs(p2, p1, n1, l1, Ri, ti, c)[:, nb2].mean(-1)
+    prior = _prior(len(R), c)[:, 0]
+    C1, C2 = _two_frame_costs(p1, p2, n1, n2, nb1, nb2, R, t, l1, l2, c)
     data = (C1[l1, np.arange(len(l1))] + prior[l1]).sum() + (C2[l2, np.arange(len(l2))] + prior[l2]).sum()
     return float(data + c.penalty * c.tau**2 * len(np.unique(l1)))
 
@@ -664,7 +674,7 @@ def _solve(p1, p2, f1, f2, c):
     # 4. EM: assignment <-> per-motion re-fit
     K = len(R)
     # motions after the first (the global / dominant one) must beat it by a margin to take a point
-    prior = np.r_[0.0, np.full(K - 1, c.margin * c.tau**2)][:, None]
+    prior = _prior(K, c)
     for _ in range(c.n_em):
         lab = _assign(costs(R, t) + prior, nbr, c.beta, c.mf_iters, c.tau**2)
         Wk = (lab[None] == np.arange(K)[:, None]).astype(np.float64)

@@ -4,7 +4,7 @@ Song & Yang, "OGC: Unsupervised 3D Object Segmentation from Rigid Dynamics of Po
 NeurIPS 2022. Submodules are imported on first use (`from ogc_ref import kabsch, losses`).
 
 Floors (each imports only from below):
-1. ops, kabsch, matching, metrics, data, viz
+1. ops, kabsch, posegraph, matching, metrics, data, viz
 2. nn, losses, icp
 3. segnet, flow
 4. train, optim, baselines, golden
@@ -16,7 +16,7 @@ import importlib
 __version__ = "0.1.0"
 
 _SUBMODULES = {
-    "ops", "kabsch", "matching", "metrics", "data", "viz", "nn", "losses", "icp",
+    "ops", "kabsch", "posegraph", "matching", "metrics", "data", "viz", "nn", "losses", "icp",
     "segnet", "flow", "train", "optim", "progress", "baselines", "golden", "paths",
 }
 

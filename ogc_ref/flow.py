@@ -138,6 +138,7 @@ __all__ = [
     "estimate",
     "estimate_dataset",
     "estimate_pair",
+    "estimate_views",
     "flow_source",
     "surface_normals",
 ]
@@ -186,13 +187,24 @@ class FlowConfig:
     both_ways: bool = False  # solve pc1->pc2 and pc2->pc1, keep the lower two-frame energy
     joint_rows: bool = True  # estimate_dataset: both rows of a view pair from one solution (else
     # each direction is solved on its own, from its own first frame; OGC trains better on that)
+    base_huber: float = 0.0  # > 0: the base motion is re-fitted last, on the base-labelled points
+    # of both frames, with this Huber scale (small: opposite faces of thin plates stop pulling)
+    multiview: bool = False  # estimate_views / estimate_dataset: the base motions of an item's
+    # view pairs are averaged over all its views (pose graph; needs joint_rows and > 2 views)
+    multiview_gate: float = 0.01  # an averaged base motion that moves a pair's base points by
+    # more than this (mean) is not taken: that pair's label 0 is probably another part
 
 
 PRESETS = {
-    # the measured best on held-out sapien_tiny (docs/flow.md): "regions" + two rounds of
-    # two-frame co-segmentation, a smaller margin for the moving motions (tuned on 24 train pairs,
-    # checked on val), solved from both frames, the lower two-frame energy kept
-    "default": FlowConfig(cosegment=2, margin=0.15, both_ways=True),
+    # the measured best on sapien_tiny (docs/flow.md): "regions" + three rounds of two-frame
+    # co-segmentation, a smaller margin for the moving motions, solved from both frames (the lower
+    # two-frame energy kept), a small Huber scale (thin plates), the base re-fitted with a smaller
+    # one, and the base motions averaged over the 4 views of an object
+    "default": FlowConfig(
+        cosegment=3, margin=0.15, both_ways=True, huber=0.003, base_huber=0.001, multiview=True
+    ),
+    # the session-3 default: two co-segmentation rounds, Huber 0.01, no base re-fit, pair by pair
+    "both_ways": FlowConfig(cosegment=2, margin=0.15, both_ways=True),
     # the previous default: the same solved from frame 1 only
     "cosegment_fast": FlowConfig(cosegment=2, margin=0.15),
     # + rotated starts of every seed region (stricter selection): better on val, worse on test,
@@ -686,19 +698,44 @@ def _solve(p1, p2, f1, f2, c):
     return R, t, lab, lab2
 
 
-def _solve_pair(p1, p2, c):
+def _solve_pair(p1, p2, c, f1=None, f2=None):
     """The solution of a pair (R, t, l1, l2) in the frame-1 -> frame-2 direction: the solve from
     frame 1, or with `both_ways` also the solve from frame 2 (inverted), whichever has the lower
     two-frame energy. The two solves start from different seed regions, so they fail on different
-    pairs (docs/flow.md)."""
-    f1, f2 = _frame(p1, c), _frame(p2, c)
+    pairs (docs/flow.md). With `base_huber`, the base motion of the kept solution is re-fitted
+    last (`_refit_base`). f1, f2: `_frame` of each frame when the caller has them."""
+    f1 = _frame(p1, c) if f1 is None else f1
+    f2 = _frame(p2, c) if f2 is None else f2
     sol = _solve(p1, p2, f1, f2, c)
-    if not c.both_ways:
-        return sol
-    Rb, tb, lb2, lb1 = _solve(p2, p1, f2, f1, c)
-    back = (*_inverse(Rb, tb), lb1, lb2)
-    e = [_energy(p1, p2, f1[0], f2[0], f1[1], f2[1], *s, c) for s in (sol, back)]
-    return sol if e[0] <= e[1] else back
+    if c.both_ways:
+        Rb, tb, lb2, lb1 = _solve(p2, p1, f2, f1, c)
+        back = (*_inverse(Rb, tb), lb1, lb2)
+        e = [_energy(p1, p2, f1[0], f2[0], f1[1], f2[1], *s, c) for s in (sol, back)]
+        sol = sol if e[0] <= e[1] else back
+    if c.base_huber > 0:
+        R, t, l1, l2 = sol
+        R, t = R.copy(), t.copy()
+        R[0], t[0] = _refit_base(p1, p2, f1[0], f2[0], l1 == 0, l2 == 0, R[0], t[0], c)
+        sol = (R, t, l1, l2)
+    return sol
+
+
+def _refit_base(x, y, nx, ny, mx, my, R, t, c, n_iter=15):
+    """Symmetric point-to-plane ICP of the points mx (N,) bool of x (N, 3) onto the points my of
+    y (M, 3), from (R (3, 3), t (3,)), with Huber scale `base_huber` (if 0, the solver's `huber`).
+    Returns (R, t); unchanged
+    when either side has fewer than 10 points.
+
+    Why small: independently sampled thin plates (thickness ~ one point spacing) give every point
+    matches on both faces; with the solver's Huber scale (0.01) the opposite-face matches pull the
+    optimum ~0.008 off the truth, with 0.001 ~0.004 (docs/flow.md, "registration floor")."""
+    if mx.sum() < 10 or my.sum() < 10:
+        return R, t
+    sel = np.flatnonzero(my)
+    huber = c.base_huber if c.base_huber > 0 else c.huber
+    Rb, tb = _icp(x, y[sel], nx, ny[sel], mx[None].astype(np.float64), R[None], t[None], n_iter,
+                  (0.05, 0.02), replace(c, trim=1.0, huber=huber), symmetric=True)
+    return Rb[0], tb[0]
 
 
 def _apply(R, t, lab, p):
@@ -733,6 +770,84 @@ def estimate_pair(pc1, pc2, *, seed=0, **cfg):
     R, t, l1, l2 = _solve_pair(p1, p2, c)
     Ri, ti = _inverse(R, t)
     return _apply(R, t, l1, p1).astype(out_dtype), _apply(Ri, ti, l2, p2).astype(out_dtype)
+
+
+def estimate_views(pcs, view_pairs, *, seed=0, **cfg):
+    """Flows of several view pairs of one object, both directions of each from one solution; with
+    `multiview` the base motions are averaged over all the views (multi-view registration).
+
+    pcs: sequence of V point clouds, pcs[v] (N_v, 3) float32/float64, each view in its own frame.
+    view_pairs: [(i, j), ...] distinct views of 0..V-1, each pair once (either direction).
+    cfg: as for `estimate`.
+    Returns {(i, j): flow (N_i, 3), (j, i): flow (N_j, 3)} for every given pair, in the dtype of
+    pcs[0]. Without `multiview` each pair's flows equal `estimate_pair(pcs[i], pcs[j])`.
+
+    Multi-view (when the pairs connect the views with a loop to spare or V > 2): every view pair
+    that was not solved gets its base motion by `_refit_base` (base points of both views, from the
+    motion chained through the solved pairs), then `posegraph.average_poses` finds one base pose
+    per view that agrees best with all pairs, and each solved pair takes the averaged base motion
+    unless it moves the pair's base points by more than `multiview_gate`. The base points of a
+    view are those labelled 0 by every solved pair it belongs to.
+    """
+    del seed  # deterministic
+    if len(pcs) < 2:
+        raise ValueError(f"pcs must hold at least 2 views, got {len(pcs)}")
+    for v, pc in enumerate(pcs):
+        check_array(f"pcs[{v}]", pc, ("N", 3), {})
+        if len(pc) < 4:
+            raise ValueError(f"pcs[{v}] needs at least 4 points, got {len(pc)}")
+    _, _, c, out_dtype = _check_pair(pcs[0], pcs[1], cfg)
+    pts = [np.asarray(pc, np.float64) for pc in pcs]
+    V = len(pts)
+    pairs = [tuple(int(a) for a in ij) for ij in view_pairs]
+    seen = set()
+    for i, j in pairs:
+        if not (0 <= i < V and 0 <= j < V) or i == j or (i, j) in seen or (j, i) in seen:
+            raise ValueError(f"view_pairs: {(i, j)} is not a new pair of distinct views of 0..{V - 1}")
+        seen.add((i, j))
+    frames = [_frame(p, c) for p in pts]
+    sols = {(i, j): list(_solve_pair(pts[i], pts[j], c, frames[i], frames[j])) for i, j in pairs}
+    if c.multiview and len(pairs) > 0:
+        _average_base(pts, frames, sols, c)
+    out = {}
+    for (i, j), (R, t, l1, l2) in sols.items():
+        Ri, ti = _inverse(R, t)
+        out[(i, j)] = _apply(R, t, l1, pts[i]).astype(out_dtype)
+        out[(j, i)] = _apply(Ri, ti, l2, pts[j]).astype(out_dtype)
+    return out
+
+
+def _average_base(pts, frames, sols, c):
+    """Replace, in place, the base motion (R[0], t[0]) of every solution in sols {(i, j): [R, t,
+    l1, l2]} by the pose-graph average over all views (see `estimate_views`)."""
+    from ogc_ref import posegraph as pg
+
+    V = len(pts)
+    base = [np.ones(len(p), bool) for p in pts]
+    for (i, j), (_, _, l1, l2) in sols.items():
+        base[i] &= l1 == 0
+        base[j] &= l2 == 0
+    edges = {ij: pg.make_pose(R[0], t[0]) for ij, (R, t, _, _) in sols.items()}
+    B, root = pg.spanning_poses(edges, V)
+    for i in range(V):
+        for j in range(i + 1, V):
+            if (i, j) in edges or (j, i) in edges or root[i] != root[j]:
+                continue
+            M = pg.invert(B[j]) @ B[i]  # chained through the solved pairs
+            R, t = _refit_base(pts[i], pts[j], frames[i][0], frames[j][0], base[i], base[j],
+                               M[:3, :3], M[:3, 3], c)
+            edges[(i, j)] = pg.make_pose(R, t)
+    radius = float(np.sqrt(np.mean([((p - p.mean(0)) ** 2).sum(1).mean() for p in pts])))
+    B = pg.average_poses(edges, V, radius=radius)
+    for (i, j), sol in sols.items():
+        R, t, l1, _ = sol
+        M = pg.invert(B[j]) @ B[i]
+        x = pts[i][l1 == 0]
+        moved = np.linalg.norm(x @ (M[:3, :3] - R[0]).T + M[:3, 3] - t[0], axis=1)
+        if len(x) and moved.mean() < c.multiview_gate:
+            R, t = R.copy(), t.copy()
+            R[0], t[0] = M[:3, :3], M[:3, 3]
+            sol[0], sol[1] = R, t
 
 
 # -- flow sources and the dataset driver ---------------------------------------------------------
@@ -798,24 +913,38 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
     bar = Progress(n_items * len(rows), desc=f"flow {split}", enabled=progress)
     flows_by_item: dict = {}
     gts, ests, secs = [], [], 0.0
-    for k in range(len(pairs)):
-        p = pairs[k]
-        i, j = p["view_sel"]
-        out = flows_by_item.setdefault(p["name"], {})
-        need = [(a, b) for a, b in ((i, j), (j, i)) if [a, b] in rows]
+    for item in range(n_items):
+        group = [pairs[item * len(fwd) + v] for v in range(len(fwd))]
         t0 = time.perf_counter()
         if joint:
-            f12, f21 = estimate_pair(p["pc1"], p["pc2"], **cfg)
+            # one object's view pairs together (multi-view base averaging needs all of them)
+            views = sorted({int(a) for p in group for a in p["view_sel"]})
+            pcs = {}
+            for p in group:
+                i, j = p["view_sel"]
+                pcs.setdefault(int(i), p["pc1"])
+                pcs.setdefault(int(j), p["pc2"])
+            at = {v: n for n, v in enumerate(views)}
+            sol = estimate_views([pcs[v] for v in views], [(at[i], at[j]) for i, j in fwd], **cfg)
+            est = {(a, b): sol[(at[a], at[b])] for a, b in (tuple(r) for r in rows)}
         else:
-            f12 = estimate(p["pc1"], p["pc2"], **cfg) if (i, j) in need else None
-            f21 = estimate(p["pc2"], p["pc1"], **cfg) if (j, i) in need else None
+            est = {}
+            for p in group:
+                i, j = p["view_sel"]
+                if [i, j] in rows:
+                    est[(i, j)] = estimate(p["pc1"], p["pc2"], **cfg)
+                if [j, i] in rows:
+                    est[(j, i)] = estimate(p["pc2"], p["pc1"], **cfg)
         secs += time.perf_counter() - t0
-        for (a, b), f, gt in (((i, j), f12, p["flow1"]), ((j, i), f21, p["flow2"])):
-            if (a, b) in need:
-                out[(a, b)] = f
-                gts.append(gt)
-                ests.append(f)
-                bar.update(1)
+        for p in group:
+            i, j = p["view_sel"]
+            out = flows_by_item.setdefault(p["name"], {})
+            for (a, b), gt in (((i, j), p["flow1"]), ((j, i), p["flow2"])):
+                if [a, b] in rows:
+                    out[(a, b)] = est[(a, b)]
+                    gts.append(gt)
+                    ests.append(est[(a, b)])
+                    bar.update(1)
     bar.close()
     full = {it: d for it, d in flows_by_item.items() if len(d) == len(rows)}
     written = {it: np.stack([d[tuple(s)] for s in rows]) for it, d in full.items()}

@@ -210,8 +210,9 @@ def test_estimate_pair_gives_both_directions_of_one_solution():
 
 def test_both_ways_keeps_the_solve_of_lower_two_frame_energy():
     pc1, pc2, gt = _articulated(5)
-    c = flow._config({})
-    assert c.both_ways  # the default solves from both frames
+    assert flow._config({}).both_ways  # the default solves from both frames
+    kw = dict(preset="both_ways")  # ... and then re-fits the base: this preset does not
+    c = flow._config(dict(kw))
     p1, p2 = pc1.astype(np.float64), pc2.astype(np.float64)
     f1, f2 = flow._frame(p1, c), flow._frame(p2, c)
     fwd = flow._solve(p1, p2, f1, f2, c)
@@ -219,12 +220,12 @@ def test_both_ways_keeps_the_solve_of_lower_two_frame_energy():
     back = (*flow._inverse(Rb, tb), lb1, lb2)
     e = [flow._energy(p1, p2, f1[0], f2[0], f1[1], f2[1], *s, c) for s in (fwd, back)]
     best = (fwd, back)[int(np.argmin(e))]
-    f12, f21 = flow.estimate_pair(pc1, pc2)
+    f12, f21 = flow.estimate_pair(pc1, pc2, **kw)
     np.testing.assert_allclose(f12, flow._apply(best[0], best[1], best[2], p1), atol=1e-6)
     Ri, ti = flow._inverse(best[0], best[1])
     np.testing.assert_allclose(f21, flow._apply(Ri, ti, best[3], p2), atol=1e-6)
     # one way only: the solve from frame 1
-    one = flow.estimate(pc1, pc2, both_ways=False)
+    one = flow.estimate(pc1, pc2, both_ways=False, **kw)
     np.testing.assert_allclose(one, flow._apply(fwd[0], fwd[1], fwd[2], p1), atol=1e-6)
     assert eval_flow(gt[None], f12[None])["EPE3D"] < 0.75 * eval_flow(gt[None], 0 * gt[None])["EPE3D"]
 

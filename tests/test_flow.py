@@ -143,6 +143,19 @@ def test_joint_rows_come_from_one_solution(tmp_path):
     f12, f21 = flow.estimate_pair(p["pc1"], p["pc2"], **kw)
     np.testing.assert_array_equal(p["flow1"], f12)
     np.testing.assert_array_equal(p["flow2"], f21)
+    # with multi-view averaging, an item's rows are estimate_views over its 4 views
+    kw.update(multiview=True, base_huber=0.001)
+    flow.estimate_dataset(ds, "val", "t_mv", flow_root=tmp_path, progress=False, max_objects=1, **kw)
+    sel, preds = ds.read_flow_preds("t_mv", "val", max_objects=1, flow_root=tmp_path)
+    (arr,) = preds.values()
+    pcs = [ds.pairs("val", view_sel=[[v, v + 1]], max_objects=1)[0]["pc1"] for v in range(3)]
+    pcs.append(p["pc2"])
+    views = flow.estimate_views(pcs, [(0, 1), (1, 2), (2, 3)], **kw)
+    for r, (i, j) in enumerate(sel):
+        np.testing.assert_array_equal(arr[r], views[(i, j)])
+    # ... and the averaging changed something (the base of some pair moved)
+    plain = flow.estimate_views(pcs, [(0, 1), (1, 2), (2, 3)], **{**kw, "multiview": False})
+    assert any(not np.array_equal(plain[ij], views[ij]) for ij in views)
 
 
 def test_restricted_costs_only_see_points_of_the_same_label():
@@ -167,6 +180,8 @@ def test_restricted_costs_only_see_points_of_the_same_label():
 
 def test_default_preset_is_cosegmentation():
     assert flow.PRESETS["default"].cosegment > 0 and flow.PRESETS["regions"].cosegment == 0
+    d = flow.PRESETS["default"]
+    assert d.multiview and d.joint_rows and 0 < d.base_huber < d.huber
 
 
 def test_flow_command_writes_layout_and_metrics(tmp_path, capsys):
@@ -260,3 +275,85 @@ def test_energy_prefers_the_true_solution(degrees):
     assert energy((R, t, lab1, lab2), penalty=0.0, margin=0.0) < energy(rig, penalty=0.0, margin=0.0)
     if degrees > 20:
         assert energy((R, t, lab1, lab2)) < energy(rig)
+
+
+def _shell(rng, n, th=0.02):
+    """An open cabinet of thin plates (thickness th, about one point spacing), like sapien_tiny's."""
+    plates = [((0.6, th, 0.5), (0, -0.25, 0)), ((0.6, 0.5, th), (0, 0, -0.25)),
+              ((th, 0.5, 0.5), (-0.3, 0, 0)), ((th, 0.5, 0.5), (0.3, 0, 0))]
+    areas = np.array([2 * (s[0] * s[1] + s[1] * s[2] + s[0] * s[2]) for s, _ in plates])
+    counts = rng.multinomial(n, areas / areas.sum())
+    return np.concatenate([_box(rng, k, s, c) for (s, c), k in zip(plates, counts)])
+
+
+def test_base_refit_with_a_small_huber_scale_stays_near_the_truth_on_thin_plates():
+    drift = {0.01: [], 0.001: []}
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        a, b = _shell(rng, 512), _shell(rng, 512)
+        R, t = _rot([0.2, 1, 0.1], 4.0), np.array([0.02, -0.01, 0.015])
+        y = b @ R.T + t
+        every = np.ones(512, bool)
+        for h in drift:
+            c = flow._config({"base_huber": h})
+            nx, ny = flow._frame(a, c)[0], flow._frame(y, c)[0]
+            Re, te = flow._refit_base(a, y, nx, ny, every, every, R, t, c)  # starts at the truth
+            drift[h].append(np.linalg.norm(a @ (Re - R).T + te - t, axis=1).mean())
+    # opposite faces pull a large-scale fit off the truth (measured 0.0015-0.0064); 0.001 stays
+    assert np.mean(drift[0.001]) < 0.5 * np.mean(drift[0.01]), drift
+    assert max(drift[0.001]) < 0.002, drift
+    # fewer than 10 base points on a side: the motion is returned unchanged
+    c = flow._config({})
+    few = np.zeros(512, bool)
+    few[:5] = True
+    Re, te = flow._refit_base(a, y, nx, ny, few, every, R, t, c)
+    assert Re is R and te is t
+
+
+def _views(seed):
+    from ogc_ref import posegraph as pg
+
+    rng = np.random.default_rng(seed)
+    A = [np.eye(4)] + [pg.make_pose(_rot(rng.normal(size=3), rng.uniform(2, 5)), rng.uniform(-0.03, 0.03, 3))
+                       for _ in range(3)]
+    pcs = []
+    for v in range(4):
+        Ai = pg.invert(A[v])
+        pcs.append((_shell(rng, 512) @ Ai[:3, :3].T + Ai[:3, 3]).astype(np.float32))
+    return pcs, A
+
+
+def test_estimate_views_averages_the_base_over_the_views():
+    from ogc_ref import posegraph as pg
+
+    pairs = [(0, 1), (1, 2), (2, 3)]
+    epe = {False: [], True: []}
+    for seed in range(3):
+        pcs, A = _views(10 + seed)
+        for mv in epe:
+            out = flow.estimate_views(pcs, pairs, multiview=mv)
+            assert set(out) == set(pairs) | {(j, i) for i, j in pairs}
+            for i, j in pairs:
+                M = pg.invert(A[j]) @ A[i]
+                gt = pcs[i] @ M[:3, :3].T + M[:3, 3] - pcs[i]
+                assert out[(i, j)].dtype == np.float32 and out[(j, i)].shape == pcs[j].shape
+                epe[mv].append(np.linalg.norm(out[(i, j)] - gt, axis=1).mean())
+        if seed == 0:  # pair by pair, each pair's flows are those of estimate_pair
+            out = flow.estimate_views(pcs, pairs, multiview=False)
+            f12, f21 = flow.estimate_pair(pcs[1], pcs[2])
+            np.testing.assert_array_equal(out[(1, 2)], f12)
+            np.testing.assert_array_equal(out[(2, 1)], f21)
+    # 6 base registrations of 3 unknown motions: averaging lowers the error (measured 0.8x)
+    assert np.mean(epe[True]) < 0.9 * np.mean(epe[False]), epe
+    assert max(epe[True]) < 0.002, epe
+
+
+def test_estimate_views_rejects_bad_views_and_pairs():
+    pcs, _ = _views(0)
+    with pytest.raises(ValueError, match="at least 2 views"):
+        flow.estimate_views(pcs[:1], [])
+    with pytest.raises(ValueError, match=r"pcs\[1\]"):
+        flow.estimate_views([pcs[0], pcs[1][:, :2]], [(0, 1)])
+    for bad in ([(0, 4)], [(1, 1)], [(0, 1), (1, 0)]):
+        with pytest.raises(ValueError, match="view_pairs"):
+            flow.estimate_views(pcs, bad)

@@ -168,6 +168,37 @@ print("backward EPE3D, one way / both ways / zero flow (mean):", np.round(rows_p
 f12, f21 = flow.estimate_pair(pair["pc1"], pair["pc2"], preset=PRESET)
 
 # %% [markdown]
+# ## The base over an object's four views
+#
+# Registering the base (the part that moves only with the camera) between two independently
+# sampled views is biased by a few millimetres: the plates are about one point spacing thick, so
+# every point has matches on both faces. Two things reduce it. A small Huber scale in the ICP
+# (`huber` 0.003, and 0.001 for a last re-fit of the base, `base_huber`) lets the same-face
+# majority win. And the biases of different view pairs are partly independent: with 4 views there
+# are 6 view pairs for 3 unknown relative motions. `flow.estimate_views` solves the chain 0-1,
+# 1-2, 2-3, registers the base also for 0-2, 1-3 and 0-3 (starting from the chained motion), and
+# `posegraph.average_poses` finds the 4 base poses that agree best with all 6 motions (a pose
+# graph: Gauss-Newton on the residual rotation vectors and translations, rotations weighted by the
+# object's radius). `estimate_dataset` does this for every object.
+#
+# Below: one validation object, the EPE3D on its base points for each chain pair, pair by pair
+# and averaged over the views.
+
+# %%
+obj = [pairs[q] for q in range(3)]  # object 0's view pairs [0,1], [1,2], [2,3]
+assert [list(map(int, o["view_sel"])) for o in obj] == [[0, 1], [1, 2], [2, 3]]
+pcs = [obj[0]["pc1"], obj[1]["pc1"], obj[2]["pc1"], obj[2]["pc2"]]
+chain = [(0, 1), (1, 2), (2, 3)]
+base_epe = []
+for mv in (False, True):
+    fl = flow.estimate_views(pcs, chain, preset=PRESET, base_huber=0.001, multiview=mv)
+    base_epe.append([np.linalg.norm((fl[ij] - o["flow1"])[o["segm1"] == 0], axis=1).mean()
+                     for ij, o in zip(chain, obj)])
+base_epe = np.array(base_epe)
+print("base EPE3D of pairs 0-1, 1-2, 2-3: pair by pair", np.round(base_epe[0], 4),
+      " averaged over the views", np.round(base_epe[1], 4))
+
+# %% [markdown]
 # ## Verification
 #
 # **Live PyTorch**: $\ell_{chamfer}$ and $\ell_{smooth}$ written in torch from the equations above
@@ -237,6 +268,7 @@ assert hist_loss[-1] < float(objective(GT))  # the objective prefers snapping to
 assert eval_flow(GT, est)["EPE3D"] < eval_flow(GT, 0 * GT)["EPE3D"]  # the estimate beats no flow
 np.testing.assert_array_equal(f12, est[0])  # estimate_pair's forward flow is estimate's
 assert (rows_pair[:, 1] < rows_pair[:, 2]).mean() >= 0.5  # both ways: most backward flows beat zero
+assert base_epe[1].mean() < base_epe[0].mean()  # averaging over the views lowers the base error
 if HAVE_TORCH:
     assert all(v < 1e-9 for v in checks.values()), checks
 print("all checks passed")

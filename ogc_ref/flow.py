@@ -7,6 +7,7 @@ the data has: a few rigid parts, each moving with its own rigid motion.
 
     flow = estimate(pc1, pc2)                # pc1 (N, 3), pc2 (M, 3) -> (N, 3) float32
     flow12, flow21 = estimate_pair(pc1, pc2)   # both directions from one solution
+    flows = estimate_views(pcs, [(0, 1), (1, 2), (2, 3)])  # an object's views: {(i, j): (N_i, 3)}
 
 The default algorithm (mode "regions"; one pair, every step vectorised over motion hypotheses):
 
@@ -36,8 +37,16 @@ The default algorithm (mode "regions"; one pair, every step vectorised over moti
    inverted); the solution of lower two-frame energy (`_energy`: label-restricted costs of both
    frames + margins + `penalty` per label) is kept. The two solves start from different seed
    regions and fail on different pairs.
-7. flow_i = R_l(i) p_i + t_l(i) - p_i for frame 1; frame 2's points take the inverse motion of
-   their label (`estimate_pair`, which `estimate_dataset` uses for the two rows of a view pair).
+7. Base re-fit (`base_huber`, preset default 0.001): the kept base motion is re-fitted by
+   symmetric point-to-plane ICP between the base-labelled points of both frames with a small
+   Huber scale (all other ICP uses `huber`, 0.003 in the default preset). Thin plates give every
+   point matches on both faces; a scale near the plate thickness lets those pull the fit off.
+8. Multi-view (`multiview`, `estimate_views`, which `estimate_dataset` uses per object): the view
+   pairs that were not solved get a base registration too (step 7, from the chained motion), and
+   `posegraph.average_poses` gives one base pose per view that agrees best with all of them; each
+   solved pair takes the averaged base motion unless it moves its base points > `multiview_gate`.
+9. flow_i = R_l(i) p_i + t_l(i) - p_i for frame 1; frame 2's points take the inverse motion of
+   their label (`estimate_pair`; `estimate_views` for all the view pairs of an object).
 
 Mode "sequential" instead adds motions one at a time, each found by an exhaustive pose search
 (rotations about x/y/z up to 40 deg x a translation grid on a distance field, then ICP, ranked by
@@ -97,14 +106,16 @@ Held-out check (val, 10 objects, 30 forward pairs; zero 0.0527): previous defaul
 0.18 s; `cosegment` 0.0332 / 40.7 / 57.3 / 87.9; `cosegment_search` 0.0326 / 41.0 / 57.5 / 89.4
 at 3.1 s; default (margin 0.15) 0.0315 / 42.1 / 59.2 / 86.7 at 0.81 s; `starts` 0.0295 / 45.6 /
 63.1 / 85.7 at 1.7 s (but worse on the full test and train splits: not the default; docs/flow.md).
-All rows of every object (`ogc-ref flow`, default = both ways; zero flow in brackets): train
-0.0320 (0.0584) AccR 58.0 %, val 0.0284 (0.0524) AccR 65.1 %, test 0.0331 (0.0566) AccR 56.1 %,
-0.4-0.5 s per row (solved one way, `cosegment_fast`: 0.0343 / 0.0309 / 0.0343, AccR 56.0 / 60.6 /
-54.7 %; before co-segmentation: 0.0366 / 0.0326 / 0.0371; docs/flow.md has the third session's
-table: choosing among more solves, fusion, other choice scores).
-Bars of issue 5: EPE3D <= 0.5 x zero NOT met (0.54-0.58 x, 0.56 pooled); AccR >= 60 % met on val
-only (58.3 % pooled). The limit is now the objective: the true solution has the lower two-frame
-energy than the kept one in only 10 % of train pairs (docs/flow.md).
+All rows of every object (`ogc-ref flow`, default preset; zero flow in brackets): train 0.0291
+(0.0584) AccR 60.7 %, val 0.0252 (0.0524) AccR 69.0 %, test 0.0280 (0.0566) AccR 62.4 %, ~0.4 s
+per row; pooled 0.0284 (0.0573) = 0.496 x, AccR 62.0 %. Session 3's default (`both_ways`, Huber
+0.01, no base re-fit, pair by pair): 0.0320 / 0.0284 / 0.0331, AccR 58.0 / 65.1 / 56.1 %; solved
+one way (`cosegment_fast`): 0.0343 / 0.0309 / 0.0343; before co-segmentation: 0.0366 / 0.0326 /
+0.0371. docs/flow.md has the tables of the third session (choosing among more solves, fusion,
+other choice scores) and the fourth (Huber scale, base re-fit, multi-view averaging).
+Bars of issue 5: EPE3D <= 0.5 x zero met on every split, narrowly (0.498 / 0.481 / 0.495); AccR
+>= 60 % met on every split. What is left is mostly moving parts that stay inside the base label
+(on test a quarter of the points, 0.020 of the 0.028; docs/flow.md).
 
 Where co-segmentation stops: the hypotheses. On the 45 moving parts of the 24 tuning pairs the
 global motion is off by 0.077 on the part, the best of the 7 region hypotheses by 0.057, the best

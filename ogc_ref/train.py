@@ -884,9 +884,11 @@ def run_ogc(
         train_pairs = _flow_pairs(ds, "train", spec, flow_root, sel_tr, view_sel=tr_cfg.view_sels)
         val_pairs = _flow_pairs(ds, "val", spec, flow_root, sel_va, view_sel=tr_cfg.view_sels)
         info = {"round": r, "train_flow": spec, "invariance": inv, "flow": flow_quality(train_pairs)}
+        # the loss is in use only if this round allows it, it has weight, and its epoch comes
+        inv_used = inv and tr_cfg.weights[2] > 0 and tr_cfg.aug_transform_epoch < tr_cfg.epochs
         log(
             f"round {r}/{cfg.rounds}: training on flow {spec!r} (EPE3D {info['flow']['EPE3D']:.4f}), "
-            f"invariance {'on' if inv else 'off'}"
+            f"invariance {'on from epoch ' + str(tr_cfg.aug_transform_epoch + 1) if inv_used else 'off'}"
         )
         res = train_model(
             train_pairs,

@@ -169,8 +169,10 @@ def test_supervised_objective_learns(data):
 
 
 def test_run_ogc_two_rounds_writes_refined_flow(ds, tmp_path):
-    cfg = T.ExperimentConfig(train=_cfg(epochs=1, seed=0), rounds=2, flow="gt+noise:0.01")
+    tr = _cfg(epochs=2, aug_transform_epoch=1, seed=0)
+    cfg = T.ExperimentConfig(train=tr, rounds=2, flow="gt+noise:0.01")
     test = list(ds.frames("test", max_objects=1))
+    msgs = []
     rounds = T.run_ogc(
         ds,
         cfg,
@@ -179,11 +181,14 @@ def test_run_ogc_two_rounds_writes_refined_flow(ds, tmp_path):
         flow_root=tmp_path / "fp",
         max_objects=1,
         show_progress=False,
+        log=msgs.append,
         test_frames=test,
         icp_splits=("train", "val"),
     )
     assert [r["round"] for r in rounds] == [1, 2]
     assert not rounds[0]["invariance"] and rounds[1]["invariance"]
+    heads = [m for m in msgs if m.startswith("round ") and "training on flow" in m]
+    assert heads[0].endswith("invariance off") and heads[1].endswith("invariance on from epoch 2")
     assert rounds[1]["train_flow"] == "flowstep3d_R1"
     assert (tmp_path / "fp" / "flowstep3d_R1.json").is_file()
     assert json.loads((tmp_path / "fp" / "flowstep3d_R1.json").read_text())["view_sel"][1] == [1, 0]

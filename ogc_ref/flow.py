@@ -734,12 +734,11 @@ def _solve_pair(p1, p2, c, f1=None, f2=None):
 def _refit_base(x, y, nx, ny, mx, my, R, t, c, n_iter=15):
     """Symmetric point-to-plane ICP of the points mx (N,) bool of x (N, 3) onto the points my of
     y (M, 3), from (R (3, 3), t (3,)), with Huber scale `base_huber` (if 0, the solver's `huber`).
-    Returns (R, t); unchanged
-    when either side has fewer than 10 points.
+    Returns (R, t); unchanged when either side has fewer than 10 points.
 
     Why small: independently sampled thin plates (thickness ~ one point spacing) give every point
-    matches on both faces; with the solver's Huber scale (0.01) the opposite-face matches pull the
-    optimum ~0.008 off the truth, with 0.001 ~0.004 (docs/flow.md, "registration floor")."""
+    matches on both faces; with a Huber scale of 0.01 the opposite-face matches pull the optimum
+    ~0.009 off the truth, with 0.001 ~0.0045 (docs/flow.md, "Tried in the fourth session")."""
     if mx.sum() < 10 or my.sum() < 10:
         return R, t
     sel = np.flatnonzero(my)
@@ -793,7 +792,7 @@ def estimate_views(pcs, view_pairs, *, seed=0, **cfg):
     Returns {(i, j): flow (N_i, 3), (j, i): flow (N_j, 3)} for every given pair, in the dtype of
     pcs[0]. Without `multiview` each pair's flows equal `estimate_pair(pcs[i], pcs[j])`.
 
-    Multi-view (when the pairs connect the views with a loop to spare or V > 2): every view pair
+    Multi-view (`multiview`; it changes something only with more than 2 views): every view pair
     that was not solved gets its base motion by `_refit_base` (base points of both views, from the
     motion chained through the solved pairs), then `posegraph.average_poses` finds one base pose
     per view that agrees best with all pairs, and each solved pair takes the averaged base motion
@@ -854,8 +853,10 @@ def _average_base(pts, frames, sols, c):
         R, t, l1, _ = sol
         M = pg.invert(B[j]) @ B[i]
         x = pts[i][l1 == 0]
-        moved = np.linalg.norm(x @ (M[:3, :3] - R[0]).T + M[:3, 3] - t[0], axis=1)
-        if len(x) and moved.mean() < c.multiview_gate:
+        if len(x) == 0:
+            continue
+        moved = np.linalg.norm(x @ (M[:3, :3] - R[0]).T + M[:3, 3] - t[0], axis=1).mean()
+        if moved < c.multiview_gate:
             R, t = R.copy(), t.copy()
             R[0], t[0] = M[:3, :3], M[:3, 3]
             sol[0], sol[1] = R, t

@@ -137,3 +137,28 @@ def test_atomic_write_leaves_no_temp(tmp_path):
     T.save_config(tmp_path / "c.json", T.preset("tiny"))
     assert [p.name for p in tmp_path.iterdir()] == ["c.json"]
     json.loads((tmp_path / "c.json").read_text())
+
+
+def test_blas_threads_limits_every_runtime_even_in_a_fresh_process():
+    # threadpool_limits only reaches runtimes loaded before it; train/demo import scipy, numpy's
+    # and scipy's OpenBLAS and scikit-learn's OpenMP later, so blas_threads must load them first
+    import json
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import json\n"
+        "from ogc_ref.cli.train import blas_threads\n"
+        "from threadpoolctl import threadpool_info\n"
+        "with blas_threads():\n"
+        "    import ogc_ref.train, ogc_ref.baselines\n"
+        "    print(json.dumps([[i['internal_api'], i['num_threads']] for i in threadpool_info()]))\n"
+    )
+    env = dict(os.environ, OGC_REF_BLAS_THREADS="1")
+    for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.pop(k, None)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    info = json.loads(out.stdout.strip().splitlines()[-1])
+    assert any(api == "openblas" for api, _ in info), info
+    assert all(n == 1 for _, n in info), info

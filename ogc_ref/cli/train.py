@@ -144,9 +144,18 @@ def blas_threads():
 
     Measured on the 2-core machine: a lite-network training step costs 0.66 s CPU with one OpenBLAS
     thread and 1.48 s CPU (4.4 s wall under load) with two, because the many small and very tall
-    matmuls of the network do not parallelise; one thread per process is faster."""
+    matmuls of the network do not parallelise; one thread per process is faster. With two jobs at
+    once, an unlimited second thread each made a training 3.6x slower than alone (busy-waiting
+    threads), and results would depend on the machine's core count.
+
+    threadpool_limits only reaches the runtimes already loaded, so every library that brings one
+    (numpy's and scipy's OpenBLAS, scikit-learn's OpenMP) is imported first."""
     import os
 
+    import numpy  # noqa: F401
+    import scipy.linalg  # noqa: F401
+    import scipy.spatial  # noqa: F401
+    import sklearn.cluster  # noqa: F401
     from threadpoolctl import threadpool_limits
 
     return threadpool_limits(int(os.environ.get("OGC_REF_BLAS_THREADS", "1")))

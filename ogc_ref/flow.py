@@ -899,70 +899,96 @@ def flow_source(spec: str) -> FlowSource:
     return FlowSource(kind, val)
 
 
-def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max_objects=None, **cfg):
+def _item_flows(task):
+    """One object's rows for `estimate_dataset` (module level, so worker processes can run it).
+
+    task: (views, fwd, rows, cfg): views {view: (N, 3) array} of the object, fwd its view pairs,
+    rows the (i, j) rows wanted. Returns ({(i, j): flow}, seconds of compute)."""
+    import time
+
+    views, fwd, rows, cfg = task
+    t0 = time.perf_counter()
+    if _config(dict(cfg)).joint_rows:
+        # one object's view pairs together (multi-view base averaging needs all of them)
+        order = sorted(views)
+        at = {v: n for n, v in enumerate(order)}
+        sol = estimate_views([views[v] for v in order], [(at[i], at[j]) for i, j in fwd], **cfg)
+        est = {(a, b): sol[(at[a], at[b])] for a, b in rows}
+    else:
+        est = {}
+        for i, j in fwd:
+            if (i, j) in rows:
+                est[(i, j)] = estimate(views[i], views[j], **cfg)
+            if (j, i) in rows:
+                est[(j, i)] = estimate(views[j], views[i], **cfg)
+    return est, time.perf_counter() - t0
+
+
+def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max_objects=None, jobs=1,
+                     **cfg):
     """Estimate every view pair of a split and write them as flow_preds/<name> (official layout).
 
     dataset: an `ogc_ref.data.Dataset`.  split: 'train' | 'val' | 'test'.  name: flow_preds name.
     Rows per item follow `dataset.flow_pred_view_sel` (SAPIEN: the 6 official rows
     [[0,1],[1,0],[1,2],[2,1],[2,3],[3,2]] that training and the iterative optimisation read);
-    both directions of a view pair come from one `estimate_pair` solution (the two flows are
-    inverse motions of the same labels), or with `joint_rows=False` from two `estimate` solves,
-    each from its own first frame. cfg: FlowConfig fields / `preset=` for `estimate`.
-    Returns {"estimated": metrics, "zero": metrics, "seconds_per_pair": float (per estimated
-    row), "n_pairs": int (estimated rows), "path": str}, metrics from `ogc_ref.metrics.eval_flow`
-    (threshold 0.01) pooled over all estimated rows, as fractions.
+    the view pairs of an item are estimated together by `estimate_views` (both directions of a
+    pair from one solution, the base averaged over the views with `multiview`), or with
+    `joint_rows=False` each row by its own `estimate` solve, from its own first frame.
+    jobs: worker processes (items are independent; the result does not depend on it).
+    cfg: FlowConfig fields / `preset=` for `estimate`.
+    Returns {"estimated": metrics, "zero": metrics, "seconds_per_pair": float (compute seconds per
+    estimated row, summed over workers), "n_pairs": int (estimated rows), "path": str}, metrics
+    from `ogc_ref.metrics.eval_flow` (threshold 0.01) pooled over all estimated rows, as fractions.
     """
-    import time
-
     from ogc_ref.metrics import eval_flow
     from ogc_ref.progress import Progress
 
-    joint = _config(dict(cfg)).joint_rows
-    rows = [list(map(int, s)) for s in dataset.flow_pred_view_sel]
-    fwd = [s for s in rows if s[0] < s[1] or [s[1], s[0]] not in rows]
-    pairs = dataset.pairs(split, view_sel=fwd, flow="gt", max_objects=max_objects)
+    check_positive("jobs", jobs, integer=True)
+    _config(dict(cfg))  # a bad preset or field fails here, before any work
+    rows = [tuple(map(int, s)) for s in dataset.flow_pred_view_sel]
+    fwd = [s for s in rows if s[0] < s[1] or (s[1], s[0]) not in rows]
+    pairs = dataset.pairs(split, view_sel=[list(s) for s in fwd], flow="gt", max_objects=max_objects)
     n_items = len(pairs) // max(len(fwd), 1)
-    bar = Progress(n_items * len(rows), desc=f"flow {split}", enabled=progress)
-    flows_by_item: dict = {}
-    gts, ests, secs = [], [], 0.0
+
+    # read every item here, in this thread (the lazy pair sequence is not thread-safe), and keep
+    # what the workers need (points) apart from what the metrics need (ground truth)
+    tasks, truth = [], []
     for item in range(n_items):
-        group = [pairs[item * len(fwd) + v] for v in range(len(fwd))]
-        t0 = time.perf_counter()
-        if joint:
-            # one object's view pairs together (multi-view base averaging needs all of them)
-            views = sorted({int(a) for p in group for a in p["view_sel"]})
-            pcs = {}
-            for p in group:
-                i, j = p["view_sel"]
-                pcs.setdefault(int(i), p["pc1"])
-                pcs.setdefault(int(j), p["pc2"])
-            at = {v: n for n, v in enumerate(views)}
-            sol = estimate_views([pcs[v] for v in views], [(at[i], at[j]) for i, j in fwd], **cfg)
-            est = {(a, b): sol[(at[a], at[b])] for a, b in (tuple(r) for r in rows)}
-        else:
-            est = {}
-            for p in group:
-                i, j = p["view_sel"]
-                if [i, j] in rows:
-                    est[(i, j)] = estimate(p["pc1"], p["pc2"], **cfg)
-                if [j, i] in rows:
-                    est[(j, i)] = estimate(p["pc2"], p["pc1"], **cfg)
-        secs += time.perf_counter() - t0
-        for p in group:
-            i, j = p["view_sel"]
-            out = flows_by_item.setdefault(p["name"], {})
-            for (a, b), gt in (((i, j), p["flow1"]), ((j, i), p["flow2"])):
-                if [a, b] in rows:
-                    out[(a, b)] = est[(a, b)]
-                    gts.append(gt)
-                    ests.append(est[(a, b)])
-                    bar.update(1)
+        views, gt = {}, {}
+        for p in (pairs[item * len(fwd) + v] for v in range(len(fwd))):
+            i, j = map(int, p["view_sel"])
+            views.setdefault(i, p["pc1"])
+            views.setdefault(j, p["pc2"])
+            gt[(i, j)], gt[(j, i)] = p["flow1"], p["flow2"]
+            item_name = p["name"]
+        tasks.append((views, fwd, rows, dict(cfg)))
+        truth.append((item_name, gt))
+
+    bar = Progress(n_items * len(rows), desc=f"flow {split}", enabled=progress)
+    written: dict = {}
+    gts, ests, secs = [], [], 0.0
+    pool = None
+    if jobs > 1 and n_items > 1:
+        import multiprocessing
+
+        pool = multiprocessing.get_context("spawn").Pool(min(jobs, n_items))
+    try:
+        results = pool.imap(_item_flows, tasks) if pool else map(_item_flows, tasks)
+        for (item_name, gt), (est, sec) in zip(truth, results):
+            secs += sec
+            if any(r not in est for r in rows):
+                raise ValueError(f"view pairs {fwd} do not produce every row of {rows}")
+            written[item_name] = np.stack([est[r] for r in rows])
+            for r in rows:
+                gts.append(gt[r])
+                ests.append(est[r])
+                bar.update(1)
+    finally:
+        if pool:
+            pool.terminate()
     bar.close()
-    full = {it: d for it, d in flows_by_item.items() if len(d) == len(rows)}
-    written = {it: np.stack([d[tuple(s)] for s in rows]) for it, d in full.items()}
-    if len(written) != n_items:
-        raise ValueError(f"view pairs {fwd} do not produce every row of {rows}")
-    path = dataset.write_flow_preds(name, split, written, view_sel=rows, flow_root=flow_root)
+    sel = [list(r) for r in rows]
+    path = dataset.write_flow_preds(name, split, written, view_sel=sel, flow_root=flow_root)
     # items may differ in N: pool per point by concatenating
     g = np.concatenate(gts)[None]
     e = np.concatenate(ests)[None]

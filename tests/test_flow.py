@@ -158,6 +158,24 @@ def test_joint_rows_come_from_one_solution(tmp_path):
     assert any(not np.array_equal(plain[ij], views[ij]) for ij in views)
 
 
+def test_dataset_driver_gives_the_same_rows_with_worker_processes(tmp_path):
+    from ogc_ref.data import open_dataset
+
+    ds = open_dataset("sapien_tiny")
+    kw = dict(preset="fast", hyp_iters=6, refit_iters=3, multiview=True, joint_rows=True)
+    one = flow.estimate_dataset(ds, "val", "t_j1", flow_root=tmp_path, progress=False, max_objects=2, **kw)
+    two = flow.estimate_dataset(ds, "val", "t_j2", flow_root=tmp_path, progress=False, max_objects=2, jobs=2,
+                                **kw)
+    assert one["estimated"] == two["estimated"] and one["n_pairs"] == two["n_pairs"] == 12
+    _, a = ds.read_flow_preds("t_j1", "val", max_objects=2, flow_root=tmp_path)
+    _, b = ds.read_flow_preds("t_j2", "val", max_objects=2, flow_root=tmp_path)
+    assert list(a) == list(b) and len(a) == 2
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    with pytest.raises(ValueError, match="jobs"):
+        flow.estimate_dataset(ds, "val", "t_j0", flow_root=tmp_path, progress=False, max_objects=1, jobs=0)
+
+
 def test_restricted_costs_only_see_points_of_the_same_label():
     rng = np.random.default_rng(3)
     pa = rng.uniform(-0.5, 0.5, (40, 3))

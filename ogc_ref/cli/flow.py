@@ -23,6 +23,8 @@ def add_parser(subparsers):
     p.add_argument("--max-objects", type=int, default=None, help="only the first N objects")
     p.add_argument("--preset", default="default", help="FlowConfig preset (see ogc_ref.flow.PRESETS)")
     p.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bar")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="worker processes, one object each at a time (the flows do not depend on it)")
     p.set_defaults(func=run)
     return p
 
@@ -38,7 +40,7 @@ def run(args) -> int:
     ds = open_dataset(args.data, allow_pickle=args.allow_pickle, flow_root=args.flow_root)
     res = flow.estimate_dataset(
         ds, args.split, args.out, flow_root=args.flow_root, progress=not args.quiet,
-        max_objects=args.max_objects, preset=args.preset,
+        max_objects=args.max_objects, preset=args.preset, jobs=args.jobs,
     )
     out = {"estimated": _pct(res["estimated"]), "zero": _pct(res["zero"])}
     out["seconds_per_pair"] = res["seconds_per_pair"]

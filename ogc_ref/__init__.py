@@ -17,7 +17,7 @@ __version__ = "0.1.0"
 
 _SUBMODULES = {
     "ops", "kabsch", "posegraph", "matching", "metrics", "data", "viz", "nn", "losses", "icp",
-    "segnet", "flow", "train", "optim", "progress", "baselines", "golden", "paths",
+    "segnet", "flow", "train", "optim", "progress", "baselines", "golden", "paths", "threads",
 }
 
 

@@ -162,3 +162,10 @@ def test_blas_threads_limits_every_runtime_even_in_a_fresh_process():
     info = json.loads(out.stdout.strip().splitlines()[-1])
     assert any(api == "openblas" for api, _ in info), info
     assert all(n == 1 for _, n in info), info
+
+
+def test_limit_threads_rejects_a_bad_count():
+    from ogc_ref.threads import limit_threads
+
+    with pytest.raises(ValueError, match="threads"):
+        limit_threads(0)

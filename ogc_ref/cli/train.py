@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -140,25 +141,11 @@ def open_data(args):
 
 
 def blas_threads():
-    """Limit BLAS threads for the training-side commands (env OGC_REF_BLAS_THREADS, default 1).
+    """Limit BLAS/OpenMP threads for the training-side commands (env OGC_REF_BLAS_THREADS, default
+    1): `ogc_ref.threads.limit_threads` says why."""
+    from ogc_ref.threads import limit_threads
 
-    Measured on the 2-core machine: a lite-network training step costs 0.66 s CPU with one OpenBLAS
-    thread and 1.48 s CPU (4.4 s wall under load) with two, because the many small and very tall
-    matmuls of the network do not parallelise; one thread per process is faster. With two jobs at
-    once, an unlimited second thread each made a training 3.6x slower than alone (busy-waiting
-    threads), and results would depend on the machine's core count.
-
-    threadpool_limits only reaches the runtimes already loaded, so every library that brings one
-    (numpy's and scipy's OpenBLAS, scikit-learn's OpenMP) is imported first."""
-    import os
-
-    import numpy  # noqa: F401
-    import scipy.linalg  # noqa: F401
-    import scipy.spatial  # noqa: F401
-    import sklearn.cluster  # noqa: F401
-    from threadpoolctl import threadpool_limits
-
-    return threadpool_limits(int(os.environ.get("OGC_REF_BLAS_THREADS", "1")))
+    return limit_threads()
 
 
 def start_run(args):
@@ -231,8 +218,11 @@ def prepare_flow(
             log(f"flow: reusing {name!r} predictions of the {split} split in {flow_root}")
             continue
         log(f"flow: estimating scene flow for the {split} split (no labels used)")
+        # objects in parallel: the flows do not depend on the number of workers
+        jobs = min(4, os.cpu_count() or 1)
         metrics[split] = F.estimate_dataset(
-            ds, split, name, flow_root=flow_root, progress=show_progress, max_objects=max_objects, **flow_cfg
+            ds, split, name, flow_root=flow_root, progress=show_progress, max_objects=max_objects,
+            jobs=jobs, **flow_cfg
         )
     return name, Path(flow_root), metrics, time.perf_counter() - t0
 

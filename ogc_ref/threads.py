@@ -1,0 +1,32 @@
+"""One thread per BLAS/OpenMP runtime in this process (training, the demo, flow workers).
+
+Measured on the 2-core machine: the network's many small and very tall matmuls do not
+parallelise (a lite-network step costs 0.66 s CPU with one OpenBLAS thread, 1.48 s with two), and
+with two jobs at once unlimited threads busy-wait: a 3-epoch training took 48.9 s instead of 16.
+
+threadpool_limits only reaches the runtimes already loaded, so every library that brings one
+(numpy's and scipy's OpenBLAS, scikit-learn's OpenMP) is imported first.
+"""
+
+from __future__ import annotations
+
+import os
+
+__all__ = ["limit_threads"]
+
+
+def limit_threads(n=None):
+    """Limit every BLAS/OpenMP runtime to n threads (default: env OGC_REF_BLAS_THREADS, else 1).
+
+    Returns the threadpoolctl limiter; use it as a context manager, or call it once for the whole
+    process (a worker's initializer)."""
+    import numpy  # noqa: F401
+    import scipy.linalg  # noqa: F401
+    import scipy.spatial  # noqa: F401
+    import sklearn.cluster  # noqa: F401
+    from threadpoolctl import threadpool_limits
+
+    n = int(os.environ.get("OGC_REF_BLAS_THREADS", "1")) if n is None else int(n)
+    if n < 1:
+        raise ValueError(f"threads must be >= 1, got {n}")
+    return threadpool_limits(n)

@@ -725,10 +725,16 @@ def _solve_pair(p1, p2, c, f1=None, f2=None):
         sol = sol if e[0] <= e[1] else back
     if c.base_huber > 0:
         R, t, l1, l2 = sol
-        R, t = R.copy(), t.copy()
-        R[0], t[0] = _refit_base(p1, p2, f1[0], f2[0], l1 == 0, l2 == 0, R[0], t[0], c)
-        sol = (R, t, l1, l2)
+        Rb, tb = _refit_base(p1, p2, f1[0], f2[0], l1 == 0, l2 == 0, R[0], t[0], c)
+        sol = (*_with_base(R, t, Rb, tb), l1, l2)
     return sol
+
+
+def _with_base(R, t, Rb, tb):
+    """Copies of the motions R (K, 3, 3), t (K, 3) with motion 0 (the base) replaced by (Rb, tb)."""
+    R, t = R.copy(), t.copy()
+    R[0], t[0] = Rb, tb
+    return R, t
 
 
 def _refit_base(x, y, nx, ny, mx, my, R, t, c, n_iter=15):
@@ -750,6 +756,12 @@ def _refit_base(x, y, nx, ny, mx, my, R, t, c, n_iter=15):
 
 def _apply(R, t, lab, p):
     return np.einsum("nij,nj->ni", R[lab], p) + t[lab] - p
+
+
+def _both_flows(R, t, l1, l2, p1, p2, dtype):
+    """Flows of a solution: frame 1's points by their motion, frame 2's by its inverse."""
+    Ri, ti = _inverse(R, t)
+    return _apply(R, t, l1, p1).astype(dtype), _apply(Ri, ti, l2, p2).astype(dtype)
 
 
 def estimate(pc1, pc2, *, seed=0, **cfg):
@@ -777,9 +789,7 @@ def estimate_pair(pc1, pc2, *, seed=0, **cfg):
     """
     p1, p2, c, out_dtype = _check_pair(pc1, pc2, cfg)
     del seed  # deterministic
-    R, t, l1, l2 = _solve_pair(p1, p2, c)
-    Ri, ti = _inverse(R, t)
-    return _apply(R, t, l1, p1).astype(out_dtype), _apply(Ri, ti, l2, p2).astype(out_dtype)
+    return _both_flows(*_solve_pair(p1, p2, c), p1, p2, out_dtype)
 
 
 def estimate_views(pcs, view_pairs, *, seed=0, **cfg):
@@ -820,10 +830,8 @@ def estimate_views(pcs, view_pairs, *, seed=0, **cfg):
     if c.multiview and len(pairs) > 0:
         _average_base(pts, frames, sols, c)
     out = {}
-    for (i, j), (R, t, l1, l2) in sols.items():
-        Ri, ti = _inverse(R, t)
-        out[(i, j)] = _apply(R, t, l1, pts[i]).astype(out_dtype)
-        out[(j, i)] = _apply(Ri, ti, l2, pts[j]).astype(out_dtype)
+    for (i, j), sol in sols.items():
+        out[(i, j)], out[(j, i)] = _both_flows(*sol, pts[i], pts[j], out_dtype)
     return out
 
 
@@ -857,9 +865,7 @@ def _average_base(pts, frames, sols, c):
             continue
         moved = np.linalg.norm(x @ (M[:3, :3] - R[0]).T + M[:3, 3] - t[0], axis=1).mean()
         if moved < c.multiview_gate:
-            R, t = R.copy(), t.copy()
-            R[0], t[0] = M[:3, :3], M[:3, 3]
-            sol[0], sol[1] = R, t
+            sol[0], sol[1] = _with_base(R, t, M[:3, :3], M[:3, 3])
 
 
 # -- flow sources and the dataset driver ---------------------------------------------------------

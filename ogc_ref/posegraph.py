@@ -25,7 +25,7 @@ from collections import deque
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-__all__ = ["average_poses", "compose", "invert", "make_pose", "spanning_poses"]
+__all__ = ["average_poses", "invert", "make_pose", "spanning_poses"]
 
 
 def make_pose(R, t):
@@ -39,14 +39,6 @@ def invert(T):
     """Inverse of a (4, 4) rigid pose."""
     R = T[:3, :3]
     return make_pose(R.T, -R.T @ T[:3, 3])
-
-
-def compose(*Ts):
-    """T_1 @ T_2 @ ... for (4, 4) poses."""
-    out = np.eye(4)
-    for T in Ts:
-        out = out @ T
-    return out
 
 
 def _adjoint(G):

@@ -567,7 +567,7 @@ def train_model(
     if val_pairs is not None:
         va = val_pairs if isinstance(val_pairs, tuple) else stack_pairs(val_pairs, cfg.n_points, cfg.seed + 1)
     net_cfg = net_config(cfg)
-    use_inv = invariance and cfg.objective == "unsup" and cfg.weights[2] > 0
+    inv_from = invariance_epoch(cfg, invariance)
     out_dir = Path(out_dir) if out_dir is not None else None
 
     def fresh(seed):
@@ -592,8 +592,8 @@ def train_model(
         params, opt, rng, st = S["params"], S["opt"], S["rng"], S["st"]
         for epoch in range(st["epoch"] + 1, last + 1):
             t0 = time.perf_counter()
-            aug = use_inv and epoch >= cfg.aug_transform_epoch + 1
-            if use_inv and epoch == cfg.aug_transform_epoch + 1:
+            aug = inv_from is not None and epoch >= inv_from
+            if epoch == inv_from:
                 st["best_val"] = math.inf  # the loss changes with the invariance term (official reset)
             sums, nb, skipped0 = {}, 0, st["skipped"]
             bar = Progress(n_batches, f"{desc}{tag} epoch {epoch}/{cfg.epochs}", enabled=show_progress)
@@ -824,6 +824,14 @@ def refine_flows(
     return {"before": eval_flow(gt, fl), "after": eval_flow(gt, new)}
 
 
+def invariance_epoch(cfg: TrainConfig, invariance: bool = True):
+    """First epoch (1-based) that adds the augmented views and the invariance loss, or None when
+    the run has none: not allowed (`invariance`, rounds before the last), not the unsupervised
+    objective, no weight, or its epoch (aug_transform_epoch + 1) after the last."""
+    used = invariance and cfg.objective == "unsup" and cfg.weights[2] > 0
+    return cfg.aug_transform_epoch + 1 if used and cfg.aug_transform_epoch < cfg.epochs else None
+
+
 def round_config(cfg: ExperimentConfig, r: int) -> tuple[TrainConfig, bool]:
     """(TrainConfig, use invariance) for round r (1-based): rounds before the last skip the invariance
     loss (Section 3.3). Every round trains a fresh network with the same seed (the official scripts
@@ -884,11 +892,10 @@ def run_ogc(
         train_pairs = _flow_pairs(ds, "train", spec, flow_root, sel_tr, view_sel=tr_cfg.view_sels)
         val_pairs = _flow_pairs(ds, "val", spec, flow_root, sel_va, view_sel=tr_cfg.view_sels)
         info = {"round": r, "train_flow": spec, "invariance": inv, "flow": flow_quality(train_pairs)}
-        # the loss is in use only if this round allows it, it has weight, and its epoch comes
-        inv_used = inv and tr_cfg.weights[2] > 0 and tr_cfg.aug_transform_epoch < tr_cfg.epochs
+        inv_from = invariance_epoch(tr_cfg, inv)
         log(
             f"round {r}/{cfg.rounds}: training on flow {spec!r} (EPE3D {info['flow']['EPE3D']:.4f}), "
-            f"invariance {'on from epoch ' + str(tr_cfg.aug_transform_epoch + 1) if inv_used else 'off'}"
+            f"invariance {'off' if inv_from is None else f'on from epoch {inv_from}'}"
         )
         res = train_model(
             train_pairs,

@@ -141,7 +141,7 @@ def test_atomic_write_leaves_no_temp(tmp_path):
 
 def test_blas_threads_limits_every_runtime_even_in_a_fresh_process():
     # threadpool_limits only reaches runtimes loaded before it; train/demo import scipy, numpy's
-    # and scipy's OpenBLAS and scikit-learn's OpenMP later, so blas_threads must load them first
+    # and scipy's OpenBLAS and scikit-learn's OpenMP later, so limit_threads must load them first
     import json
     import os
     import subprocess
@@ -149,9 +149,9 @@ def test_blas_threads_limits_every_runtime_even_in_a_fresh_process():
 
     code = (
         "import json\n"
-        "from ogc_ref.cli.train import blas_threads\n"
+        "from ogc_ref.threads import limit_threads\n"
         "from threadpoolctl import threadpool_info\n"
-        "with blas_threads():\n"
+        "with limit_threads():\n"
         "    import ogc_ref.train, ogc_ref.baselines\n"
         "    print(json.dumps([[i['internal_api'], i['num_threads']] for i in threadpool_info()]))\n"
     )

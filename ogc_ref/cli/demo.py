@@ -15,7 +15,6 @@ from pathlib import Path
 from .train import (
     add_config_args,
     add_data_args,
-    blas_threads,
     log,
     prepare_flow,
     start_run,
@@ -64,7 +63,9 @@ def _pct(m):
 
 
 def run(args) -> int:
-    with blas_threads():
+    from ogc_ref.threads import limit_threads
+
+    with limit_threads():  # one BLAS/OpenMP thread (env OGC_REF_BLAS_THREADS); threads.py says why
         return _run(args)
 
 

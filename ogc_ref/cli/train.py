@@ -140,14 +140,6 @@ def open_data(args):
     return open_dataset(resolve_data(args.data), allow_pickle=args.allow_pickle)
 
 
-def blas_threads():
-    """Limit BLAS/OpenMP threads for the training-side commands (env OGC_REF_BLAS_THREADS, default
-    1): `ogc_ref.threads.limit_threads` says why."""
-    from ogc_ref.threads import limit_threads
-
-    return limit_threads()
-
-
 def start_run(args):
     """The common start of `train` and `demo`: config, output folder (with config.json), data, ids.
 
@@ -261,7 +253,9 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    with blas_threads():
+    from ogc_ref.threads import limit_threads
+
+    with limit_threads():  # one BLAS/OpenMP thread (env OGC_REF_BLAS_THREADS); threads.py says why
         return _run(args)
 
 

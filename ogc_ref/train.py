@@ -546,6 +546,8 @@ def train_model(
     show_progress: bool = True,
     log=None,
     on_epoch=None,
+    jobs: int = 1,
+    _probe_seed=None,
 ) -> TrainResult:
     """Train the segmentation network (official Trainer.train); checkpoints in `out_dir` if given.
 
@@ -557,6 +559,7 @@ def train_model(
     cfg.restarts > 1 (needs val_pairs): probe seeds cfg.seed, cfg.seed + 1, ... for
     cfg.restart_epochs epochs each and continue the one of lowest validation loss; its history
     includes its probe epochs, and `TrainResult.restarts` lists every probed seed's loss.
+    jobs > 1: the probed seeds train in that many worker processes (the same result as jobs=1).
     """
     from . import segnet
 
@@ -662,13 +665,16 @@ def train_model(
         best = load_checkpoint(out_dir / "best.npz")[0] if (out_dir / "best.npz").exists() else params
         S = {"params": params, "opt": opt, "rng": rng, "st": st, "best": best}
         log(f"{desc}: resumed after epoch {st['epoch']}")
+    elif _probe_seed is not None:  # one candidate of a parallel probe (_probe_candidate)
+        return run_epochs(fresh(_probe_seed), min(cfg.restart_epochs, cfg.epochs), False)
     elif cfg.restarts > 1 and va is not None:
         # every candidate is deterministic, so an interrupted probe is simply run again on resume
         probe = min(cfg.restart_epochs, cfg.epochs)
-        tried = []
-        for k in range(cfg.restarts):
-            c = run_epochs(fresh(cfg.seed + k), probe, False, tag=f" seed {cfg.seed + k}")
-            tried.append(c)
+        seeds = [cfg.seed + k for k in range(cfg.restarts)]
+        if jobs > 1:
+            tried = _probe_in_workers(seeds, tr, va, cfg, invariance, jobs, desc, show_progress, log)
+        else:
+            tried = [run_epochs(fresh(s), probe, False, tag=f" seed {s}") for s in seeds]
         S = min(tried, key=lambda c: c["st"]["best_val"])
         S["st"]["restarts"] = [{"seed": c["st"]["seed"], "val_loss": c["st"]["best_val"]} for c in tried]
         log(f"{desc}: seed {S['st']['seed']} has the lowest validation loss after {probe} epochs: "
@@ -690,6 +696,31 @@ def train_model(
         n_points=cfg.n_points,
         restarts=st.get("restarts", []),
     )
+
+
+def _probe_candidate(job):
+    """One seed of a restart probe, in a worker process: its whole training state after the probe."""
+    tr, va, cfg, invariance, seed = job
+    return train_model(tr, va, cfg, invariance=invariance, show_progress=False, _probe_seed=seed)
+
+
+def _probe_in_workers(seeds, tr, va, cfg, invariance, jobs, desc, show_progress, log):
+    """The probed seeds' states, trained in `jobs` spawned processes with one BLAS thread each."""
+    import multiprocessing
+
+    from .threads import limit_threads
+
+    n = min(jobs, len(seeds))
+    bar = Progress(len(seeds), f"{desc} probe: {len(seeds)} seeds in {n} processes", enabled=show_progress)
+    out = []
+    with multiprocessing.get_context("spawn").Pool(n, initializer=limit_threads) as pool:
+        for c in pool.imap(_probe_candidate, [(tr, va, cfg, invariance, s) for s in seeds]):
+            out.append(c)
+            bar.update(1)
+            log(f"{desc} seed {c['st']['seed']}: best validation loss {c['st']['best_val']:.4f} "
+                f"in {c['st']['epoch']} epochs")
+    bar.close()
+    return out
 
 
 # ------------------------------------------------------------------------------------------ inference
@@ -872,6 +903,7 @@ def run_ogc(
     log=None,
     test_frames=None,
     icp_splits=("train", "val", "test"),
+    jobs=1,
 ):
     """Algorithm 1: R rounds of training, object-aware ICP refining every split's flow between rounds.
 
@@ -880,7 +912,8 @@ def run_ogc(
     written to `flow_root` (never into the dataset unless flow_root is the dataset's).
     Checkpoints in out_dir/R{r}/. Returns a list of per-round dicts: flow (quality of the training
     flow), icp ({split: {before, after}}), history, seconds, best (checkpoint path), OGC (test metrics
-    if test_frames is given), and the final TrainResult under "result".
+    if test_frames is given), and the final TrainResult under "result". jobs > 1: the seeds of
+    `restarts` train in that many processes (same result).
     """
     log = log or (lambda *a: None)
     out_dir = Path(out_dir)
@@ -907,6 +940,7 @@ def run_ogc(
             desc=f"R{r}",
             show_progress=show_progress,
             log=log,
+            jobs=jobs,
         )
         info.update(history=res.history, best=str(res.best_path), skipped_steps=res.skipped_steps)
         info["train_seconds"] = time.perf_counter() - t0

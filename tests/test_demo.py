@@ -72,6 +72,21 @@ def test_demo_miniature_schema_and_determinism(tmp_path):
     assert rb["rounds"] == r["rounds"]  # same seed, same numbers
 
 
+def test_demo_second_process_gives_the_same_results(tmp_path, capsys):
+    """--jobs 2 runs OGC_sup and the baselines beside the OGC rounds; --jobs 1 after them."""
+    runs = {}
+    for jobs in ("1", "2"):
+        assert main(["demo", "--out", str(tmp_path / jobs), *MINI, "--jobs", jobs]) == 0
+        runs[jobs] = json.loads((tmp_path / jobs / "results.json").read_text())
+    assert runs["2"]["jobs"] == 2 and "second process" in (tmp_path / "2" / "results.md").read_text()
+    assert "second process" not in (tmp_path / "1" / "results.md").read_text()
+    a, b = _strip_times(runs["1"]), _strip_times(runs["2"])
+    a.pop("jobs"), b.pop("jobs")
+    assert a == b
+    assert main(["demo", "--out", str(tmp_path / "0"), *MINI, "--jobs", "0"]) == 2
+    assert "--jobs must be >= 1" in capsys.readouterr().err and not (tmp_path / "0").exists()
+
+
 def test_demo_help_mentions_defaults(capsys):
     with pytest.raises(SystemExit):
         main(["demo", "--help"])

@@ -142,6 +142,22 @@ def test_restarts_continue_the_seed_of_lowest_validation_loss(data, tmp_path):
     assert lone.restarts == [] and all(np.array_equal(lone.params[k], ref.params[k]) for k in ref.params)
 
 
+def test_restart_probe_in_worker_processes_is_the_same(data, tmp_path):
+    tr, va = data
+    cfg = _cfg(epochs=2, seed=7, restarts=3, restart_epochs=1)
+    one = T.train_model(tr, va, cfg, out_dir=tmp_path / "1", show_progress=False)
+    two = T.train_model(tr, va, cfg, out_dir=tmp_path / "2", show_progress=False, jobs=2)
+    assert two.restarts == one.restarts and two.history[0]["val_loss"] == one.history[0]["val_loss"]
+    for k in one.params:
+        np.testing.assert_array_equal(two.params[k], one.params[k])
+    # the same checkpoint state (so --resume works alike), timings aside
+    st1, st2 = (T.load_checkpoint(tmp_path / j / "current.npz")[3] for j in ("1", "2"))
+    for st in (st1, st2):
+        for rec in st["history"]:
+            rec.pop("seconds")
+    assert st1 == st2
+
+
 def test_non_finite_step_is_skipped(data, monkeypatch):
     tr, va = data
     orig = T._objective

@@ -15,6 +15,8 @@ from pathlib import Path
 from .train import (
     add_config_args,
     add_data_args,
+    add_jobs_arg,
+    jobs_from,
     log,
     prepare_flow,
     start_run,
@@ -52,6 +54,11 @@ def add_parser(sub):
     p.add_argument("--no-baselines", action="store_true", help="skip the classical baselines")
     p.add_argument("--no-sup", action="store_true", help="skip OGC_sup")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_jobs_arg(
+        p, "processes (default: 2 on a machine with 2 or more cores): OGC_sup and the baselines run "
+        "in a second process beside the OGC rounds, and the seeds probed by train.restarts train in "
+        "N processes (the same results with any N, less wall time)",
+    )
     add_data_args(p)
     add_config_args(p)
     p.set_defaults(func=run)
@@ -73,6 +80,7 @@ def _run(args) -> int:
     from ogc_ref import train as T
 
     t_all = time.perf_counter()
+    jobs = jobs_from(args)
     started = start_run(args)
     if started is None:
         return 0
@@ -100,20 +108,39 @@ def _run(args) -> int:
     test = ds.frames("test", **T.subset(ds, "test", args.max_objects, ids))
     test = [dict(f) for f in test]
 
+    # 3-4 (OGC_sup, baselines) need nothing from the OGC rounds: with a second core they run beside
+    side = None
+    if jobs > 1 and not (args.no_sup and args.no_baselines):
+        import multiprocessing
+
+        from ogc_ref.threads import limit_threads
+
+        pool = multiprocessing.get_context("spawn").Pool(1, initializer=limit_threads)
+        side = pool.apply_async(_sup_and_baselines, ((args, cfg, out, spec, flow_root, ids, test, False),))
+        pool.close()
+        log("OGC_sup and the baselines run in a second process (--jobs 1: one after the other)")
+
     # 2. OGC: R rounds of training + object-aware ICP
-    rounds = T.run_ogc(
-        ds,
-        cfg,
-        out / "ogc",
-        flow=spec,
-        flow_root=flow_root,
-        max_objects=args.max_objects,
-        ids=ids,
-        resume=args.resume,
-        show_progress=show,
-        log=log,
-        test_frames=test,
-    )
+    try:
+        rounds = T.run_ogc(
+            ds,
+            cfg,
+            out / "ogc",
+            flow=spec,
+            flow_root=flow_root,
+            max_objects=args.max_objects,
+            ids=ids,
+            resume=args.resume,
+            show_progress=show,
+            log=log,
+            test_frames=test,
+            jobs=jobs,
+        )
+        side_out = side.get() if side is not None else None
+    finally:
+        if side is not None:
+            pool.terminate()  # a no-op after get(); stops the second process when OGC failed
+            pool.join()
     res = rounds[-1].pop("result")
     for r in rounds:
         stages[f"ogc_round{r['round']}"] = r["train_seconds"]
@@ -121,41 +148,11 @@ def _run(args) -> int:
             stages[f"icp_round{r['round']}"] = r["icp_seconds"]
     methods = {"OGC": rounds[-1]["OGC"]}
 
-    # 3. OGC_sup: the same network on ground-truth masks
-    if not args.no_sup:
-        t0 = time.perf_counter()
-        sup = T.train_sup(
-            ds, cfg, out / "ogc_sup", max_objects=args.max_objects, ids=ids, resume=args.resume,
-            show_progress=show, log=log,
-        )
-        methods["OGC_sup"] = T.evaluate_model(
-            sup.params, sup.net_cfg, test, cfg.sup.val_batch_size, sup.n_points
-        )
-        stages["ogc_sup"] = time.perf_counter() - t0
-        sup_hist = sup.history
-    else:
-        sup, sup_hist = None, []
-
-    # 4. classical baselines on the same test frames (parameters chosen on val)
-    base = {}
-    if not args.no_baselines:
-        from .baselines import run_baselines
-
-        t0 = time.perf_counter()
-        base = run_baselines(
-            ds,
-            spec,
-            flow_root,
-            max_objects=args.max_objects,
-            ids=ids,
-            show_progress=show,
-            candidates=cfg.baseline_candidates,
-            fixed=cfg.baseline_kwargs,
-            val_max_frames=cfg.baseline_val_frames or None,
-        )
-        for name, b in base.items():
-            methods[name] = b["test"]
-        stages["baselines"] = time.perf_counter() - t0
+    if side_out is None:
+        side_out = _sup_and_baselines((args, cfg, out, spec, flow_root, ids, test, show))
+    methods.update(side_out["methods"])
+    stages.update(side_out["stages"])
+    sup, sup_hist, base = side_out["sup"], side_out["sup_hist"], side_out["base"]
 
     # 5. report
     t0 = time.perf_counter()
@@ -163,6 +160,7 @@ def _run(args) -> int:
         "dataset": str(args.data),
         "split": "test",
         "n_test_frames": len(test),
+        "jobs": jobs,
         "train_flow": spec if cfg.flow != "estimated" else "estimated",
         "methods": {k: methods[k] for k in ORDER if k in methods},
         "flow": flow_metrics,
@@ -195,6 +193,56 @@ def _run(args) -> int:
     (out / "results.md").write_text(results_markdown(results))
     print((out / "results.md").read_text())
     return 0
+
+
+def _sup_and_baselines(job):
+    """Stages 3-4 of the demo: OGC_sup and the classical baselines on the test frames.
+
+    Module level, so that a worker process can run it beside the OGC rounds. job: (args, cfg, out,
+    flow spec, flow_root, ids, test frames, show_progress). Returns {"methods", "stages", "sup",
+    "sup_hist", "base"}: test metrics by method name, seconds by stage, the OGC_sup TrainResult
+    (None with --no-sup), its history and the baselines' results (run_baselines)."""
+    from ogc_ref import train as T
+
+    from .train import open_data
+
+    args, cfg, out, spec, flow_root, ids, test, show = job
+    ds = open_data(args)
+    methods, stages, sup, sup_hist, base = {}, {}, None, [], {}
+    # 3. OGC_sup: the same network on ground-truth masks
+    if not args.no_sup:
+        t0 = time.perf_counter()
+        sup = T.train_sup(
+            ds, cfg, out / "ogc_sup", max_objects=args.max_objects, ids=ids, resume=args.resume,
+            show_progress=show, log=log,
+        )
+        methods["OGC_sup"] = T.evaluate_model(
+            sup.params, sup.net_cfg, test, cfg.sup.val_batch_size, sup.n_points
+        )
+        stages["ogc_sup"] = time.perf_counter() - t0
+        sup_hist = sup.history
+        log(f"OGC_sup: test F1 {methods['OGC_sup']['F1']:.1f} ({stages['ogc_sup']:.0f} s)")
+    # 4. classical baselines on the same test frames (parameters chosen on val)
+    if not args.no_baselines:
+        from .baselines import run_baselines
+
+        t0 = time.perf_counter()
+        base = run_baselines(
+            ds,
+            spec,
+            flow_root,
+            max_objects=args.max_objects,
+            ids=ids,
+            show_progress=show,
+            candidates=cfg.baseline_candidates,
+            fixed=cfg.baseline_kwargs,
+            val_max_frames=cfg.baseline_val_frames or None,
+        )
+        for name, b in base.items():
+            methods[name] = b["test"]
+        stages["baselines"] = time.perf_counter() - t0
+        log(f"baselines: {stages['baselines']:.0f} s")
+    return {"methods": methods, "stages": stages, "sup": sup, "sup_hist": sup_hist, "base": base}
 
 
 def _pct_flow(m):
@@ -269,6 +317,11 @@ def results_markdown(r) -> str:
         "",
         "## Time per stage (seconds, this machine)",
         "",
+        *(
+            ["OGC_sup and the baselines ran in a second process beside the OGC rounds.", ""]
+            if r.get("jobs", 1) > 1 and ("ogc_sup" in r["stage_seconds"] or "baselines" in r["stage_seconds"])
+            else []
+        ),
         "| " + " | ".join(r["stage_seconds"]) + " | total |",
         "|---" * (len(r["stage_seconds"]) + 1) + "|",
         "| " + " | ".join(f"{v:.1f}" for v in r["stage_seconds"].values()) + f" | {r['seconds']:.1f} |",

@@ -246,10 +246,24 @@ def add_parser(sub):
     )
     p.add_argument("--no-test", action="store_true", help="skip the test-split evaluation after each round")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_jobs_arg(p, "processes for the seeds probed by train.restarts (default: 2 on a machine with 2 "
+                 "or more cores; the same result with any number)")
     add_data_args(p)
     add_config_args(p)
     p.set_defaults(func=run)
     return p
+
+
+def add_jobs_arg(p: argparse.ArgumentParser, help: str) -> None:
+    p.add_argument("--jobs", type=int, default=None, metavar="N", help=help)
+
+
+def jobs_from(args) -> int:
+    """--jobs, default min(2, cores): one BLAS thread per process (threads.py), so 2 fill 2 cores."""
+    jobs = args.jobs if args.jobs is not None else min(2, os.cpu_count() or 1)
+    if jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {jobs}")
+    return jobs
 
 
 def run(args) -> int:
@@ -264,6 +278,7 @@ def _run(args) -> int:
 
     from ogc_ref import train as T
 
+    jobs = jobs_from(args)
     started = start_run(args)
     if started is None:
         return 0
@@ -301,6 +316,7 @@ def _run(args) -> int:
             show_progress=show,
             log=log,
             test_frames=test,
+            jobs=jobs,
         )
         for r in rounds:
             r.pop("result", None)

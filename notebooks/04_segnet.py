@@ -87,6 +87,7 @@ print("rows sum to 1:", np.allclose(mask.sum(-1), 1, atol=1e-5))
 # %%
 tr_cfg = dataclasses.replace(
     train.preset("tiny").train, epochs=EPOCHS, batch_size=4, lr=3e-3, n_points=128, start_steps=[0, 24, 0],
+    weights=[10.0, 0.1, 0.1], knn_radius=0.1, ball_q_radius=0.2,  # the official smoothness loss
 )
 pairs = list(ds.pairs("train", flow="gt", max_objects=N_OBJECTS))
 frames = [{"pc": p["pc1"], "segm": p["segm1"]} for p in pairs]

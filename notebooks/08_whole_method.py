@@ -91,12 +91,16 @@ print("training flow:", spec)
 # %% [markdown]
 # ## Stages 1 and 2, for R rounds
 #
-# The `tiny` preset (the `lite` network on 128-point subsamples, batches of 4, the official
-# loss weights and schedule shape, lr 1e-3), `EPOCHS` epochs per round, object-aware ICP with 20
-# iterations after round 1. The invariance loss is implemented (and verified below), but
-# switched off here (`INVARIANCE_EPOCHS = 0`) as in the `tiny` preset: at this budget, adding it
-# for the last 2 of 6 epochs lowered test F1 from 45.6 to 38.6 (measured, `ogc_ref.train`); the
-# paper, too, trains without it first (Appendix A.4). Note also that an all-in-one-slot mask has
+# The `tiny` preset's network and data (the `lite` network on 128-point subsamples, batches of
+# 4, the schedule shape) with the official loss weights and smoothness radii and lr 1e-3,
+# `EPOCHS` epochs per round, object-aware ICP with 20 iterations after round 1. The invariance
+# loss is implemented (and verified below), but switched off here (`INVARIANCE_EPOCHS = 0`): in
+# rounds this short, adding it for the last 2 of 6 epochs lowered test F1 from 45.6 to 38.6
+# (measured, `ogc_ref.train`); the paper, too, trains without it first (Appendix A.4).
+# `ogc-ref demo` trains longer and differs in three measured ways (`ogc_ref.train._tiny`,
+# docs/train.md): smoothness radii twice the official ones (they are meant for 512 points; at
+# 128 the same neighbours are twice as far) with weight 0.03, the invariance loss in the last
+# round from epoch 11, and 3 seeds probed per round. Note also that an all-in-one-slot mask has
 # zero smoothness *and* zero invariance loss: only the dynamic loss argues against it.
 
 # %%
@@ -105,7 +109,8 @@ cfg.rounds = ROUNDS
 # one seed per round: the preset's restarts (3 seeds probed, the lowest validation loss kept; not
 # part of the paper) would triple the cost of these short rounds
 cfg.train = dataclasses.replace(cfg.train, epochs=EPOCHS, aug_transform_epoch=EPOCHS - INVARIANCE_EPOCHS,
-                                start_steps=[0, SMOOTH_START, 0], lr=LR, restarts=1)
+                                start_steps=[0, SMOOTH_START, 0], lr=LR, restarts=1,
+                                weights=[10.0, 0.1, 0.1], knn_radius=0.1, ball_q_radius=0.2)
 test_frames = list(ds.frames("test", max_objects=MAX_OBJECTS))
 rounds = train.run_ogc(ds, cfg, work / "runs", flow=spec, flow_root=flow_root, max_objects=MAX_OBJECTS,
                        test_frames=test_frames, show_progress=False, log=print,

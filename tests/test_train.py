@@ -229,3 +229,17 @@ def test_estimated_flow_written_by_the_flow_command_is_reused(ds, tmp_path):
     assert not (tmp_path / f"{cfg.flow_name}.json").exists()
     pair = ds.pairs("train", flow=spec, flow_root=root, max_objects=1)[0]
     assert not pair["flow1"].any()
+
+
+def test_prepare_flow_uses_the_jobs_it_is_given(ds, tmp_path, monkeypatch):
+    import os
+
+    from ogc_ref import flow as F
+    from ogc_ref.cli.train import prepare_flow
+
+    seen = []
+    monkeypatch.setattr(F, "estimate_dataset", lambda *a, jobs, **k: seen.append(jobs) or {})
+    cfg = T.preset("tiny")
+    prepare_flow(ds, cfg, tmp_path / "a", max_objects=1, show_progress=False, splits=("val",), jobs=1)
+    prepare_flow(ds, cfg, tmp_path / "b", max_objects=1, show_progress=False, splits=("val",))
+    assert seen == [1, min(4, os.cpu_count() or 1)]

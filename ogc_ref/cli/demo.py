@@ -56,8 +56,9 @@ def add_parser(sub):
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     add_jobs_arg(
         p, "processes (default: 2 on a machine with 2 or more cores): OGC_sup and the baselines run "
-        "in a second process beside the OGC rounds, and the seeds probed by train.restarts train in "
-        "N processes (the same results with any N, less wall time)",
+        "in a second process beside the OGC rounds, the seeds probed by train.restarts train in N "
+        "processes, and so do the flow estimates (default there: up to 4); the same results with any "
+        "N, less wall time",
     )
     add_data_args(p)
     add_config_args(p)
@@ -92,7 +93,7 @@ def _run(args) -> int:
     # 1. scene flow, estimated without labels (Algorithm 1, stage 0)
     t0 = time.perf_counter()
     spec, flow_root, _, _ = prepare_flow(
-        ds, cfg, flow_root, max_objects=args.max_objects, ids=ids, show_progress=show
+        ds, cfg, flow_root, max_objects=args.max_objects, ids=ids, show_progress=show, jobs=args.jobs
     )
     sel_tr = T.subset(ds, "train", args.max_objects, ids)
     pairs_flow = T._flow_pairs(ds, "train", spec, flow_root, sel_tr, view_sel=cfg.train.view_sels)

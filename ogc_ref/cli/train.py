@@ -162,11 +162,13 @@ def log(msg):
 
 
 def prepare_flow(
-    ds, cfg, flow_root, *, max_objects=None, ids=None, show_progress=True, splits=None, flow_cfg=None
+    ds, cfg, flow_root, *, max_objects=None, ids=None, show_progress=True, splits=None, flow_cfg=None,
+    jobs=None,
 ):
     """The round-1 training flow spec. `estimated` -> the scene-flow estimator's predictions, named
     cfg.flow_name, reused from flow_root or the dataset's own flow_preds/ if present (or the set
-    `ogc-ref flow --out estimated` wrote into flow_root), otherwise estimated now into flow_root.
+    `ogc-ref flow --out estimated` wrote into flow_root), otherwise estimated now into flow_root
+    by `jobs` worker processes (default: up to 4, one per core).
     Returns (spec, flow_root, metrics per split or None, seconds)."""
     import time
 
@@ -211,10 +213,9 @@ def prepare_flow(
             continue
         log(f"flow: estimating scene flow for the {split} split (no labels used)")
         # objects in parallel: the flows do not depend on the number of workers
-        jobs = min(4, os.cpu_count() or 1)
         metrics[split] = F.estimate_dataset(
             ds, split, name, flow_root=flow_root, progress=show_progress, max_objects=max_objects,
-            jobs=jobs, **flow_cfg
+            jobs=jobs or min(4, os.cpu_count() or 1), **flow_cfg
         )
     return name, Path(flow_root), metrics, time.perf_counter() - t0
 
@@ -247,7 +248,8 @@ def add_parser(sub):
     p.add_argument("--no-test", action="store_true", help="skip the test-split evaluation after each round")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     add_jobs_arg(p, "processes for the seeds probed by train.restarts (default: 2 on a machine with 2 "
-                 "or more cores; the same result with any number)")
+                 "or more cores) and for the flow estimation (default: up to 4); the same result "
+                 "with any number")
     add_data_args(p)
     add_config_args(p)
     p.set_defaults(func=run)
@@ -302,7 +304,7 @@ def _run(args) -> int:
     else:
         flow_root = Path(args.flow_root) if args.flow_root else out / "flow_preds"
         spec, flow_root, fm, _ = prepare_flow(
-            ds, cfg, flow_root, max_objects=args.max_objects, ids=ids, show_progress=show
+            ds, cfg, flow_root, max_objects=args.max_objects, ids=ids, show_progress=show, jobs=args.jobs
         )
         rounds = T.run_ogc(
             ds,

@@ -168,9 +168,9 @@ def _tiny() -> ExperimentConfig:
 
     The invariance loss joins in the last round from epoch 11 (as in the paper, after training
     without it; not in earlier rounds). With the official smoothness it had lowered test F1 (45.6
-    -> 38.6 over the last 2 of 6 epochs); with the settings above round 2 went from 56.2-57.5
-    without it to 59.0 / 60.3 / 54.5 with it for three of four seeds, while the fourth broke in
-    its first invariance epoch (validation loss 0.046 -> 0.085, F1 55 -> 38).
+    -> 38.6 over the last 2 of 6 epochs); with the settings above round 2 scored 59.0 / 60.3 /
+    54.5 with it for three of four seeds (56.2-57.5 without; round 1: 56.6), while the fourth broke
+    in its first invariance epoch (validation loss 0.046 -> 0.085, F1 55 -> 38).
     At this scale the seed decides much of the result. So OGC probes 3 seeds for 11 epochs (one
     past the invariance onset, which catches a seed it breaks) and continues the one of lowest
     validation loss (restarts; docs/train.md); `--set train.restarts=1` turns that off.

@@ -975,12 +975,9 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
     gts, ests, secs = [], [], 0.0
     pool = None
     if jobs > 1 and n_items > 1:
-        import multiprocessing
+        from ogc_ref.threads import worker_pool
 
-        from ogc_ref.threads import limit_threads
-
-        # one BLAS thread per worker: the workers already fill the cores
-        pool = multiprocessing.get_context("spawn").Pool(min(jobs, n_items), initializer=limit_threads)
+        pool = worker_pool(min(jobs, n_items))
     try:
         results = pool.imap(_item_flows, tasks) if pool else map(_item_flows, tasks)
         for (item_name, gt), (est, sec) in zip(truth, results):

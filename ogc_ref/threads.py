@@ -1,4 +1,4 @@
-"""One thread per BLAS/OpenMP runtime in this process (training, the demo, flow workers).
+"""One thread per BLAS/OpenMP runtime in this process, and worker pools whose processes do the same.
 
 Measured on the 2-core machine: the network's many small and very tall matmuls do not
 parallelise (a lite-network step costs 0.66 s CPU with one OpenBLAS thread, 1.48 s with two), and
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["limit_threads"]
+__all__ = ["limit_threads", "worker_pool"]
 
 
 def limit_threads(n=None):
@@ -30,3 +30,11 @@ def limit_threads(n=None):
     if n < 1:
         raise ValueError(f"threads must be >= 1, got {n}")
     return threadpool_limits(n)
+
+
+def worker_pool(n):
+    """A pool of n spawned worker processes, each limited to one BLAS/OpenMP thread (the workers
+    already fill the cores). Spawned, not forked: a fork would copy this process's thread pools."""
+    import multiprocessing
+
+    return multiprocessing.get_context("spawn").Pool(n, initializer=limit_threads)

@@ -719,15 +719,13 @@ def _probe_candidate(job):
 
 
 def _probe_in_workers(seeds, tr, va, cfg, invariance, jobs, desc, show_progress, log):
-    """The probed seeds' states, trained in `jobs` spawned processes with one BLAS thread each."""
-    import multiprocessing
-
-    from .threads import limit_threads
+    """The probed seeds' states, trained in `jobs` worker processes (threads.worker_pool)."""
+    from .threads import worker_pool
 
     n = min(jobs, len(seeds))
     bar = Progress(len(seeds), f"{desc} probe: {len(seeds)} seeds in {n} processes", enabled=show_progress)
     out = []
-    with multiprocessing.get_context("spawn").Pool(n, initializer=limit_threads) as pool:
+    with worker_pool(n) as pool:
         for c in pool.imap(_probe_candidate, [(tr, va, cfg, invariance, s) for s in seeds]):
             out.append(c)
             bar.update(1)

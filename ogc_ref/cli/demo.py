@@ -112,11 +112,9 @@ def _run(args) -> int:
     # 3-4 (OGC_sup, baselines) need nothing from the OGC rounds: with a second core they run beside
     side = None
     if jobs > 1 and not (args.no_sup and args.no_baselines):
-        import multiprocessing
+        from ogc_ref.threads import worker_pool
 
-        from ogc_ref.threads import limit_threads
-
-        pool = multiprocessing.get_context("spawn").Pool(1, initializer=limit_threads)
+        pool = worker_pool(1)
         side = pool.apply_async(_sup_and_baselines, ((args, cfg, out, spec, flow_root, ids, test, False),))
         pool.close()
         log("OGC_sup and the baselines run in a second process (--jobs 1: one after the other)")
@@ -150,10 +148,11 @@ def _run(args) -> int:
     methods = {"OGC": rounds[-1]["OGC"]}
 
     if side_out is None:
-        side_out = _sup_and_baselines((args, cfg, out, spec, flow_root, ids, test, show))
+        side_out = _sup_and_baselines((args, cfg, out, spec, flow_root, ids, test, show), ds)
     methods.update(side_out["methods"])
     stages.update(side_out["stages"])
-    sup, sup_hist, base = side_out["sup"], side_out["sup_hist"], side_out["base"]
+    sup, base = side_out["sup"], side_out["base"]
+    sup_hist = sup.history if sup is not None else []
 
     # 5. report
     t0 = time.perf_counter()
@@ -196,20 +195,20 @@ def _run(args) -> int:
     return 0
 
 
-def _sup_and_baselines(job):
+def _sup_and_baselines(job, ds=None):
     """Stages 3-4 of the demo: OGC_sup and the classical baselines on the test frames.
 
     Module level, so that a worker process can run it beside the OGC rounds. job: (args, cfg, out,
-    flow spec, flow_root, ids, test frames, show_progress). Returns {"methods", "stages", "sup",
-    "sup_hist", "base"}: test metrics by method name, seconds by stage, the OGC_sup TrainResult
-    (None with --no-sup), its history and the baselines' results (run_baselines)."""
+    flow spec, flow_root, ids, test frames, show_progress); ds: the open dataset (a worker opens
+    its own). Returns {"methods", "stages", "sup", "base"}: test metrics by method name, seconds by
+    stage, the OGC_sup TrainResult (None with --no-sup) and the baselines' results (run_baselines)."""
     from ogc_ref import train as T
 
     from .train import open_data
 
     args, cfg, out, spec, flow_root, ids, test, show = job
-    ds = open_data(args)
-    methods, stages, sup, sup_hist, base = {}, {}, None, [], {}
+    ds = ds if ds is not None else open_data(args)
+    methods, stages, sup, base = {}, {}, None, {}
     # 3. OGC_sup: the same network on ground-truth masks
     if not args.no_sup:
         t0 = time.perf_counter()
@@ -221,7 +220,6 @@ def _sup_and_baselines(job):
             sup.params, sup.net_cfg, test, cfg.sup.val_batch_size, sup.n_points
         )
         stages["ogc_sup"] = time.perf_counter() - t0
-        sup_hist = sup.history
         log(f"OGC_sup: test F1 {methods['OGC_sup']['F1']:.1f} ({stages['ogc_sup']:.0f} s)")
     # 4. classical baselines on the same test frames (parameters chosen on val)
     if not args.no_baselines:
@@ -243,7 +241,7 @@ def _sup_and_baselines(job):
             methods[name] = b["test"]
         stages["baselines"] = time.perf_counter() - t0
         log(f"baselines: {stages['baselines']:.0f} s")
-    return {"methods": methods, "stages": stages, "sup": sup, "sup_hist": sup_hist, "base": base}
+    return {"methods": methods, "stages": stages, "sup": sup, "base": base}
 
 
 def _pct_flow(m):

@@ -224,6 +224,28 @@ def test_flow_command_writes_layout_and_metrics(tmp_path, capsys):
     assert main(["flow", "--data", str(tmp_path / "missing"), "--out", "x"]) == 2
 
 
+def test_flow_command_jobs_default_is_one_per_core_up_to_4(tmp_path, monkeypatch, capsys):
+    import os
+
+    from ogc_ref.cli import main
+
+    seen = []
+
+    def fake(*a, jobs, **k):
+        seen.append(jobs)
+        zero = {"EPE3D": 0.0, "AccS": 0.0, "AccR": 0.0, "Outlier": 0.0}
+        return {"estimated": zero, "zero": zero, "seconds_per_pair": 0.0, "n_pairs": 0, "path": "x"}
+
+    monkeypatch.setattr(flow, "estimate_dataset", fake)
+    args = ["flow", "--data", "sapien_tiny", "--split", "val", "--out", "j", "--flow-root", str(tmp_path),
+            "--quiet"]
+    assert main(args) == 0 and main(args + ["--jobs", "3"]) == 0
+    assert seen == [min(4, os.cpu_count() or 1), 3]  # the same default as train/demo (prepare_flow)
+    assert main(args + ["--jobs", "0"]) == 2 and seen == [min(4, os.cpu_count() or 1), 3]
+    assert "--jobs must be >= 1" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())
+
+
 def test_estimate_pair_gives_both_directions_of_one_solution():
     rng = np.random.default_rng(4)
     size = (0.5, 0.35, 0.25)

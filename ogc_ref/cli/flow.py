@@ -9,7 +9,17 @@ the zero flow, and the seconds per pair. The progress bar (with ETA) is `ogc_ref
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
+
+
+def flow_jobs(jobs=None) -> int:
+    """Worker processes for estimating flows: `jobs`, or by default one per core, at most 4 (the
+    flows do not depend on it; `ogc-ref flow`, `train` and `demo` share this default)."""
+    jobs = jobs if jobs is not None else min(4, os.cpu_count() or 1)
+    if jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {jobs}")
+    return jobs
 
 
 def add_parser(subparsers):
@@ -23,8 +33,9 @@ def add_parser(subparsers):
     p.add_argument("--max-objects", type=int, default=None, help="only the first N objects")
     p.add_argument("--preset", default="default", help="FlowConfig preset (see ogc_ref.flow.PRESETS)")
     p.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bar")
-    p.add_argument("--jobs", type=int, default=1,
-                   help="worker processes, one object each at a time (the flows do not depend on it)")
+    p.add_argument("--jobs", type=int, default=None, metavar="N",
+                   help="worker processes, one object each at a time (default: one per core, at most 4; "
+                   "the flows do not depend on it)")
     p.set_defaults(func=run)
     return p
 
@@ -40,7 +51,7 @@ def run(args) -> int:
     ds = open_dataset(args.data, allow_pickle=args.allow_pickle, flow_root=args.flow_root)
     res = flow.estimate_dataset(
         ds, args.split, args.out, flow_root=args.flow_root, progress=not args.quiet,
-        max_objects=args.max_objects, preset=args.preset, jobs=args.jobs,
+        max_objects=args.max_objects, preset=args.preset, jobs=flow_jobs(args.jobs),
     )
     out = {"estimated": _pct(res["estimated"]), "zero": _pct(res["zero"])}
     out["seconds_per_pair"] = res["seconds_per_pair"]

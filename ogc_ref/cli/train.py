@@ -173,6 +173,7 @@ def prepare_flow(
     import time
 
     from ogc_ref import train as T
+    from ogc_ref.cli.flow import flow_jobs
 
     if cfg.flow != "estimated":
         return cfg.flow, flow_root, None, 0.0
@@ -215,7 +216,7 @@ def prepare_flow(
         # objects in parallel: the flows do not depend on the number of workers
         metrics[split] = F.estimate_dataset(
             ds, split, name, flow_root=flow_root, progress=show_progress, max_objects=max_objects,
-            jobs=jobs or min(4, os.cpu_count() or 1), **flow_cfg
+            jobs=flow_jobs(jobs), **flow_cfg
         )
     return name, Path(flow_root), metrics, time.perf_counter() - t0
 

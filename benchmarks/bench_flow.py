@@ -4,7 +4,10 @@
 
 Prints one row per preset (and the zero flow): EPE3D, AccS %, AccR %, Outlier % (official
 definitions, threshold 0.01) pooled over the forward pairs [[0,1],[1,2],[2,3]] of each object,
-and seconds per pair. Run it alone on the machine for honest timings (2 cores).
+the moving parts the estimator separates (`parts %`: ground-truth segments other than the largest
+one of the frame that one of the estimator's own labels matches with IoU > 0.5,
+`flow.estimate_segments`), and seconds per pair. Run it alone on the machine for honest timings
+(2 cores).
 """
 
 from __future__ import annotations
@@ -19,6 +22,19 @@ from ogc_ref.data import open_dataset
 from ogc_ref.metrics import eval_flow
 
 
+def parts_found(segm, labels):
+    """segm (N,) ground-truth part ids, labels (N,) the estimator's -> [bool] per moving part
+    (every part but the largest): whether one label covers it with IoU > 0.5."""
+    segm, labels = np.asarray(segm), np.asarray(labels)
+    ids, counts = np.unique(segm, return_counts=True)
+    out = []
+    for s in ids[ids != ids[np.argmax(counts)]]:
+        g = segm == s
+        iou = [((labels == k) & g).sum() / ((labels == k) | g).sum() for k in np.unique(labels)]
+        out.append(max(iou) > 0.5)
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default="sapien_tiny")
@@ -30,17 +46,20 @@ def main(argv=None):
     seq = ds.pairs(args.split, view_sel=[[0, 1], [1, 2], [2, 3]], max_objects=args.max_objects)
     pairs = [seq[i] for i in range(len(seq))]
     gt = np.concatenate([p["flow1"] for p in pairs])[None]
-    rows = [("zero", eval_flow(gt, np.zeros_like(gt)), 0.0)]
+    rows = [("zero", eval_flow(gt, np.zeros_like(gt)), 0.0, 0.0)]
     for name in args.presets.split(","):
         t0 = time.perf_counter()
-        est = np.concatenate([flow.estimate(p["pc1"], p["pc2"], preset=name) for p in pairs])[None]
-        rows.append((name, eval_flow(gt, est), (time.perf_counter() - t0) / len(pairs)))
+        sols = [flow.estimate_segments(p["pc1"], p["pc2"], preset=name) for p in pairs]
+        sec = (time.perf_counter() - t0) / len(pairs)
+        est = np.concatenate([f for f, _ in sols])[None]
+        found = [hit for p, (_, lab) in zip(pairs, sols) for hit in parts_found(p["segm1"], lab)]
+        rows.append((name, eval_flow(gt, est), float(np.mean(found)) if found else 0.0, sec))
     print(f"{len(pairs)} pairs of {args.data}/{args.split}")
-    print(f"| {'preset':14s} | EPE3D  | AccS % | AccR % | Outl % | s/pair |")
-    print(f"|{'-' * 16}|--------|--------|--------|--------|--------|")
-    for name, m, s in rows:
+    print(f"| {'preset':14s} | EPE3D  | AccS % | AccR % | Outl % | parts % | s/pair |")
+    print(f"|{'-' * 16}|--------|--------|--------|--------|---------|--------|")
+    for name, m, parts, s in rows:
         print(f"| {name:14s} | {m['EPE3D']:.4f} | {100 * m['AccS']:6.1f} | {100 * m['AccR']:6.1f} "
-              f"| {100 * m['Outlier']:6.1f} | {s:6.2f} |")
+              f"| {100 * m['Outlier']:6.1f} | {100 * parts:7.1f} | {s:6.2f} |")
 
 
 if __name__ == "__main__":

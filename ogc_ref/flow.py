@@ -149,6 +149,7 @@ __all__ = [
     "estimate",
     "estimate_dataset",
     "estimate_pair",
+    "estimate_segments",
     "estimate_views",
     "flow_source",
     "surface_normals",
@@ -777,6 +778,20 @@ def estimate(pc1, pc2, *, seed=0, **cfg):
     del seed  # deterministic
     R, t, l1, _ = _solve_pair(p1, p2, c)
     return _apply(R, t, l1, p1).astype(out_dtype)
+
+
+def estimate_segments(pc1, pc2, *, seed=0, **cfg):
+    """The flow of frame 1 and the rigid segments it comes from (the estimator's own labels).
+
+    pc1: (N, 3), pc2: (M, 3) float32/float64; cfg as for `estimate`.
+    Returns (flow (N, 3) in the dtype of pc1, labels (N,) int64): point i moves by motion
+    labels[i], 0 being the base (the first motion kept). flow equals `estimate(pc1, pc2, **cfg)`.
+    What it is for: scoring how many parts the estimator separates (benchmarks/bench_flow.py).
+    """
+    p1, p2, c, out_dtype = _check_pair(pc1, pc2, cfg)
+    del seed  # deterministic
+    R, t, l1, _ = _solve_pair(p1, p2, c)
+    return _apply(R, t, l1, p1).astype(out_dtype), np.asarray(l1, np.int64)
 
 
 def estimate_pair(pc1, pc2, *, seed=0, **cfg):

@@ -77,6 +77,53 @@ def test_articulated_pair_beats_zero_flow():
     assert m["AccR"] > 0.6, m
 
 
+def _two_boxes(seed, shift=0.1):
+    """Two separate boxes; the small one moves `shift` further along y than the whole scene."""
+    rng = np.random.default_rng(seed)
+
+    def sample():
+        a, b = _box(rng, 300, (0.4, 0.3, 0.3)), _box(rng, 200, (0.2, 0.2, 0.2), (0.45, 0.0, 0.0))
+        return np.concatenate([a, b]), np.r_[np.zeros(300, int), np.ones(200, int)]
+
+    (p1, l1), (p2, l2) = sample(), sample()
+    tb = np.array([0.02, 0.0, 0.01])
+
+    def move(p, lab):
+        return p + tb + np.where(lab[:, None] == 1, [0.0, shift, 0.0], 0.0)
+
+    return p1.astype(np.float32), move(p2, l2).astype(np.float32), l1, (move(p1, l1) - p1).astype(np.float32)
+
+
+def test_estimate_segments_labels_are_the_motions_of_the_flow():
+    pc1, pc2, truth, gt = _two_boxes(2)  # a draw the estimator solves (see the xfail below)
+    f, lab = flow.estimate_segments(pc1, pc2)
+    assert f.shape == (500, 3) and f.dtype == np.float32 and lab.shape == (500,) and lab.dtype == np.int64
+    assert np.array_equal(f, flow.estimate(pc1, pc2))
+    assert set(np.unique(lab)) == {0, 1}  # the base motion is label 0
+    small = lab == lab[truth == 1][0]
+    assert (small == (truth == 1)).mean() > 0.95  # measured: the two boxes apart
+    assert np.linalg.norm(f - gt, axis=1).mean() < 0.005
+    for k in (0, 1):  # one rigid motion per label: the flow of its points is affine in them
+        x, y = pc1[lab == k].astype(float), (pc1 + f)[lab == k].astype(float)
+        A = np.c_[x, np.ones(len(x))]
+        coef = np.linalg.lstsq(A, y, rcond=None)[0]
+        assert np.abs(A @ coef - y).max() < 1e-5
+    with pytest.raises(ValueError, match="pc2"):
+        flow.estimate_segments(pc1, pc2[:, :2])
+
+
+@pytest.mark.xfail(strict=True, reason="known limitation (docs/flow.md, sixth session): the hypothesis "
+                   "ICP creeps short of a part's motion (trimming and the Huber weights keep the faces that "
+                   "slide along it), so the second box is often not found")
+def test_two_boxes_apart_are_separated_in_most_draws():
+    found = 0
+    for seed in range(6):
+        pc1, pc2, truth, _ = _two_boxes(seed)
+        _, lab = flow.estimate_segments(pc1, pc2)
+        found += len(np.unique(lab)) == 2 and (lab == lab[truth == 1][0]).sum() > 150
+    assert found >= 5, found  # measured: 2 of 6 (default preset); with a 0.15 shift 5 of 6
+
+
 def test_deterministic_and_dtype():
     pc1, pc2, _ = _articulated(2)
     a = flow.estimate(pc1, pc2, seed=0, preset="fast")

@@ -88,7 +88,9 @@ def add_config_args(p: argparse.ArgumentParser, *, default_preset="tiny"):
         default=None,
         metavar="SPEC",
         help="training flow: estimated (default: scene-flow estimator, no labels), gt, gt+noise:STD, "
-        "zero, or the name of a flow_preds set",
+        "zero, or the name of a flow_preds set. The tiny preset's smoothness weight (0.03) suits the "
+        "estimated flow; on gt it over-segments: add --set 'train.weights=[10,0.1,0.1]' "
+        "(docs/train.md)",
     )
     g.add_argument("--no-dynamic", action="store_true", help="ablation: drop the dynamic (rigid motion) loss")
     g.add_argument("--no-smooth", action="store_true", help="ablation: drop the smoothness loss")

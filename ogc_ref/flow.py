@@ -197,6 +197,8 @@ class FlowConfig:
     start_degrees: tuple = ()  # extra hypotheses: each seed region also starts rotated by +-these
     start_dmax: tuple = (0.08, 0.03)  # ... about x, y, z through its centroid (ICP cut-offs)
     both_ways: bool = False  # solve pc1->pc2 and pc2->pc1, keep the lower two-frame energy
+    untrimmed: bool = False  # each seed region also aligned by untrimmed ICP (trimming keeps the
+    # faces that slide along a part's motion, so a trimmed hypothesis can stop short of it)
     joint_rows: bool = True  # estimate_dataset: both rows of a view pair from one solution (else
     # each direction is solved on its own, from its own first frame; OGC trains better on that)
     base_huber: float = 0.0  # > 0: the base motion is re-fitted last, on the base-labelled points
@@ -492,6 +494,10 @@ def _region_hypotheses(p1, p2, n1, n2, c):
         W = np.concatenate([Wr, W])
     H = len(W)
     R, t = _icp(p1, p2, n1, n2, W, np.tile(np.eye(3), (H, 1, 1)), np.zeros((H, 3)), c.hyp_iters, c.dmax, c)
+    if S > 0 and c.untrimmed:
+        Ru, tu = _icp(p1, p2, n1, n2, Wr, np.tile(np.eye(3), (S, 1, 1)), np.zeros((S, 3)), c.hyp_iters,
+                      c.dmax, replace(c, trim=1.0))
+        R, t, W = np.concatenate([Ru, R]), np.concatenate([tu, t]), np.concatenate([Wr, W])
     if S > 0 and c.start_degrees:
         # parts rotate 10-40 deg per step, outside the basin of ICP from the identity: start each
         # region also rotated about its centroid (hinges are near the camera axes)

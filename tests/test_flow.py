@@ -112,16 +112,30 @@ def test_estimate_segments_labels_are_the_motions_of_the_flow():
         flow.estimate_segments(pc1, pc2[:, :2])
 
 
+def _two_box_draws(**cfg):
+    """(draws of 6 in which the small box gets a label of its own, mean EPE3D) for `_two_boxes`."""
+    found, epe = 0, []
+    for seed in range(6):
+        pc1, pc2, truth, gt = _two_boxes(seed)
+        f, lab = flow.estimate_segments(pc1, pc2, **cfg)
+        found += len(np.unique(lab)) == 2 and (lab == lab[truth == 1][0]).sum() > 150
+        epe.append(np.linalg.norm(f - gt, axis=1).mean())
+    return found, float(np.mean(epe))
+
+
 @pytest.mark.xfail(strict=True, reason="known limitation (docs/flow.md, sixth session): the hypothesis "
                    "ICP creeps short of a part's motion (trimming and the Huber weights keep the faces that "
                    "slide along it), so the second box is often not found")
 def test_two_boxes_apart_are_separated_in_most_draws():
-    found = 0
-    for seed in range(6):
-        pc1, pc2, truth, _ = _two_boxes(seed)
-        _, lab = flow.estimate_segments(pc1, pc2)
-        found += len(np.unique(lab)) == 2 and (lab == lab[truth == 1][0]).sum() > 150
+    found, _ = _two_box_draws()
     assert found >= 5, found  # measured: 2 of 6 (default preset); with a 0.15 shift 5 of 6
+
+
+def test_untrimmed_hypotheses_find_the_second_box():
+    found, epe = _two_box_draws(untrimmed=True)
+    assert found >= 5, found  # measured: 6 of 6
+    _, epe_trimmed = _two_box_draws()
+    assert epe < 0.5 * epe_trimmed, (epe, epe_trimmed)  # measured 0.0096 against 0.031
 
 
 def test_deterministic_and_dtype():

@@ -7,6 +7,7 @@ the data has: a few rigid parts, each moving with its own rigid motion.
 
     flow = estimate(pc1, pc2)                # pc1 (N, 3), pc2 (M, 3) -> (N, 3) float32
     flow12, flow21 = estimate_pair(pc1, pc2)   # both directions from one solution
+    flow, labels = estimate_segments(pc1, pc2)  # and the rigid segments it comes from (N,)
     flows = estimate_views(pcs, [(0, 1), (1, 2), (2, 3)])  # an object's views: {(i, j): (N_i, 3)}
 
 The default algorithm (mode "regions"; one pair, every step vectorised over motion hypotheses):
@@ -16,7 +17,8 @@ The default algorithm (mode "regions"; one pair, every step vectorised over moti
 2. Hypotheses: `n_seeds` regions (the `region_k` nearest neighbours of furthest-point seeds) plus the
    whole cloud, each aligned to frame 2 by *trimmed* point-to-plane ICP from the identity (only the
    best-matching half of the points pull: the dominant part wins instead of a compromise), then
-   re-fitted once on all points it explains (local optimisation, as in LO-RANSAC). Preset
+   re-fitted once on all points it explains (local optimisation, as in LO-RANSAC); with
+   `untrimmed` each region is also aligned by untrimmed ICP (docs/flow.md, sixth session). Preset
    `starts`: each region also starts rotated by +-15 and +-30 deg about x, y and z through its
    centroid (parts rotate 10-40 deg per step, outside the basin of ICP from the identity; hinges
    are near the camera axes), 6 x 12 more hypotheses.

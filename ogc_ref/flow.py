@@ -782,10 +782,7 @@ def estimate(pc1, pc2, *, seed=0, **cfg):
     Returns flow (N, 3) in the dtype of pc1 (float32 by default) so that pc1 + flow lies on frame 2.
     For both directions of a pair use `estimate_pair` (one solution, half the work).
     """
-    p1, p2, c, out_dtype = _check_pair(pc1, pc2, cfg)
-    del seed  # deterministic
-    R, t, l1, _ = _solve_pair(p1, p2, c)
-    return _apply(R, t, l1, p1).astype(out_dtype)
+    return estimate_segments(pc1, pc2, seed=seed, **cfg)[0]
 
 
 def estimate_segments(pc1, pc2, *, seed=0, **cfg):

@@ -19,6 +19,7 @@ from .train import (
     jobs_from,
     log,
     prepare_flow,
+    run_rounds,
     start_run,
 )
 
@@ -121,20 +122,7 @@ def _run(args) -> int:
 
     # 2. OGC: R rounds of training + object-aware ICP
     try:
-        rounds = T.run_ogc(
-            ds,
-            cfg,
-            out / "ogc",
-            flow=spec,
-            flow_root=flow_root,
-            max_objects=args.max_objects,
-            ids=ids,
-            resume=args.resume,
-            show_progress=show,
-            log=log,
-            test_frames=test,
-            jobs=jobs,
-        )
+        rounds = run_rounds(args, ds, cfg, out / "ogc", spec, flow_root, ids, test, jobs, show)
         side_out = side.get() if side is not None else None
     finally:
         if side is not None:

@@ -9,17 +9,9 @@ the zero flow, and the seconds per pair. The progress bar (with ETA) is `ogc_ref
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
-
-def flow_jobs(jobs=None) -> int:
-    """Worker processes for estimating flows: `jobs`, or by default one per core, at most 4 (the
-    flows do not depend on it; `ogc-ref flow`, `train` and `demo` share this default)."""
-    jobs = jobs if jobs is not None else min(4, os.cpu_count() or 1)
-    if jobs < 1:
-        raise ValueError(f"--jobs must be >= 1, got {jobs}")
-    return jobs
+from .train import flow_jobs
 
 
 def add_parser(subparsers):

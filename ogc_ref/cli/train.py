@@ -175,7 +175,6 @@ def prepare_flow(
     import time
 
     from ogc_ref import train as T
-    from ogc_ref.cli.flow import flow_jobs
 
     if cfg.flow != "estimated":
         return cfg.flow, flow_root, None, 0.0
@@ -259,16 +258,39 @@ def add_parser(sub):
     return p
 
 
+def run_rounds(args, ds, cfg, out_dir, spec, flow_root, ids, test, jobs, show):
+    """OGC's rounds (`train.run_ogc`, Algorithm 1) as `ogc-ref train` and `ogc-ref demo` run them:
+    the subset, resume and log from the command line `args`, the rest as given."""
+    from ogc_ref import train as T
+
+    return T.run_ogc(
+        ds, cfg, out_dir, flow=spec, flow_root=flow_root, max_objects=args.max_objects, ids=ids,
+        resume=args.resume, show_progress=show, log=log, test_frames=test, jobs=jobs,
+    )
+
+
 def add_jobs_arg(p: argparse.ArgumentParser, help: str) -> None:
     p.add_argument("--jobs", type=int, default=None, metavar="N", help=help)
 
 
-def jobs_from(args) -> int:
-    """--jobs, default min(2, cores): one BLAS thread per process (threads.py), so 2 fill 2 cores."""
-    jobs = args.jobs if args.jobs is not None else min(2, os.cpu_count() or 1)
+def job_count(jobs, most: int) -> int:
+    """--jobs as given (>= 1), or by default one process per core, at most `most`."""
+    jobs = jobs if jobs is not None else min(most, os.cpu_count() or 1)
     if jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {jobs}")
     return jobs
+
+
+def jobs_from(args) -> int:
+    """--jobs of train/demo, default min(2, cores): one BLAS thread per process (threads.py), so 2
+    fill 2 cores."""
+    return job_count(args.jobs, 2)
+
+
+def flow_jobs(jobs=None) -> int:
+    """Worker processes for estimating flows, default one per core, at most 4 (the flows do not
+    depend on it; `ogc-ref flow`, `train` and `demo` share this default)."""
+    return job_count(jobs, 4)
 
 
 def run(args) -> int:
@@ -309,20 +331,7 @@ def _run(args) -> int:
         spec, flow_root, fm, _ = prepare_flow(
             ds, cfg, flow_root, max_objects=args.max_objects, ids=ids, show_progress=show, jobs=args.jobs
         )
-        rounds = T.run_ogc(
-            ds,
-            cfg,
-            out,
-            flow=spec,
-            flow_root=flow_root,
-            max_objects=args.max_objects,
-            ids=ids,
-            resume=args.resume,
-            show_progress=show,
-            log=log,
-            test_frames=test,
-            jobs=jobs,
-        )
+        rounds = run_rounds(args, ds, cfg, out, spec, flow_root, ids, test, jobs, show)
         for r in rounds:
             r.pop("result", None)
         summary = {"method": "OGC", "flow_estimation": fm, "rounds": rounds, "best": rounds[-1]["best"]}

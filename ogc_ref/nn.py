@@ -22,9 +22,11 @@ import math
 
 import autograd.numpy as anp
 import numpy as onp
-from autograd.extend import defvjp, defvjp_argnums, primitive
+from autograd.builtins import container_untake
+from autograd.extend import Box, defvjp, defvjp_argnums, primitive, vspace
 
 __all__ = [
+    "unpack",
     "relu",
     "linear",
     "group_norm",
@@ -40,6 +42,31 @@ __all__ = [
 GN_EPS = 1e-5  # torch.nn.GroupNorm default
 LN_EPS = 1e-5  # torch.nn.LayerNorm default
 NORMALIZE_EPS = 1e-12  # torch.nn.functional.normalize default
+
+
+# --------------------------------------------------------------------------- parameter dict
+@primitive
+def _take(params, key, vs):
+    return params[key]
+
+
+# The gradient of one entry, as autograd's own dict indexing makes it (a sparse dict that adds into
+# the parameters' gradient), but with the dict's vector space built once per `unpack`, not per entry.
+defvjp(_take, lambda ans, params, key, vs: lambda g: container_untake(g, key, vs))
+
+
+def unpack(params):
+    """The entries of a parameter dict as a plain dict, differentiable wrt the dict.
+
+    Why: indexing a dict that autograd traces (`params["w"]` inside `grad(loss)(params)`) builds
+    the vector space of the *whole* dict in every entry's VJP, ~1 us per array. With the ~70
+    arrays of the network, read once each per forward pass, that was ~10 % of a training step.
+    Untraced dicts come back as they are. The gradients are the same arrays as without it.
+    """
+    if not isinstance(params, Box):
+        return params
+    vs = vspace(params._value)
+    return {k: _take(params, k, vs) for k in params._value}
 
 
 # --------------------------------------------------------------------------- ReLU

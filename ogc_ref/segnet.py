@@ -399,6 +399,7 @@ def apply(params, pc, cfg: SegNetConfig, return_intermediates: bool = False):
     Differentiable wrt params and pc (FPS / kNN / three-NN indices are constants).
     """
     check_array("pc", pc, ("B", "N", 3))
+    params = nn.unpack(params)
     B, N, _ = getval(pc).shape
     n_ref = N if cfg.n_point is None else cfg.n_point
     npoints = [int(n_ref / d) for d in cfg.sa_div]

@@ -1,5 +1,6 @@
 """ogc_ref.nn: float64 gradient checks of every primitive, torch parity of forward and VJP."""
 
+import autograd.numpy as anp
 import numpy as np
 import pytest
 from autograd import grad
@@ -15,6 +16,26 @@ def _rng():
 def _away_from_zero(x, margin=0.05):
     # keep finite differences off the ReLU kink
     return np.where(np.abs(x) < margin, x + 2 * margin * np.sign(x + 1e-12), x)
+
+
+def test_unpack_gives_the_gradient_of_plain_indexing():
+    r = _rng()
+    params = {"a": r.normal(size=(3, 4)), "b": r.normal(size=4), "unused": r.normal(size=2)}
+    x = r.normal(size=(5, 3))
+
+    def loss(p, take):
+        q = take(p)
+        h = anp.tanh(anp.dot(x, q["a"]) + q["b"])
+        return (h * h).sum() + (q["a"] ** 3).sum()  # "a" read twice: contributions add
+
+    g_plain = grad(lambda p: loss(p, lambda d: d))(params)
+    g_unpack = grad(lambda p: loss(p, nn.unpack))(params)
+    assert set(g_unpack) == set(params)
+    for k in params:
+        np.testing.assert_array_equal(g_unpack[k], g_plain[k])
+    assert not g_unpack["unused"].any()
+    check_grads(lambda p: loss(p, nn.unpack), modes=["rev"], order=1)(params)
+    assert nn.unpack(params) is params  # untraced: returned as it is
 
 
 def test_relu_grad():

@@ -811,6 +811,17 @@ def _flow_pairs(ds, split, flow, flow_root, sel, view_sel=None):
     return out
 
 
+def _refine_chunk(task):
+    """OA-ICP of one chunk of pairs (a worker task): segment both frames, then object_aware_icp."""
+    from .icp import object_aware_icp
+
+    params, net_cfg, pc1, pc2, fl, n_iter, temperature, n_points = task
+    m1 = segment(params, net_cfg, pc1, len(pc1), n_points)
+    m2 = segment(params, net_cfg, pc2, len(pc2), n_points)
+    out = object_aware_icp(pc1, pc2, fl, m1, m2, n_iter=n_iter, temperature=temperature)
+    return numpy.asarray(out, numpy.float32)
+
+
 def refine_flows(
     params,
     net_cfg,
@@ -827,6 +838,7 @@ def refine_flows(
     batch_size=16,
     show_progress=True,
     n_points=0,
+    jobs=1,
 ):
     """Object-aware ICP (Appendix A.2, official oa_icp.py) on every pair of a split; writes `flow_out`.
 
@@ -834,8 +846,9 @@ def refine_flows(
     from the trained network align the objects, and OA-ICP refines the flow i -> j. The refined
     flows go to FLOW_ROOT/<flow_out> in the official flow_preds layout. Returns
     {"before": eval_flow, "after": eval_flow} against the ground truth (EPE3D etc.).
+    jobs > 1: the chunks of `batch_size` pairs are refined in that many worker processes; the
+    chunks are the same as with jobs=1, and so are the flows, bit for bit.
     """
-    from .icp import object_aware_icp
     from .metrics import eval_flow
 
     sel = sel or {}
@@ -847,17 +860,22 @@ def refine_flows(
     pc2 = numpy.asarray([p["pc2"] for p in pairs], numpy.float32)
     fl = numpy.asarray([p["flow1"] for p in pairs], numpy.float32)
     gt = numpy.asarray([p["gt_flow1"] for p in pairs], numpy.float32)
+    chunks = [slice(i, i + batch_size) for i in range(0, len(pairs), batch_size)]
+    tasks = ((params, net_cfg, pc1[j], pc2[j], fl[j], n_iter, temperature, n_points) for j in chunks)
     new = numpy.empty_like(fl)
     bar = Progress(len(pairs), f"OA-ICP {split} ({n_iter} it)", enabled=show_progress)
-    for i in range(0, len(pairs), batch_size):
-        j = slice(i, i + batch_size)
-        m1 = segment(params, net_cfg, pc1[j], batch_size, n_points)
-        m2 = segment(params, net_cfg, pc2[j], batch_size, n_points)
-        new[j] = numpy.asarray(
-            object_aware_icp(pc1[j], pc2[j], fl[j], m1, m2, n_iter=n_iter, temperature=temperature),
-            numpy.float32,
-        )
-        bar.update(len(pc1[j]))
+    pool = None
+    if jobs > 1 and len(chunks) > 1:
+        from .threads import worker_pool
+
+        pool = worker_pool(min(jobs, len(chunks)))
+    try:
+        for j, out in zip(chunks, pool.imap(_refine_chunk, tasks) if pool else map(_refine_chunk, tasks)):
+            new[j] = out
+            bar.update(len(out))
+    finally:
+        if pool is not None:
+            pool.terminate()
     bar.close()
     by_item = {}
     for k, p in enumerate(pairs):
@@ -926,7 +944,7 @@ def run_ogc(
     Checkpoints in out_dir/R{r}/. Returns a list of per-round dicts: flow (quality of the training
     flow), icp ({split: {before, after}}), history, seconds, best (checkpoint path), OGC (test metrics
     if test_frames is given), and the final TrainResult under "result". jobs > 1: the seeds of
-    `restarts` train in that many processes (same result).
+    `restarts` train, and the OA-ICP chunks are refined, in that many processes (same result).
     """
     log = log or (lambda *a: None)
     out_dir = Path(out_dir)
@@ -985,6 +1003,7 @@ def run_ogc(
                     sel=sel,
                     batch_size=tr_cfg.val_batch_size,
                     show_progress=show_progress,
+                    jobs=jobs,
                 )
                 info["icp"][split] = q
                 log(

@@ -214,6 +214,25 @@ def test_run_ogc_two_rounds_writes_refined_flow(ds, tmp_path):
     assert not (ds.root / "flow_preds" / "flowstep3d_R1").exists()  # never inside the bundled data
 
 
+def test_refine_flows_in_worker_processes_is_the_same(ds, tmp_path):
+    from ogc_ref import segnet
+
+    cfg = _cfg()
+    net_cfg = T.net_config(cfg)
+    params = segnet.init(np.random.default_rng(3), net_cfg)
+    kw = dict(n_iter=2, flow_root=tmp_path, sel={"max_objects": 1}, batch_size=2, show_progress=False,
+              n_points=64)
+    one = T.refine_flows(params, net_cfg, ds, "val", "gt+noise:0.02", "one", **kw)
+    two = T.refine_flows(params, net_cfg, ds, "val", "gt+noise:0.02", "two", jobs=2, **kw)
+    assert one == two and one["after"]["EPE3D"] != one["before"]["EPE3D"]
+    a = ds.pairs("val", flow="one", flow_root=tmp_path, max_objects=1)
+    b = ds.pairs("val", flow="two", flow_root=tmp_path, max_objects=1)
+    assert len(a) == len(b) == 3  # the 3 training rows of the 6 refined (3 chunks of 2)
+    for p, q in zip(a, b):
+        np.testing.assert_array_equal(p["flow1"], q["flow1"])
+        assert np.isfinite(p["flow1"]).all()
+
+
 def test_estimated_flow_written_by_the_flow_command_is_reused(ds, tmp_path):
     # `ogc-ref flow --out estimated` then `ogc-ref train --flow estimated`: no second estimation
     from ogc_ref import flow as F
@@ -243,3 +262,28 @@ def test_prepare_flow_uses_the_jobs_it_is_given(ds, tmp_path, monkeypatch):
     prepare_flow(ds, cfg, tmp_path / "a", max_objects=1, show_progress=False, splits=("val",), jobs=1)
     prepare_flow(ds, cfg, tmp_path / "b", max_objects=1, show_progress=False, splits=("val",))
     assert seen == [1, min(4, os.cpu_count() or 1)]
+
+
+def test_icp_and_eval_commands_on_a_checkpoint(ds, tmp_path, capsys):
+    from ogc_ref import segnet
+    from ogc_ref.cli import main
+
+    cfg = _cfg()
+    ck = T.save_checkpoint(tmp_path / "m.npz", segnet.init(np.random.default_rng(5), T.net_config(cfg)), cfg)
+    base = ["--checkpoint", str(ck), "--flow", "gt+noise:0.02", "--iters", "2", "--split", "val",
+            "--max-objects", "1", "--flow-root", str(tmp_path / "fp")]
+    assert main(["icp", *base, "--out-name", "a", "--jobs", "1", "--json", str(tmp_path / "a.json")]) == 0
+    assert main(["icp", *base, "--out-name", "b", "--jobs", "2"]) == 0
+    q = json.loads((tmp_path / "a.json").read_text())["val"]
+    assert set(q) == {"before", "after"} and np.isfinite(q["after"]["EPE3D"])
+    a, b = (ds.pairs("val", flow=n, flow_root=tmp_path / "fp", max_objects=1) for n in "ab")
+    for p, r in zip(a, b):
+        np.testing.assert_array_equal(p["flow1"], r["flow1"])
+    assert main(["icp", *base, "--out-name", "c", "--jobs", "0"]) == 2  # refused, nothing written
+    assert not (tmp_path / "fp" / "c").exists()
+    assert "--jobs" in capsys.readouterr().err
+    assert main(["eval", "--checkpoint", str(ck), "--split", "test", "--max-objects", "1",
+                 "--json", str(tmp_path / "e.json")]) == 0
+    e = json.loads((tmp_path / "e.json").read_text())
+    assert e["n_frames"] == 4 and set(e["metrics"]) == {"AP", "PQ", "F1", "Pre", "Rec", "mIoU", "RI"}
+    assert all(0 <= v <= 100 for v in e["metrics"].values())

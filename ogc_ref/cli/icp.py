@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from .train import add_data_args, log, open_data, read_ids
+from .train import add_data_args, add_jobs_arg, job_count, log, open_data, read_ids
 
 
 def add_parser(sub):
@@ -41,6 +41,9 @@ def add_parser(sub):
         help="split(s) to refine (default: all)",
     )
     p.add_argument("--json", default=None, metavar="OUT", help="write the before/after flow metrics here")
+    add_jobs_arg(
+        p, "worker processes (default: one per core, at most 4); the refined flows do not depend on it"
+    )
     add_data_args(p)
     p.set_defaults(func=run)
     return p
@@ -51,6 +54,7 @@ def run(args) -> int:
 
     if args.iters < 1:
         raise ValueError(f"--iters must be >= 1, got {args.iters}")
+    jobs = job_count(args.jobs, 4)
     params, net_cfg, n_points = T.load_model(args.checkpoint)
     ds = open_data(args)
     ids = read_ids(args.ids)
@@ -77,6 +81,7 @@ def run(args) -> int:
             temperature=args.temperature,
             flow_root=flow_root,
             sel=sel,
+            jobs=jobs,
         )
         res[split] = q
         b, a = q["before"], q["after"]

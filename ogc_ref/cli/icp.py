@@ -55,7 +55,7 @@ def run(args) -> int:
     if args.iters < 1:
         raise ValueError(f"--iters must be >= 1, got {args.iters}")
     jobs = job_count(args.jobs, 4)
-    params, net_cfg, n_points = T.load_model(args.checkpoint)
+    params, net_cfg, _ = T.load_model(args.checkpoint)  # n_points: see refine_flows below
     ds = open_data(args)
     ids = read_ids(args.ids)
     flow_root = Path(args.flow_root) if args.flow_root else None
@@ -81,6 +81,7 @@ def run(args) -> int:
             temperature=args.temperature,
             flow_root=flow_root,
             sel=sel,
+            n_points=0,  # whole clouds, as the rounds of `ogc-ref train` do (train.run_ogc says why)
             jobs=jobs,
         )
         res[split] = q

@@ -561,7 +561,7 @@ def train_model(
     log=None,
     on_epoch=None,
     jobs: int = 1,
-    _probe_seed=None,
+    _probe_part=None,
 ) -> TrainResult:
     """Train the segmentation network (official Trainer.train); checkpoints in `out_dir` if given.
 
@@ -679,8 +679,9 @@ def train_model(
         best = load_checkpoint(out_dir / "best.npz")[0] if (out_dir / "best.npz").exists() else params
         S = {"params": params, "opt": opt, "rng": rng, "st": st, "best": best}
         log(f"{desc}: resumed after epoch {st['epoch']}")
-    elif _probe_seed is not None:  # one candidate of a parallel probe (_probe_candidate)
-        return run_epochs(fresh(_probe_seed), min(cfg.restart_epochs, cfg.epochs), False)
+    elif _probe_part is not None:  # a few epochs of one probed seed, in a worker (_probe_in_workers)
+        seed, state, last = _probe_part
+        return run_epochs(state if state is not None else fresh(seed), last, False)
     elif cfg.restarts > 1 and va is not None:
         # every candidate is deterministic, so an interrupted probe is simply run again on resume
         probe = min(cfg.restart_epochs, cfg.epochs)
@@ -713,23 +714,50 @@ def train_model(
 
 
 def _probe_candidate(job):
-    """One seed of a restart probe, in a worker process: its whole training state after the probe."""
-    tr, va, cfg, invariance, seed = job
-    return train_model(tr, va, cfg, invariance=invariance, show_progress=False, _probe_seed=seed)
+    """Epochs of one probed seed in a worker process: its whole training state after epoch `last`."""
+    tr, va, cfg, invariance, part = job
+    return train_model(tr, va, cfg, invariance=invariance, show_progress=False, _probe_part=part)
 
 
 def _probe_in_workers(seeds, tr, va, cfg, invariance, jobs, desc, show_progress, log):
-    """The probed seeds' states, trained in `jobs` worker processes (threads.worker_pool)."""
+    """The probed seeds' states after the probe, trained in `jobs` worker processes.
+
+    Why epoch by epoch: 3 seeds on 2 processes, one run each, leave a process idle for the whole
+    third run. Here a free process takes the next epoch of the seed with the most epochs left, and
+    the state (parameters, Adam moments, RNG, history) travels with it, so every seed's run is the
+    same as in one process, bit for bit, and the processes stay busy until the last epochs.
+    """
+    import queue
+
     from .threads import worker_pool
 
+    probe = min(cfg.restart_epochs, cfg.epochs)
     n = min(jobs, len(seeds))
-    bar = Progress(len(seeds), f"{desc} probe: {len(seeds)} seeds in {n} processes", enabled=show_progress)
-    out = []
+    bar = Progress(len(seeds) * probe, f"{desc} probe: {len(seeds)} seeds in {n} processes",
+                   enabled=show_progress)
+    state, done, running = dict.fromkeys(seeds), dict.fromkeys(seeds, 0), set()
+    finished = queue.Queue()  # (seed, state or exception), put by the pool's result thread
     with worker_pool(n) as pool:
-        for c in pool.imap(_probe_candidate, [(tr, va, cfg, invariance, s) for s in seeds]):
-            out.append(c)
+        while True:
+            waiting = [s for s in seeds if s not in running and done[s] < probe]
+            for s in sorted(waiting, key=lambda s: done[s])[: n - len(running)]:  # most epochs left first
+                running.add(s)
+                pool.apply_async(
+                    _probe_candidate,
+                    ((tr, va, cfg, invariance, (s, state[s], done[s] + 1)),),
+                    callback=lambda r, s=s: finished.put((s, r)),
+                    error_callback=lambda e, s=s: finished.put((s, e)),
+                )
+            if not running:
+                break
+            s, r = finished.get()
+            if isinstance(r, BaseException):
+                raise r
+            running.discard(s)
+            state[s], done[s] = r, r["st"]["epoch"]
             bar.update(1)
     bar.close()  # then the log lines: a line printed inside the bar would break it
+    out = [state[s] for s in seeds]
     for c in out:
         log(f"{desc} seed {c['st']['seed']}: val loss by epoch "
             + " ".join(f"{h['val_loss']:.4f}" for h in c["st"]["history"]))

@@ -165,3 +165,19 @@ def test_ssc_codes_solve_the_sklearn_lasso():
         ref = cd.fit(x[nbr[i]].T, x[i]).coef_
         assert objective(i, codes[i]) <= objective(i, ref) + 1e-9
         np.testing.assert_allclose(codes[i], ref, atol=1e-4)
+
+
+def test_baselines_command(tmp_path, capsys):
+    import json
+
+    from ogc_ref.cli import main
+
+    args = ["baselines", "--out", str(tmp_path), "--max-objects", "2", "--flow", "gt+noise:0.01", "--quiet"]
+    assert main([*args, "--methods", "WardLinkage,TrajAffn"]) == 0
+    r = json.loads((tmp_path / "baselines.json").read_text())
+    assert set(r["methods"]) == {"WardLinkage", "TrajAffn"} and r["split"] == "test"
+    for b in r["methods"].values():
+        assert 0 <= b["test"]["F1"] <= 100 and b["param"]
+    assert "TrajAffn" in capsys.readouterr().out
+    assert main([*args, "--methods", "Kmeans"]) == 2  # unknown method: refused
+    assert "Kmeans" in capsys.readouterr().err

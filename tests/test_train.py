@@ -144,9 +144,12 @@ def test_restarts_continue_the_seed_of_lowest_validation_loss(data, tmp_path):
 
 def test_restart_probe_in_worker_processes_is_the_same(data, tmp_path):
     tr, va = data
-    cfg = _cfg(epochs=2, seed=7, restarts=3, restart_epochs=1)
+    # 3 seeds x 2 probe epochs on 2 processes: the epochs of a seed move between the processes
+    cfg = _cfg(epochs=3, seed=7, restarts=3, restart_epochs=2)
     one = T.train_model(tr, va, cfg, out_dir=tmp_path / "1", show_progress=False)
     two = T.train_model(tr, va, cfg, out_dir=tmp_path / "2", show_progress=False, jobs=2)
+    drop = lambda h: [{k: v for k, v in e.items() if k != "seconds"} for e in h]  # noqa: E731
+    assert len(two.history) == 3 and drop(two.history) == drop(one.history)
     assert two.restarts == one.restarts and two.history[0]["val_loss"] == one.history[0]["val_loss"]
     for k in one.params:
         np.testing.assert_array_equal(two.params[k], one.params[k])
@@ -156,6 +159,37 @@ def test_restart_probe_in_worker_processes_is_the_same(data, tmp_path):
         for rec in st["history"]:
             rec.pop("seconds")
     assert st1 == st2
+
+
+def test_restart_probe_gives_a_free_process_the_seed_with_most_epochs_left(data, monkeypatch):
+    from ogc_ref import threads
+
+    tr, va = data
+    tasks = []
+
+    class InlinePool:  # runs each task at once, in this process, and records it
+        def __init__(self, n):
+            self.n = n
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *a):
+            return False
+
+        def apply_async(self, f, args, callback, error_callback):
+            part = args[0][-1]
+            tasks.append((part[0], part[2]))
+            callback(f(*args))
+
+    monkeypatch.setattr(threads, "worker_pool", InlinePool)
+    cfg = _cfg(epochs=2, seed=7, restarts=3, restart_epochs=2)
+    res = T.train_model(tr, va, cfg, show_progress=False, jobs=2)
+    # (seed, last epoch): 2 at a time; each free slot goes to the seed furthest behind
+    assert tasks == [(7, 1), (8, 1), (9, 1), (7, 2), (8, 2), (9, 2)]
+    ref = T.train_model(tr, va, cfg, show_progress=False)
+    assert res.restarts == ref.restarts
+    assert all(np.array_equal(res.params[k], ref.params[k]) for k in ref.params)
 
 
 def test_non_finite_step_is_skipped(data, monkeypatch):
@@ -287,3 +321,34 @@ def test_icp_and_eval_commands_on_a_checkpoint(ds, tmp_path, capsys):
     e = json.loads((tmp_path / "e.json").read_text())
     assert e["n_frames"] == 4 and set(e["metrics"]) == {"AP", "PQ", "F1", "Pre", "Rec", "mIoU", "RI"}
     assert all(0 <= v <= 100 for v in e["metrics"].values())
+
+
+TRAIN_MINI = [
+    "--max-objects", "1", "--epochs", "1", "--quiet", "--no-test",
+    "--set", "train.n_points=64", "--set", "sup.n_points=64", "--set", "train.restarts=1",
+    "--set", 'train.segnet_overrides={"sa_nsample": [[8, 16], [16]], "embed_dim": 32, "n_head": 2}',
+    "--set", 'sup.segnet_overrides={"sa_nsample": [[8, 16], [16]], "embed_dim": 32, "n_head": 2}',
+]
+
+
+def test_train_command_rounds_resume_and_supervised(tmp_path, capsys):
+    from ogc_ref.cli import main
+
+    out = tmp_path / "ogc"
+    assert main(["train", "--out", str(out), "--flow", "gt+noise:0.01", *TRAIN_MINI]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["method"] == "OGC" and [r["round"] for r in s["rounds"]] == [1, 2]
+    assert s["rounds"][1]["train_flow"] == "flowstep3d_R1" and (out / "flow_preds" / "flowstep3d_R1").is_dir()
+    first = T.load_checkpoint(out / "R2" / "best.npz")[0]
+    # --resume on a finished run trains nothing more and keeps the result
+    assert main(["train", "--out", str(out), "--flow", "gt+noise:0.01", "--resume", *TRAIN_MINI]) == 0
+    again = T.load_checkpoint(out / "R2" / "best.npz")[0]
+    assert all(np.array_equal(first[k], again[k]) for k in first)
+    assert main(["train", "--out", str(tmp_path / "sup"), "--supervised", *TRAIN_MINI]) == 0
+    s = json.loads((tmp_path / "sup" / "summary.json").read_text())
+    assert s["method"] == "OGC_sup" and (tmp_path / "sup" / "sup" / "best.npz").is_file()
+    # a typo in --set is refused before anything is trained
+    capsys.readouterr()
+    assert main(["train", "--out", str(tmp_path / "bad"), *TRAIN_MINI, "--set", "train.epoch=3"]) == 2
+    assert "train.epoch" in capsys.readouterr().err
+    assert not (tmp_path / "bad" / "R1").exists()

@@ -219,13 +219,16 @@ def _ssc_features(pc, flow, motion_weight):
 
 def _ssc_codes(x, nbr, alpha):
     """Lasso codes (N, m): row i minimises 1/(2d)|x_i - x[nbr_i]^T c|^2 + alpha |c|_1."""
+    from sklearn import config_context
     from sklearn.linear_model import lars_path_gram
 
     dico = x[nbr]                                                           # (N, m, d)
     gram = dico @ dico.transpose(0, 2, 1)                                   # (N, m, m)
     xy = (dico @ x[:, :, None])[..., 0]                                     # (N, m)
     coef = np.empty(nbr.shape)
-    with warnings.catch_warnings():
+    # One small LARS problem per point: sklearn's argument validation took half of each call's
+    # time (the arrays are made here, finite and of the right shapes); the codes are the same.
+    with warnings.catch_warnings(), config_context(skip_parameter_validation=True):
         # duplicate points give collinear dictionary atoms; LARS warns and still returns a code
         warnings.simplefilter("ignore")
         for i in range(len(x)):

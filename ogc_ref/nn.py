@@ -24,6 +24,7 @@ import autograd.numpy as anp
 import numpy as onp
 from autograd.builtins import container_untake
 from autograd.extend import Box, defvjp, defvjp_argnums, primitive, vspace
+from autograd.tracer import getval
 
 __all__ = [
     "unpack",
@@ -65,8 +66,9 @@ def unpack(params):
     """
     if not isinstance(params, Box):
         return params
-    vs = vspace(params._value)
-    return {k: _take(params, k, vs) for k in params._value}
+    value = getval(params)
+    vs = vspace(value)
+    return {k: _take(params, k, vs) for k in value}
 
 
 # --------------------------------------------------------------------------- ReLU

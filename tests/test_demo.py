@@ -87,6 +87,15 @@ def test_demo_second_process_gives_the_same_results(tmp_path, capsys):
     assert "--jobs must be >= 1" in capsys.readouterr().err and not (tmp_path / "0").exists()
 
 
+def test_second_process_runs_at_a_lower_priority(monkeypatch):
+    from ogc_ref.cli import demo
+
+    calls = []
+    monkeypatch.setattr(os, "nice", lambda inc: calls.append(inc) or inc, raising=False)
+    monkeypatch.setattr(demo, "_sup_and_baselines", lambda job, ds=None: ("ran", job))
+    assert demo._side_job("job") == ("ran", "job") and calls == [10]
+
+
 def test_demo_help_mentions_defaults(capsys):
     with pytest.raises(SystemExit):
         main(["demo", "--help"])

@@ -116,7 +116,7 @@ def _run(args) -> int:
         from ogc_ref.threads import worker_pool
 
         pool = worker_pool(1)
-        side = pool.apply_async(_sup_and_baselines, ((args, cfg, out, spec, flow_root, ids, test, False),))
+        side = pool.apply_async(_side_job, ((args, cfg, out, spec, flow_root, ids, test, False),))
         pool.close()
         log("OGC_sup and the baselines run in a second process (--jobs 1: one after the other)")
 
@@ -181,6 +181,19 @@ def _run(args) -> int:
     (out / "results.md").write_text(results_markdown(results))
     print((out / "results.md").read_text())
     return 0
+
+
+def _side_job(job):
+    """`_sup_and_baselines` in the second process, at a lower CPU priority (nice 10).
+
+    Why: the OGC rounds are the critical path; they leave a core idle only in short windows (the
+    last epochs of a round, after its probe). At equal priority the second process took half a
+    core from them all along; niced, it mostly runs in those windows. Only the timing changes."""
+    import os
+
+    if hasattr(os, "nice"):
+        os.nice(10)
+    return _sup_and_baselines(job)
 
 
 def _sup_and_baselines(job, ds=None):

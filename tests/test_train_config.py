@@ -164,6 +164,28 @@ def test_blas_threads_limits_every_runtime_even_in_a_fresh_process():
     assert all(n == 1 for _, n in info), info
 
 
+def test_every_command_runs_with_the_blas_thread_limit(monkeypatch, tmp_path, capsys):
+    from threadpoolctl import threadpool_info
+
+    from ogc_ref.cli import eval as eval_cmd
+    from ogc_ref.cli import main
+
+    seen = []
+
+    def spy(args):
+        seen.append(sorted({i["num_threads"] for i in threadpool_info()}))
+        return 0
+
+    monkeypatch.setattr(eval_cmd, "run", spy)  # `main` reads func from the parser at each call
+    for n in ("1", "2"):
+        monkeypatch.setenv("OGC_REF_BLAS_THREADS", n)
+        assert main(["eval", "--checkpoint", str(tmp_path / "none.npz")]) == 0
+    assert seen == [[1], [2]]
+    monkeypatch.setenv("OGC_REF_BLAS_THREADS", "0")
+    assert main(["eval", "--checkpoint", str(tmp_path / "none.npz")]) == 2
+    assert "threads must be >= 1" in capsys.readouterr().err
+
+
 def test_limit_threads_rejects_a_bad_count():
     from ogc_ref.threads import limit_threads
 

@@ -2,7 +2,8 @@
 
 Each subcommand lives in its own module here with two functions:
 `add_parser(subparsers)` declares it, and the parser's `func` default runs it and returns an
-exit code. `main` wires the modules listed in COMMANDS.
+exit code. `main` wires the modules listed in COMMANDS and runs every command with one BLAS
+thread (`threads.limit_threads`).
 """
 
 from __future__ import annotations
@@ -34,7 +35,13 @@ def main(argv=None) -> int:
         parser.print_help()
         return 2
     try:
-        return int(args.func(args) or 0)
+        from ogc_ref.threads import limit_threads
+
+        # Every command with one BLAS/OpenMP thread per runtime (env OGC_REF_BLAS_THREADS), as its
+        # worker processes have: faster here (threads.py says why), and the numbers of a command
+        # do not depend on the machine's thread count or on --jobs.
+        with limit_threads():
+            return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError, PermissionError) as e:
         print(f"ogc-ref {args.command}: error: {e}", file=sys.stderr)
         return 2

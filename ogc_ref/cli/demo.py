@@ -72,13 +72,6 @@ def _pct(m):
 
 
 def run(args) -> int:
-    from ogc_ref.threads import limit_threads
-
-    with limit_threads():  # one BLAS/OpenMP thread (env OGC_REF_BLAS_THREADS); threads.py says why
-        return _run(args)
-
-
-def _run(args) -> int:
     from ogc_ref import train as T
 
     t_all = time.perf_counter()

@@ -294,13 +294,6 @@ def flow_jobs(jobs=None) -> int:
 
 
 def run(args) -> int:
-    from ogc_ref.threads import limit_threads
-
-    with limit_threads():  # one BLAS/OpenMP thread (env OGC_REF_BLAS_THREADS); threads.py says why
-        return _run(args)
-
-
-def _run(args) -> int:
     import time
 
     from ogc_ref import train as T

@@ -32,9 +32,20 @@ def limit_threads(n=None):
     return threadpool_limits(n)
 
 
-def worker_pool(n):
+def worker_pool(n, initializer=None, initargs=()):
     """A pool of n spawned worker processes, each limited to one BLAS/OpenMP thread (the workers
-    already fill the cores). Spawned, not forked: a fork would copy this process's thread pools."""
+    already fill the cores). Spawned, not forked: a fork would copy this process's thread pools.
+    initializer(*initargs), if given, then runs once in each worker (e.g. to keep data that every
+    task needs, so that the tasks need not carry it)."""
+    import functools
     import multiprocessing
 
-    return multiprocessing.get_context("spawn").Pool(n, initializer=limit_threads)
+    return multiprocessing.get_context("spawn").Pool(
+        n, initializer=functools.partial(_init_worker, initializer, initargs)
+    )
+
+
+def _init_worker(initializer, initargs):
+    limit_threads()
+    if initializer is not None:
+        initializer(*initargs)

@@ -713,9 +713,17 @@ def train_model(
     )
 
 
-def _probe_candidate(job):
-    """Epochs of one probed seed in a worker process: its whole training state after epoch `last`."""
-    tr, va, cfg, invariance, part = job
+_PROBE = {}  # in a probe worker: the (train, val, cfg, invariance) of its probe, set once
+
+
+def _probe_setup(tr, va, cfg, invariance):
+    _PROBE["job"] = (tr, va, cfg, invariance)
+
+
+def _probe_candidate(part):
+    """Epochs of one probed seed in a worker process: its whole training state after epoch `last`.
+    part: (seed, state after the seed's previous epochs or None, last epoch)."""
+    tr, va, cfg, invariance = _PROBE["job"]
     return train_model(tr, va, cfg, invariance=invariance, show_progress=False, _probe_part=part)
 
 
@@ -737,14 +745,15 @@ def _probe_in_workers(seeds, tr, va, cfg, invariance, jobs, desc, show_progress,
                    enabled=show_progress)
     state, done, running = dict.fromkeys(seeds), dict.fromkeys(seeds, 0), set()
     finished = queue.Queue()  # (seed, state or exception), put by the pool's result thread
-    with worker_pool(n) as pool:
+    # the pairs go to each worker once; an epoch's task carries only the seed's state
+    with worker_pool(n, _probe_setup, (tr, va, cfg, invariance)) as pool:
         while True:
             waiting = [s for s in seeds if s not in running and done[s] < probe]
             for s in sorted(waiting, key=lambda s: done[s])[: n - len(running)]:  # most epochs left first
                 running.add(s)
                 pool.apply_async(
                     _probe_candidate,
-                    ((tr, va, cfg, invariance, (s, state[s], done[s] + 1)),),
+                    ((s, state[s], done[s] + 1),),
                     callback=lambda r, s=s: finished.put((s, r)),
                     error_callback=lambda e, s=s: finished.put((s, e)),
                 )

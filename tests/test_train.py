@@ -168,8 +168,9 @@ def test_restart_probe_gives_a_free_process_the_seed_with_most_epochs_left(data,
     tasks = []
 
     class InlinePool:  # runs each task at once, in this process, and records it
-        def __init__(self, n):
+        def __init__(self, n, initializer=None, initargs=()):
             self.n = n
+            initializer(*initargs)  # the probe's data, once per worker
 
         def __enter__(self):
             return self
@@ -178,8 +179,8 @@ def test_restart_probe_gives_a_free_process_the_seed_with_most_epochs_left(data,
             return False
 
         def apply_async(self, f, args, callback, error_callback):
-            part = args[0][-1]
-            tasks.append((part[0], part[2]))
+            seed, _, last = args[0]  # a task carries the seed's state, not the pairs
+            tasks.append((seed, last))
             callback(f(*args))
 
     monkeypatch.setattr(threads, "worker_pool", InlinePool)

@@ -993,13 +993,9 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
     bar = Progress(n_items * len(rows), desc=f"flow {split}", enabled=progress)
     written: dict = {}
     gts, ests, secs = [], [], 0.0
-    pool = None
-    if jobs > 1 and n_items > 1:
-        from ogc_ref.threads import worker_pool
+    from ogc_ref.threads import ordered_map
 
-        pool = worker_pool(min(jobs, n_items))
-    try:
-        results = pool.imap(_item_flows, tasks) if pool else map(_item_flows, tasks)
+    with ordered_map(_item_flows, tasks, jobs, n_items) as results:
         for (item_name, gt), (est, sec) in zip(truth, results):
             secs += sec
             if any(r not in est for r in rows):
@@ -1009,9 +1005,6 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
                 gts.append(gt[r])
                 ests.append(est[r])
                 bar.update(1)
-    finally:
-        if pool:
-            pool.terminate()
     bar.close()
     sel = [list(r) for r in rows]
     path = dataset.write_flow_preds(name, split, written, view_sel=sel, flow_root=flow_root)

@@ -10,9 +10,10 @@ threadpool_limits only reaches the runtimes already loaded, so every library tha
 
 from __future__ import annotations
 
+import contextlib
 import os
 
-__all__ = ["limit_threads", "worker_pool"]
+__all__ = ["limit_threads", "worker_pool", "ordered_map"]
 
 
 def limit_threads(n=None):
@@ -49,3 +50,17 @@ def _init_worker(initializer, initargs):
     limit_threads()
     if initializer is not None:
         initializer(*initargs)
+
+
+@contextlib.contextmanager
+def ordered_map(fn, tasks, jobs, n_tasks):
+    """`with ordered_map(fn, tasks, jobs, n_tasks) as results:` fn over tasks, results in task order.
+
+    With jobs > 1 and more than one task, in min(jobs, n_tasks) worker processes (`worker_pool`,
+    terminated on leaving the block, also on an error); otherwise here, one task after another.
+    fn must be picklable (module level) and its results must not depend on the process."""
+    if jobs > 1 and n_tasks > 1:
+        with worker_pool(min(jobs, n_tasks)) as pool:  # Pool.__exit__ terminates the workers
+            yield pool.imap(fn, tasks)
+    else:
+        yield map(fn, tasks)

@@ -743,17 +743,21 @@ def _probe_in_workers(seeds, tr, va, cfg, invariance, jobs, desc, show_progress,
     n = min(jobs, len(seeds))
     bar = Progress(len(seeds) * probe, f"{desc} probe: {len(seeds)} seeds in {n} processes",
                    enabled=show_progress)
-    state, done, running = dict.fromkeys(seeds), dict.fromkeys(seeds, 0), set()
+    state, running = dict.fromkeys(seeds), set()
+
+    def done(s):  # epochs the seed has trained
+        return 0 if state[s] is None else state[s]["st"]["epoch"]
+
     finished = queue.Queue()  # (seed, state or exception), put by the pool's result thread
     # the pairs go to each worker once; an epoch's task carries only the seed's state
     with worker_pool(n, _probe_setup, (tr, va, cfg, invariance)) as pool:
         while True:
-            waiting = [s for s in seeds if s not in running and done[s] < probe]
-            for s in sorted(waiting, key=lambda s: done[s])[: n - len(running)]:  # most epochs left first
+            waiting = [s for s in seeds if s not in running and done(s) < probe]
+            for s in sorted(waiting, key=done)[: n - len(running)]:  # most epochs left first
                 running.add(s)
                 pool.apply_async(
                     _probe_candidate,
-                    ((s, state[s], done[s] + 1),),
+                    ((s, state[s], done(s) + 1),),
                     callback=lambda r, s=s: finished.put((s, r)),
                     error_callback=lambda e, s=s: finished.put((s, e)),
                 )
@@ -763,7 +767,7 @@ def _probe_in_workers(seeds, tr, va, cfg, invariance, jobs, desc, show_progress,
             if isinstance(r, BaseException):
                 raise r
             running.discard(s)
-            state[s], done[s] = r, r["st"]["epoch"]
+            state[s] = r
             bar.update(1)
     bar.close()  # then the log lines: a line printed inside the bar would break it
     out = [state[s] for s in seeds]
@@ -901,18 +905,12 @@ def refine_flows(
     tasks = ((params, net_cfg, pc1[j], pc2[j], fl[j], n_iter, temperature, n_points) for j in chunks)
     new = numpy.empty_like(fl)
     bar = Progress(len(pairs), f"OA-ICP {split} ({n_iter} it)", enabled=show_progress)
-    pool = None
-    if jobs > 1 and len(chunks) > 1:
-        from .threads import worker_pool
+    from .threads import ordered_map
 
-        pool = worker_pool(min(jobs, len(chunks)))
-    try:
-        for j, out in zip(chunks, pool.imap(_refine_chunk, tasks) if pool else map(_refine_chunk, tasks)):
+    with ordered_map(_refine_chunk, tasks, jobs, len(chunks)) as results:
+        for j, out in zip(chunks, results):
             new[j] = out
             bar.update(len(out))
-    finally:
-        if pool is not None:
-            pool.terminate()
     bar.close()
     by_item = {}
     for k, p in enumerate(pairs):

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from .train import add_data_args, add_jobs_arg, job_count, log, open_data, read_ids
+from .train import add_data_args, add_jobs_arg, flow_jobs, log, open_data, read_ids
 
 
 def add_parser(sub):
@@ -54,7 +54,7 @@ def run(args) -> int:
 
     if args.iters < 1:
         raise ValueError(f"--iters must be >= 1, got {args.iters}")
-    jobs = job_count(args.jobs, 4)
+    jobs = flow_jobs(args.jobs)
     params, net_cfg, _ = T.load_model(args.checkpoint)  # n_points: see refine_flows below
     ds = open_data(args)
     ids = read_ids(args.ids)

@@ -288,8 +288,9 @@ def jobs_from(args) -> int:
 
 
 def flow_jobs(jobs=None) -> int:
-    """Worker processes for estimating flows, default one per core, at most 4 (the flows do not
-    depend on it; `ogc-ref flow`, `train` and `demo` share this default)."""
+    """Worker processes for work on flows, default one per core, at most 4 (the flows do not
+    depend on it): estimating them (`ogc-ref flow`, `train`, `demo`) and refining them (`ogc-ref
+    icp`)."""
     return job_count(jobs, 4)
 
 

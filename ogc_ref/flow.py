@@ -995,7 +995,7 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
     gts, ests, secs = [], [], 0.0
     from ogc_ref.threads import ordered_map
 
-    with ordered_map(_item_flows, tasks, jobs, n_items) as results:
+    with ordered_map(_item_flows, tasks, jobs, n_items, what=f"scene flow of split {split}") as results:
         for (item_name, gt), (est, sec) in zip(truth, results):
             secs += sec
             if any(r not in est for r in rows):

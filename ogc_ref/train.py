@@ -735,7 +735,7 @@ def _probe_in_workers(seeds, tr, va, cfg, invariance, jobs, desc, show_progress,
     the state (parameters, Adam moments, RNG, history) travels with it, so every seed's run is the
     same as in one process, bit for bit, and the processes stay busy until the last epochs.
     """
-    import queue
+    from concurrent.futures import FIRST_COMPLETED, wait
 
     from .threads import worker_pool
 
@@ -743,32 +743,27 @@ def _probe_in_workers(seeds, tr, va, cfg, invariance, jobs, desc, show_progress,
     n = min(jobs, len(seeds))
     bar = Progress(len(seeds) * probe, f"{desc} probe: {len(seeds)} seeds in {n} processes",
                    enabled=show_progress)
-    state, running = dict.fromkeys(seeds), set()
+    state, running = dict.fromkeys(seeds), {}  # running: {future of an epoch: its seed}
 
     def done(s):  # epochs the seed has trained
         return 0 if state[s] is None else state[s]["st"]["epoch"]
 
-    finished = queue.Queue()  # (seed, state or exception), put by the pool's result thread
-    # the pairs go to each worker once; an epoch's task carries only the seed's state
-    with worker_pool(n, _probe_setup, (tr, va, cfg, invariance)) as pool:
+    # the pairs go to each worker once; an epoch's task carries only the seed's state. A worker
+    # that dies fails its future, and leaving the block then raises threads.WorkerDied
+    with worker_pool(n, _probe_setup, (tr, va, cfg, invariance), what=f"the restart probe of {desc}") as pool:
         while True:
-            waiting = [s for s in seeds if s not in running and done(s) < probe]
+            busy = set(running.values())
+            waiting = [s for s in seeds if s not in busy and done(s) < probe]
             for s in sorted(waiting, key=done)[: n - len(running)]:  # most epochs left first
-                running.add(s)
-                pool.apply_async(
-                    _probe_candidate,
-                    ((s, state[s], done(s) + 1),),
-                    callback=lambda r, s=s: finished.put((s, r)),
-                    error_callback=lambda e, s=s: finished.put((s, e)),
-                )
+                running[pool.submit(_probe_candidate, (s, state[s], done(s) + 1))] = s
             if not running:
                 break
-            s, r = finished.get()
-            if isinstance(r, BaseException):
-                raise r
-            running.discard(s)
-            state[s] = r
-            bar.update(1)
+            # the epochs that ended (more than one at once: their seeds then join `waiting`
+            # together, which picks the same seeds as taking them one by one)
+            ended, _ = wait(running, return_when=FIRST_COMPLETED)
+            for f in sorted(ended, key=lambda f: seeds.index(running[f])):
+                state[running.pop(f)] = f.result()  # a task's error is raised here
+                bar.update(1)
     bar.close()  # then the log lines: a line printed inside the bar would break it
     out = [state[s] for s in seeds]
     for c in out:
@@ -907,7 +902,7 @@ def refine_flows(
     bar = Progress(len(pairs), f"OA-ICP {split} ({n_iter} it)", enabled=show_progress)
     from .threads import ordered_map
 
-    with ordered_map(_refine_chunk, tasks, jobs, len(chunks)) as results:
+    with ordered_map(_refine_chunk, tasks, jobs, len(chunks), what=f"OA-ICP of split {split}") as results:
         for j, out in zip(chunks, results):
             new[j] = out
             bar.update(len(out))

@@ -162,15 +162,18 @@ def test_restart_probe_in_worker_processes_is_the_same(data, tmp_path):
 
 
 def test_restart_probe_gives_a_free_process_the_seed_with_most_epochs_left(data, monkeypatch):
+    import concurrent.futures
+
     from ogc_ref import threads
 
     tr, va = data
     tasks = []
 
     class InlinePool:  # runs each task at once, in this process, and records it
-        def __init__(self, n, initializer=None, initargs=()):
+        def __init__(self, n, initializer=None, initargs=(), *, what):
             self.n = n
             initializer(*initargs)  # the probe's data, once per worker
+            assert "probe" in what  # what a dead worker's error would say was running
 
         def __enter__(self):
             return self
@@ -178,10 +181,12 @@ def test_restart_probe_gives_a_free_process_the_seed_with_most_epochs_left(data,
         def __exit__(self, *a):
             return False
 
-        def apply_async(self, f, args, callback, error_callback):
+        def submit(self, f, *args):  # a future that has its result already
             seed, _, last = args[0]  # a task carries the seed's state, not the pairs
             tasks.append((seed, last))
-            callback(f(*args))
+            out = concurrent.futures.Future()
+            out.set_result(f(*args))
+            return out
 
     monkeypatch.setattr(threads, "worker_pool", InlinePool)
     cfg = _cfg(epochs=2, seed=7, restarts=3, restart_epochs=2)

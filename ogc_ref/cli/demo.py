@@ -8,6 +8,7 @@ flow estimation (no labels) -> Algorithm 1 with R = 2 rounds (training, object-a
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import time
 from pathlib import Path
@@ -104,23 +105,18 @@ def run(args) -> int:
     test = [dict(f) for f in test]
 
     # 3-4 (OGC_sup, baselines) need nothing from the OGC rounds: with a second core they run beside
-    side = None
-    if jobs > 1 and not (args.no_sup and args.no_baselines):
-        from ogc_ref.threads import worker_pool
+    with contextlib.ExitStack() as second:  # leaving on an error (OGC failed) stops the second process
+        side = None
+        if jobs > 1 and not (args.no_sup and args.no_baselines):
+            from ogc_ref.threads import worker_pool
 
-        pool = worker_pool(1)
-        side = pool.apply_async(_side_job, ((args, cfg, out, spec, flow_root, ids, test, False),))
-        pool.close()
-        log("OGC_sup and the baselines run in a second process (--jobs 1: one after the other)")
+            pool = second.enter_context(worker_pool(1, what="OGC_sup and the baselines (second process)"))
+            side = pool.submit(_side_job, (args, cfg, out, spec, flow_root, ids, test, False))
+            log("OGC_sup and the baselines run in a second process (--jobs 1: one after the other)")
 
-    # 2. OGC: R rounds of training + object-aware ICP
-    try:
+        # 2. OGC: R rounds of training + object-aware ICP
         rounds = run_rounds(args, ds, cfg, out / "ogc", spec, flow_root, ids, test, jobs, show)
-        side_out = side.get() if side is not None else None
-    finally:
-        if side is not None:
-            pool.terminate()  # a no-op after get(); stops the second process when OGC failed
-            pool.join()
+        side_out = side.result() if side is not None else None  # its death: threads.WorkerDied
     res = rounds[-1].pop("result")
     for r in rounds:
         stages[f"ogc_round{r['round']}"] = r["train_seconds"]

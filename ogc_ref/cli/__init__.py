@@ -34,15 +34,15 @@ def main(argv=None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
-    try:
-        from ogc_ref.threads import limit_threads
+    from ogc_ref.threads import WorkerDied, limit_threads
 
+    try:
         # Every command with one BLAS/OpenMP thread per runtime (env OGC_REF_BLAS_THREADS), as its
         # worker processes have: faster here (threads.py says why), and the numbers of a command
         # do not depend on the machine's thread count or on --jobs.
         with limit_threads():
             return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, PermissionError) as e:
+    except (ValueError, FileNotFoundError, PermissionError, WorkerDied) as e:
         print(f"ogc-ref {args.command}: error: {e}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # `ogc-ref ... | head`: the reader left; not an error of ours

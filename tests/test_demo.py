@@ -96,6 +96,28 @@ def test_second_process_runs_at_a_lower_priority(monkeypatch):
     assert demo._side_job("job") == ("ran", "job") and calls == [10]
 
 
+def test_second_process_is_stopped_when_the_ogc_rounds_fail(tmp_path, monkeypatch, capsys):
+    import multiprocessing
+    import time
+
+    from ogc_ref.cli import demo
+
+    failed = []
+
+    def fail(*a, **k):
+        time.sleep(1.0)  # the second process is running OGC_sup by now (or still starting)
+        failed.append(time.perf_counter())
+        raise ValueError("the rounds failed")
+
+    monkeypatch.setattr(demo, "run_rounds", fail)
+    assert main(["demo", "--out", str(tmp_path / "f"), *MINI, "--jobs", "2"]) == 2
+    assert "ogc-ref demo: error: the rounds failed" in capsys.readouterr().err
+    # terminated, not waited for (OGC_sup and the baselines would take longer)
+    while multiprocessing.active_children() and time.perf_counter() - failed[0] < 10:
+        time.sleep(0.05)
+    assert multiprocessing.active_children() == []
+
+
 def test_demo_help_mentions_defaults(capsys):
     with pytest.raises(SystemExit):
         main(["demo", "--help"])

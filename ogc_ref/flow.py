@@ -960,7 +960,8 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
     the view pairs of an item are estimated together by `estimate_views` (both directions of a
     pair from one solution, the base averaged over the views with `multiview`), or with
     `joint_rows=False` each row by its own `estimate` solve, from its own first frame.
-    jobs: worker processes (items are independent; the result does not depend on it).
+    jobs: worker processes (items are independent; the result does not depend on it when this
+    process has the workers' BLAS thread limit, `threads.limit_threads`, as every ogc-ref command).
     cfg: FlowConfig fields / `preset=` for `estimate`.
     Returns {"estimated": metrics, "zero": metrics, "seconds_per_pair": float (compute seconds per
     estimated row, summed over workers), "n_pairs": int (estimated rows), "path": str}, metrics

@@ -7,6 +7,11 @@ with two jobs at once unlimited threads busy-wait: a 3-epoch training took 48.9 
 threadpool_limits only reaches the runtimes already loaded, so every library that brings one
 (numpy's and scipy's OpenBLAS, scikit-learn's OpenMP) is imported first.
 
+The thread count can change the last bits: seen with NumPy 2.4.6 (OpenBLAS 0.3.31), a matmul on two
+threads rounds differently from one on one thread, and training amplifies that. So a run in
+worker processes (one thread each, or OGC_REF_BLAS_THREADS) equals a run here only when this
+process has the same limit, which `ogc_ref.cli.main` sets for every command.
+
 A worker process can die without a word (the kernel's out-of-memory killer sends SIGKILL):
 multiprocessing.Pool then starts another one and waits forever for the lost result. The pools
 here are concurrent.futures process pools, which notice the death and fail every pending task;

@@ -573,7 +573,8 @@ def train_model(
     cfg.restarts > 1 (needs val_pairs): probe seeds cfg.seed, cfg.seed + 1, ... for
     cfg.restart_epochs epochs each and continue the one of lowest validation loss; its history
     includes its probe epochs, and `TrainResult.restarts` lists every probed seed's loss.
-    jobs > 1: the probed seeds train in that many worker processes (the same result as jobs=1).
+    jobs > 1: the probed seeds train in that many worker processes (the same result as jobs=1 when
+    this process has the workers' BLAS thread limit, `threads.limit_threads`, as every ogc-ref command).
     """
     from . import segnet
 
@@ -883,7 +884,8 @@ def refine_flows(
     flows go to FLOW_ROOT/<flow_out> in the official flow_preds layout. Returns
     {"before": eval_flow, "after": eval_flow} against the ground truth (EPE3D etc.).
     jobs > 1: the chunks of `batch_size` pairs are refined in that many worker processes; the
-    chunks are the same as with jobs=1, and so are the flows, bit for bit.
+    chunks are the same as with jobs=1, and so are the flows, bit for bit (at the workers' BLAS
+    thread limit in this process too: `threads.limit_threads`).
     """
     from .metrics import eval_flow
 

@@ -29,6 +29,19 @@ def load_official(module: str):
     return official.load(str(OGC_SRC))(module)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _blas_thread_limit():
+    """The whole session at the BLAS/OpenMP thread limit of the workers and of every ogc-ref command
+    (`threads.limit_threads`: OGC_REF_BLAS_THREADS, default 1). The tests that compare a run in
+    worker processes with one in this process need it: with NumPy 2.4.6 (OpenBLAS 0.3.31) a
+    two-thread matmul rounds differently from a one-thread one, so an unlimited pytest process
+    (2 threads on 2 cores) trains a slightly different network than its one-thread workers."""
+    from ogc_ref.threads import limit_threads
+
+    with limit_threads():
+        yield
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)

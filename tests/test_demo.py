@@ -48,6 +48,11 @@ def _check_schema(r, n_rounds):
         assert set(FLOW) <= set(rd["flow"]) and set(METRICS) <= set(rd["OGC"])
     assert r["rounds"][-1]["OGC"] == r["methods"]["OGC"]
     assert {"flow", "ogc_round1", "ogc_sup", "baselines"} <= set(r["stage_seconds"])
+    env = r["environment"]  # what the last bits depend on
+    import numpy
+
+    assert env["numpy"] == numpy.__version__ and env["python"].count(".") == 2
+    assert any(b["internal_api"] == "openblas" and b["version"] for b in env["blas"])
 
 
 def _strip_times(r):

@@ -160,6 +160,7 @@ def run(args) -> int:
         "baseline_selection_val_F1": {k: b["selection"] for k, b in base.items()},
         "checkpoint": str(Path(rounds[-1]["best"]).relative_to(out)) if rounds[-1]["best"] else None,
         "config": T.config_to_dict(cfg),
+        "environment": environment(),
     }
     _plot_training(out / "training.png", rounds, sup_hist)
     _plot_segmentation(out / "segmentation.png", test, res, sup, base, ds, spec, flow_root)
@@ -239,6 +240,29 @@ def _pct_flow(m):
     return {k: (float(v) if k == "EPE3D" else 100.0 * float(v)) for k, v in m.items()}
 
 
+def environment() -> dict:
+    """The versions that decide the last bits of results.json: Python, the numerical packages and
+    the BLAS/OpenMP runtimes loaded (with their thread counts). The same seed gives the same
+    results with the same versions; another NumPy or OpenBLAS build may round differently, and
+    training amplifies that (docs/train.md, eighth session)."""
+    import platform
+    from importlib.metadata import PackageNotFoundError, version
+
+    from threadpoolctl import threadpool_info
+
+    out = {"python": platform.python_version(), "machine": platform.machine()}
+    for pkg in ("ogc-ref", "numpy", "scipy", "autograd", "scikit-learn"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:  # a checkout on sys.path without an install
+            out[pkg] = None
+    out["blas"] = sorted(
+        ({k: i.get(k) for k in ("internal_api", "version", "num_threads")} for i in threadpool_info()),
+        key=lambda d: (str(d["internal_api"]), str(d["version"])),
+    )
+    return out
+
+
 def results_markdown(r) -> str:
     """results.md: a Table-1-style comparison, flow metrics per round, stage timings."""
     lines = []
@@ -316,6 +340,15 @@ def results_markdown(r) -> str:
         "| " + " | ".join(f"{v:.1f}" for v in r["stage_seconds"].values()) + f" | {r['seconds']:.1f} |",
         "",
     ]
+    env = r.get("environment")
+    if env:
+        pk = ", ".join(f"{k} {env[k]}" for k in ("numpy", "scipy", "autograd", "scikit-learn") if env.get(k))
+        blas = ", ".join(f"{b['internal_api']} {b['version']}" for b in env.get("blas", []))
+        lines += [
+            f"Python {env['python']}, {pk}; {blas}. The same seed gives the same numbers with these "
+            "versions; other NumPy / OpenBLAS builds round differently, and training amplifies it.",
+            "",
+        ]
     return "\n".join(lines)
 
 

@@ -6,13 +6,17 @@ stopping the suite (and a process left behind cannot keep the interpreter from e
 tasks the spawned workers run are in tests/pool_tasks.py, which they can import.
 """
 
+import contextlib
 import json
 import os
+import signal
 import subprocess
 import sys
 import textwrap
 import time
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 TIMEOUT = 60.0  # seconds; a scenario takes a few
@@ -162,3 +166,61 @@ def test_the_command_line_says_a_worker_died(tmp_path):
     assert out["code"] == 2 and seconds < 40
     assert "ogc-ref flow: error: a worker process died while running scene flow of split val" in stderr
     assert "Traceback" not in stderr
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads the process table from /proc")
+def test_sigterm_ends_a_command_and_its_workers(tmp_path):
+    # `kill PID` (or `timeout`, a scheduler's limit) on `ogc-ref flow --jobs 2`: exit 143 and no
+    # worker left behind (by default SIGTERM ends only the main process; its workers stay on)
+    code = (
+        "import sys\nfrom ogc_ref.cli import main\n"
+        f"sys.exit(main(['flow', '--data', 'sapien_tiny', '--split', 'train', '--out', 't', '--flow-root', "
+        f"{str(tmp_path)!r}, '--preset', 'fast', '--jobs', '2', '--quiet']))"
+    )
+    env = dict(os.environ, OGC_REF_BLAS_THREADS="1")
+    children = []
+    # stderr to a file: workers left behind would hold a pipe open, and reading it would hang
+    with open(tmp_path / "stderr", "w") as err:
+        proc = subprocess.Popen([sys.executable, "-c", code], cwd=ROOT, env=env, stderr=err)
+    try:
+        t0 = time.perf_counter()
+        while len(children) < 2 and time.perf_counter() - t0 < TIMEOUT:  # the two workers started
+            time.sleep(0.2)
+            children = _children(proc.pid)
+        assert len(children) == 2, "the workers did not start"
+        time.sleep(1.0)  # working on their first objects
+        proc.terminate()  # SIGTERM
+        rc = proc.wait(timeout=TIMEOUT)
+        assert rc == 143, (tmp_path / "stderr").read_text()
+        t0 = time.perf_counter()
+        while any(_alive(p) for p in children) and time.perf_counter() - t0 < 10:
+            time.sleep(0.1)
+        assert not any(_alive(p) for p in children)
+    finally:  # nothing left running when the test fails
+        for pid in [proc.pid] + [p for p in children if _alive(p)]:
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+
+
+def _children(pid):
+    """pids of the spawned worker processes whose parent is pid (Linux /proc; not the resource
+    tracker, multiprocessing's other child)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                stat = (d / "stat").read_text()
+                cmd = (d / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if int(stat.rsplit(")", 1)[1].split()[1]) == pid and b"spawn_main" in cmd:
+                out.append(int(d.name))
+    return out
+
+
+def _alive(pid):
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has ended

@@ -9,8 +9,11 @@ thread (`threads.limit_threads`).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import signal
 import sys
+import threading
 
 # Module names under ogc_ref.cli, in the order `ogc-ref --help` lists them.
 COMMANDS = ["golden", "data", "show", "flow", "train", "icp", "eval", "baselines", "demo"]
@@ -40,7 +43,7 @@ def main(argv=None) -> int:
         # Every command with one BLAS/OpenMP thread per runtime (env OGC_REF_BLAS_THREADS), as its
         # worker processes have: faster here (threads.py says why), and the numbers of a command
         # do not depend on the machine's thread count or on --jobs.
-        with limit_threads():
+        with limit_threads(), _sigterm_unwinds():
             return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError, PermissionError, WorkerDied) as e:
         print(f"ogc-ref {args.command}: error: {e}", file=sys.stderr)
@@ -48,6 +51,27 @@ def main(argv=None) -> int:
     except BrokenPipeError:  # `ogc-ref ... | head`: the reader left; not an error of ours
         sys.stderr.close()
         return 0
+
+
+@contextlib.contextmanager
+def _sigterm_unwinds():
+    """SIGTERM (`kill`, `timeout`, a batch scheduler's time limit) ends the command as Ctrl-C does:
+    it raises SystemExit(143) here, so the with blocks unwind, and worker pools terminate their
+    processes instead of leaving them behind, each with its copy of the data. By default the
+    signal ends only this process. Checkpoints already written stay (`--resume`). The previous
+    handler comes back afterwards (main() may run inside another program, e.g. the tests)."""
+    if threading.current_thread() is not threading.main_thread():  # signals only reach that one
+        yield
+        return
+
+    def stop(signum, frame):
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, stop)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

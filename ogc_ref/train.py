@@ -171,9 +171,13 @@ def _tiny() -> ExperimentConfig:
     -> 38.6 over the last 2 of 6 epochs); with the settings above round 2 scored 59.0 / 60.3 /
     54.5 with it for three of four seeds (56.2-57.5 without; round 1: 56.6), while the fourth broke
     in its first invariance epoch (validation loss 0.046 -> 0.085, F1 55 -> 38).
-    At this scale the seed decides much of the result. So OGC probes 3 seeds for 11 epochs (one
+    At this scale the seed decides much of the result. So OGC probes 2 seeds for 11 epochs (one
     past the invariance onset, which catches a seed it breaks) and continues the one of lowest
-    validation loss (restarts; docs/train.md); `--set train.restarts=1` turns that off.
+    validation loss (restarts; docs/train.md); `--set train.restarts=1` turns that off. Two, not the
+    three of sessions 3-7: on the eighth session's 2-core machine (about 2.3x slower per core) the
+    demo with 3 took 10:49, over the 10-minute bar; 2 seeds fill the 2 processes exactly, and the
+    third seed had the highest validation loss in both rounds there (R1 0.1372 against 0.1167 /
+    0.1105, R2 0.1172 against 0.1134 / 0.0854), so the results are the same.
     """
     tr = TrainConfig(
         segnet="lite",
@@ -191,7 +195,7 @@ def _tiny() -> ExperimentConfig:
         ball_q_radius=0.4,
         weights=[10.0, 0.03, 0.1],  # smoothness 0.03: at 0.1 the doubled radii collapse into one slot
         val_batch_size=32,
-        restarts=3,  # seeds 0, 1, 2 probed for 11 epochs; the lowest validation loss continues
+        restarts=2,  # seeds 0, 1 probed for 11 epochs (in 2 processes); the lowest validation loss goes on
         restart_epochs=11,  # one epoch past the invariance onset, so that a seed it breaks is not kept
     )
     sup = dataclasses.replace(tr, objective="sup", weights=[2.0, 0.0], lr=1e-3, restarts=1)

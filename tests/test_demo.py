@@ -77,14 +77,14 @@ def test_demo_miniature_schema_and_determinism(tmp_path):
     assert rb["rounds"] == r["rounds"]  # same seed, same numbers
 
 
-def test_demo_second_process_gives_the_same_results(tmp_path, capsys):
+def test_demo_side_processes_give_the_same_results(tmp_path, capsys):
     """--jobs 2 runs OGC_sup and the baselines beside the OGC rounds; --jobs 1 after them."""
     runs = {}
     for jobs in ("1", "2"):
         assert main(["demo", "--out", str(tmp_path / jobs), *MINI, "--jobs", jobs]) == 0
         runs[jobs] = json.loads((tmp_path / jobs / "results.json").read_text())
-    assert runs["2"]["jobs"] == 2 and "second process" in (tmp_path / "2" / "results.md").read_text()
-    assert "second process" not in (tmp_path / "1" / "results.md").read_text()
+    assert runs["2"]["jobs"] == 2 and "side processes" in (tmp_path / "2" / "results.md").read_text()
+    assert "side processes" not in (tmp_path / "1" / "results.md").read_text()
     a, b = _strip_times(runs["1"]), _strip_times(runs["2"])
     a.pop("jobs"), b.pop("jobs")
     assert a == b
@@ -92,16 +92,16 @@ def test_demo_second_process_gives_the_same_results(tmp_path, capsys):
     assert "--jobs must be >= 1" in capsys.readouterr().err and not (tmp_path / "0").exists()
 
 
-def test_second_process_runs_at_a_lower_priority(monkeypatch):
+def test_side_processes_run_at_a_lower_priority(monkeypatch):
     from ogc_ref.cli import demo
 
     calls = []
     monkeypatch.setattr(os, "nice", lambda inc: calls.append(inc) or inc, raising=False)
-    monkeypatch.setattr(demo, "_sup_and_baselines", lambda job, ds=None: ("ran", job))
-    assert demo._side_job("job") == ("ran", "job") and calls == [10]
+    monkeypatch.setattr(demo, "_sup_and_baselines", lambda job, ds=None, parts=(): ("ran", job, parts))
+    assert demo._side_job(("job", "sup")) == ("ran", "job", ("sup",)) and calls == [10]
 
 
-def test_second_process_is_stopped_when_the_ogc_rounds_fail(tmp_path, monkeypatch, capsys):
+def test_side_processes_are_stopped_when_the_ogc_rounds_fail(tmp_path, monkeypatch, capsys):
     import multiprocessing
     import time
 
@@ -110,7 +110,7 @@ def test_second_process_is_stopped_when_the_ogc_rounds_fail(tmp_path, monkeypatc
     failed = []
 
     def fail(*a, **k):
-        time.sleep(1.0)  # the second process is running OGC_sup by now (or still starting)
+        time.sleep(1.0)  # the side processes are running OGC_sup and the baselines by now (or starting)
         failed.append(time.perf_counter())
         raise ValueError("the rounds failed")
 

@@ -58,7 +58,7 @@ def add_parser(sub):
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     add_jobs_arg(
         p, "processes (default: 2 on a machine with 2 or more cores): OGC_sup and the baselines run "
-        "in a second process beside the OGC rounds, the seeds probed by train.restarts train in N "
+        "in two side processes beside the OGC rounds, the seeds probed by train.restarts train in N "
         "processes, and so do the flow estimates (default there: up to 4); the same results with any "
         "N, less wall time",
     )
@@ -104,19 +104,24 @@ def run(args) -> int:
     test = ds.frames("test", **T.subset(ds, "test", args.max_objects, ids))
     test = [dict(f) for f in test]
 
-    # 3-4 (OGC_sup, baselines) need nothing from the OGC rounds: with a second core they run beside
-    with contextlib.ExitStack() as second:  # leaving on an error (OGC failed) stops the second process
-        side = None
-        if jobs > 1 and not (args.no_sup and args.no_baselines):
+    # 3-4 (OGC_sup, baselines) need nothing from the OGC rounds: with a second core they run beside,
+    # each in its own process, so that both cores share what is left of them when the rounds end
+    job = (args, cfg, out, spec, flow_root, ids, test, False)
+    parts = [part for part, off in (("sup", args.no_sup), ("baselines", args.no_baselines)) if not off]
+    with contextlib.ExitStack() as side:  # leaving on an error (OGC failed) stops the side processes
+        futures = []
+        if jobs > 1 and parts:
             from ogc_ref.threads import worker_pool
 
-            pool = second.enter_context(worker_pool(1, what="OGC_sup and the baselines (second process)"))
-            side = pool.submit(_side_job, (args, cfg, out, spec, flow_root, ids, test, False))
-            log("OGC_sup and the baselines run in a second process (--jobs 1: one after the other)")
+            what = "OGC_sup and the baselines (side processes)"
+            pool = side.enter_context(worker_pool(len(parts), what=what))
+            futures = [pool.submit(_side_job, (job, part)) for part in parts]
+            log("OGC_sup and the baselines run in side processes (--jobs 1: one after the other)")
 
         # 2. OGC: R rounds of training + object-aware ICP
         rounds = run_rounds(args, ds, cfg, out / "ogc", spec, flow_root, ids, test, jobs, show)
-        side_out = side.result() if side is not None else None  # its death: threads.WorkerDied
+        # (a side process's death: threads.WorkerDied)
+        side_out = _merge_side([f.result() for f in futures]) if futures else None
     res = rounds[-1].pop("result")
     for r in rounds:
         stages[f"ogc_round{r['round']}"] = r["train_seconds"]
@@ -125,7 +130,7 @@ def run(args) -> int:
     methods = {"OGC": rounds[-1]["OGC"]}
 
     if side_out is None:
-        side_out = _sup_and_baselines((args, cfg, out, spec, flow_root, ids, test, show), ds)
+        side_out = _sup_and_baselines((args, cfg, out, spec, flow_root, ids, test, show), ds, parts)
     methods.update(side_out["methods"])
     stages.update(side_out["stages"])
     sup, base = side_out["sup"], side_out["base"]
@@ -173,26 +178,43 @@ def run(args) -> int:
     return 0
 
 
-def _side_job(job):
-    """`_sup_and_baselines` in the second process, at a lower CPU priority (nice 10).
+def _side_job(task):
+    """One part of `_sup_and_baselines` ("sup" or "baselines") in a side process, at a lower CPU
+    priority (nice 10). task: (job, part).
 
-    Why: the OGC rounds are the critical path; they leave a core idle only in short windows (the
-    last epochs of a round, after its probe). At equal priority the second process took half a
-    core from them all along; niced, it mostly runs in those windows. Only the timing changes."""
+    Why niced: the OGC rounds are the critical path; they leave a core idle only in short windows
+    (the last epochs of a round, after its probe). At equal priority a side process took half a
+    core from them all along; niced, it mostly runs in those windows. Why two: when the rounds
+    end, what is left of OGC_sup and of the baselines then runs on both cores, not on one (the
+    baselines had finished a minute after the rounds, with a core idle). Only the timing changes."""
     import os
 
+    job, part = task
     if hasattr(os, "nice"):
         os.nice(10)
-    return _sup_and_baselines(job)
+    return _sup_and_baselines(job, parts=(part,))
 
 
-def _sup_and_baselines(job, ds=None):
+def _merge_side(outs):
+    """One `_sup_and_baselines` result from those of its parts."""
+    merged = {"methods": {}, "stages": {}, "sup": None, "base": {}}
+    for o in outs:
+        merged["methods"].update(o["methods"])
+        merged["stages"].update(o["stages"])
+        merged["sup"] = merged["sup"] if o["sup"] is None else o["sup"]
+        merged["base"].update(o["base"])
+    return merged
+
+
+def _sup_and_baselines(job, ds=None, parts=("sup", "baselines")):
     """Stages 3-4 of the demo: OGC_sup and the classical baselines on the test frames.
 
     Module level, so that a worker process can run it beside the OGC rounds. job: (args, cfg, out,
     flow spec, flow_root, ids, test frames, show_progress); ds: the open dataset (a worker opens
-    its own). Returns {"methods", "stages", "sup", "base"}: test metrics by method name, seconds by
-    stage, the OGC_sup TrainResult (None with --no-sup) and the baselines' results (run_baselines)."""
+    its own); parts: which of the two to run ("sup", "baselines"; --no-sup / --no-baselines skip
+    theirs anyway). Returns {"methods", "stages", "sup", "base"}: test metrics by method name,
+    seconds by stage, the OGC_sup TrainResult (None without it) and the baselines' results
+    (run_baselines; {} without them)."""
     from ogc_ref import train as T
 
     from .train import open_data
@@ -201,7 +223,7 @@ def _sup_and_baselines(job, ds=None):
     ds = ds if ds is not None else open_data(args)
     methods, stages, sup, base = {}, {}, None, {}
     # 3. OGC_sup: the same network on ground-truth masks
-    if not args.no_sup:
+    if "sup" in parts and not args.no_sup:
         t0 = time.perf_counter()
         sup = T.train_sup(
             ds, cfg, out / "ogc_sup", max_objects=args.max_objects, ids=ids, resume=args.resume,
@@ -213,7 +235,7 @@ def _sup_and_baselines(job, ds=None):
         stages["ogc_sup"] = time.perf_counter() - t0
         log(f"OGC_sup: test F1 {methods['OGC_sup']['F1']:.1f} ({stages['ogc_sup']:.0f} s)")
     # 4. classical baselines on the same test frames (parameters chosen on val)
-    if not args.no_baselines:
+    if "baselines" in parts and not args.no_baselines:
         from .baselines import run_baselines
 
         t0 = time.perf_counter()
@@ -331,7 +353,7 @@ def results_markdown(r) -> str:
         "## Time per stage (seconds, this machine)",
         "",
         *(
-            ["OGC_sup and the baselines ran in a second process beside the OGC rounds.", ""]
+            ["OGC_sup and the baselines ran in side processes beside the OGC rounds.", ""]
             if r.get("jobs", 1) > 1 and ("ogc_sup" in r["stage_seconds"] or "baselines" in r["stage_seconds"])
             else []
         ),

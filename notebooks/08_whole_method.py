@@ -100,14 +100,14 @@ print("training flow:", spec)
 # `ogc-ref demo` trains longer and differs in three measured ways (`ogc_ref.train._tiny`,
 # docs/train.md): smoothness radii twice the official ones (they are meant for 512 points; at
 # 128 the same neighbours are twice as far) with weight 0.03, the invariance loss in the last
-# round from epoch 11, and 3 seeds probed per round. Note also that an all-in-one-slot mask has
+# round from epoch 11, and 2 seeds probed per round. Note also that an all-in-one-slot mask has
 # zero smoothness *and* zero invariance loss: only the dynamic loss argues against it.
 
 # %%
 cfg = train.preset("tiny")
 cfg.rounds = ROUNDS
-# one seed per round: the preset's restarts (3 seeds probed, the lowest validation loss kept; not
-# part of the paper) would triple the cost of these short rounds
+# one seed per round: the preset's restarts (2 seeds probed, the lowest validation loss kept; not
+# part of the paper) would nearly double the cost of these short rounds
 cfg.train = dataclasses.replace(cfg.train, epochs=EPOCHS, aug_transform_epoch=EPOCHS - INVARIANCE_EPOCHS,
                                 start_steps=[0, SMOOTH_START, 0], lr=LR, restarts=1,
                                 weights=[10.0, 0.1, 0.1], knn_radius=0.1, ball_q_radius=0.2)

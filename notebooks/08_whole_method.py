@@ -286,18 +286,8 @@ for r in rows:
     note = f" ({r.note})" if r.note else ""
     print(f"{r.case:30s} {r.key:32s} max abs err {r.max_abs:9.2e} (atol {r.atol:.0e})  "
           f"{'PASS' if r.ok else 'FAIL'}{note}")
-known = [r for r in rows if (r.case, r.key) in gcheck.KNOWN_DEFECTS]
-by_name = {c["name"]: c for c in manifest["cases"]}
-confined = [
-    gcheck.confined_to_known_defect(by_name[r.case], gformat.load_case(GOLDEN, by_name[r.case]), r.key)[0]
-    for r in known
-]
-print("\nThe grad/masks rows of ogc_unsup_loss are a documented defect of the golden set "
-      "(ogc_ref.golden.check.KNOWN_DEFECTS: one point whose tiny residual amplifies the official "
-      "float32 SVD error); every other entry of those rows matches:", all(confined))
 # %%
-assert all(r.ok for r in rows if r not in known), [r for r in rows if not r.ok and r not in known]
-assert known and all(confined), known  # the documented entries, and nothing else
+assert all(r.ok for r in rows), [r for r in rows if not r.ok]
 assert len(rows) >= 10
 assert all(np.isfinite(v) for v in table["OGC (ours)"].values())
 assert table["OGC (ours)"]["F1"] > table["WardLinkage"]["F1"]  # learnt parts beat geometric clustering

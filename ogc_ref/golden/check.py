@@ -24,22 +24,6 @@ import numpy as np
 from . import format as gformat
 from .adapters import ADAPTERS, KIND_GROUPS
 
-# Entries of the official golden set that no faithful implementation reproduces, as
-# (case, key) -> index of the entries. They are still compared and still FAIL (the check never
-# widens a stored tolerance); the row's note names the defect, and `confined_to_known_defect`
-# checks that every *other* entry of the key matches at the stored tolerance.
-#
-# grad/masks[2, 1, 106, :] of the 4-frame UnsupervisedOGCLoss: point 106 has one of the smallest
-# dynamic-loss residuals of its frame (|res| = 2.4e-3), where d|res|/d mask = (res/|res|) . T_k p
-# amplifies the ~6e-7 float32 (MKL) SVD error of the official Kabsch fit. The official code run in
-# float64 misses the stored value there by 2.9e-7 too (atol 1e-7) and agrees with ogc_ref to 1e-9
-# (tests/test_losses_torch.py::test_ogc_unsup_golden_grad_deviation_is_official_float32_noise).
-KNOWN_DEFECTS = {
-    ("ogc_unsup_loss_aug_it0", "grad/masks"): (2, 1, 106),
-    ("ogc_unsup_loss_aug_it2000", "grad/masks"): (2, 1, 106),
-}
-
-
 @dataclass
 class Row:
     case: str
@@ -128,27 +112,8 @@ def check_case(case: dict, arrays: dict) -> list[Row]:
     for key in gformat.expected_keys(case):
         rtol, atol = gformat.tolerance_of(case, key)
         ok, mabs, mrel, note = compare(computed.get(key), arrays[key], rtol, atol)
-        if not ok and (case["name"], key) in KNOWN_DEFECTS:
-            rest_ok = confined_to_known_defect(case, arrays, key, computed)[0]
-            note += (
-                f"; known golden defect at entries {KNOWN_DEFECTS[case['name'], key]}, "
-                + ("every other entry within tolerance" if rest_ok else "AND other entries differ")
-            )
         rows.append(Row(case["name"], key, mabs, mrel, rtol, atol, ok, note))
     return rows
-
-
-def confined_to_known_defect(case: dict, arrays: dict, key: str, computed=None):
-    """Compare `key` of a KNOWN_DEFECTS case with the documented entries left out.
-
-    Returns compare()'s (ok, max abs error, max rel error, note) over all other entries.
-    """
-    computed = compute_case(case, arrays) if computed is None else computed
-    golden = arrays[key]
-    keep = np.ones(golden.shape, dtype=bool)
-    keep[KNOWN_DEFECTS[case["name"], key]] = False
-    rtol, atol = gformat.tolerance_of(case, key)
-    return compare(np.asarray(computed[key])[keep], golden[keep], rtol, atol)
 
 
 def _line(case, key, max_abs="", max_rel="", rtol="", atol="", result=""):

@@ -12,6 +12,10 @@ take a scene flow (the paper feeds them FlowStep3D's estimated flow):
   Nunes et al. 2018): every trajectory vector is written as a sparse (Lasso) combination of
   the others; |C| + |C|^T is the affinity for spectral clustering.
 
+And the trivial answer, `one_segment`: every point in one segment. It is not in the paper; it
+shows what F1 gives away for free when one part (the base of an articulated object) holds
+more than half of the points: that segment matches it, so every frame scores Pre 1 / Rec 1/P.
+
 All take one frame, pc (N, 3), and return labels (N,) int64 numbered by decreasing cluster
 size (0 = largest; ties by first point), so `labels_to_mask(labels, K)`, which merges labels
 >= K into slot K-1, merges the *smallest* clusters. Everything is deterministic.
@@ -293,17 +297,24 @@ def cluster_affinity(affinity, n_clusters):
     return _spectral(affinity, k)
 
 
+def one_segment(pc):
+    """The trivial segmentation: every point of pc (N, 3) in segment 0 -> labels (N,) int64."""
+    return np.zeros(len(_check_pc(pc)), dtype=np.int64)
+
+
 # --------------------------------------------------------------------------- registry
 BASELINES = {
     "ward_linkage": ward_linkage,
     "dbscan": dbscan,
     "traj_affinity": traj_affinity,
     "ssc": ssc,
+    "one_segment": one_segment,
 }
-#: Methods that need a flow, and each method's free parameter chosen by `select_params`.
-USES_FLOW = {"ward_linkage": False, "dbscan": False, "traj_affinity": True, "ssc": True}
+#: Methods that need a flow, and each method's free parameter chosen by `select_params`
+#: (None: nothing to choose).
+USES_FLOW = {"ward_linkage": False, "dbscan": False, "traj_affinity": True, "ssc": True, "one_segment": False}
 FREE_PARAM = {"ward_linkage": "n_clusters", "dbscan": "eps", "traj_affinity": "n_clusters",
-              "ssc": "n_clusters"}
+              "ssc": "n_clusters", "one_segment": None}
 #: Spectral methods: their affinity does not depend on n_clusters, so `select_params` builds
 #: it once per frame and only re-runs the spectral step per candidate.
 AFFINITY = {"traj_affinity": traj_affinity_matrix, "ssc": ssc_affinity_matrix}
@@ -369,6 +380,8 @@ def select_params(method, frames, candidates, *, metric="F1", ignore_npoint_thre
     """
     if method not in BASELINES:
         raise ValueError(f"unknown baseline {method!r}; known: {', '.join(BASELINES)}")
+    if FREE_PARAM[method] is None:
+        raise ValueError(f"{method} has no free parameter to select")
     frames = [_frame_tuple(f) for f in frames]
     if not frames:
         raise ValueError("frames must not be empty")

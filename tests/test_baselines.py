@@ -179,5 +179,24 @@ def test_baselines_command(tmp_path, capsys):
     for b in r["methods"].values():
         assert 0 <= b["test"]["F1"] <= 100 and b["param"]
     assert "TrajAffn" in capsys.readouterr().out
+    assert main([*args, "--methods", "OneSegment"]) == 0
+    one = json.loads((tmp_path / "baselines.json").read_text())["methods"]["OneSegment"]
+    assert one["param"] == {} and one["selection"] == []
     assert main([*args, "--methods", "Kmeans"]) == 2  # unknown method: refused
     assert "Kmeans" in capsys.readouterr().err
+
+
+def test_one_segment_scores_what_f1_gives_for_free():
+    """One part holding most points: the single segment matches it (Pre 1, Rec 1/P); no part
+    over half of the points: nothing matches."""
+    pc, _, segm = scene(1.5)
+    assert (B.one_segment(pc) == 0).all() and B.one_segment(pc).dtype == np.int64
+    big = np.concatenate([np.zeros(400, np.int64), np.ones(112, np.int64)])
+    res = B.evaluate("one_segment", [(pc, None, big)])
+    assert res["Pre"] == 1.0 and res["Rec"] == 0.5
+    third = np.arange(N) % 3
+    assert B.evaluate("one_segment", [(pc, None, third)])["F1"] == 0.0
+    with pytest.raises(ValueError, match="no free parameter"):
+        B.select_params("one_segment", [(pc, None, segm)], [1])
+    with pytest.raises(ValueError, match="pc"):
+        B.one_segment(np.zeros((5, 2)))

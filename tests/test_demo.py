@@ -7,7 +7,7 @@ import pytest
 
 from ogc_ref.cli import main
 
-METHODS = ["OGC", "OGC_sup", "WardLinkage", "DBSCAN", "TrajAffn", "SSC"]
+METHODS = ["OGC", "OGC_sup", "WardLinkage", "DBSCAN", "TrajAffn", "SSC", "OneSegment"]
 METRICS = ["AP", "PQ", "F1", "Pre", "Rec", "mIoU", "RI"]
 FLOW = ["EPE3D", "AccS", "AccR", "Outlier"]
 
@@ -47,6 +47,7 @@ def _check_schema(r, n_rounds):
     for rd in r["rounds"]:
         assert set(FLOW) <= set(rd["flow"]) and set(METRICS) <= set(rd["OGC"])
     assert r["rounds"][-1]["OGC"] == r["methods"]["OGC"]
+    assert r["methods"]["OneSegment"]["Pre"] in (0.0, 100.0) and r["baseline_params"]["OneSegment"] == {}
     assert {"flow", "ogc_round1", "ogc_sup", "baselines"} <= set(r["stage_seconds"])
     env = r["environment"]  # what the last bits depend on
     import numpy

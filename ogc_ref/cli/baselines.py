@@ -9,8 +9,10 @@ from pathlib import Path
 
 from .train import add_data_args, log, open_data, prepare_flow, read_ids
 
-# Paper names -> ogc_ref.baselines names, in the order of the paper's Table 1.
-METHODS = {"WardLinkage": "ward_linkage", "DBSCAN": "dbscan", "SSC": "ssc", "TrajAffn": "traj_affinity"}
+# Paper names -> ogc_ref.baselines names, in the order of the paper's Table 1, then the trivial
+# answer (every point in one segment), which is not in the paper.
+METHODS = {"WardLinkage": "ward_linkage", "DBSCAN": "dbscan", "SSC": "ssc", "TrajAffn": "traj_affinity",
+           "OneSegment": "one_segment"}
 
 
 def _frames_with_flow(ds, split, spec, flow_root, sel):
@@ -32,8 +34,9 @@ def run_baselines(
     fixed=None,
 ):
     """{paper name: {"param": {name: value}, "selection": [[value, F1 on val], ...], "test": metrics %,
-    "seconds": s}} for the four baselines. The motion baselines get the flow `spec` (the estimated
-    flow, as the paper feeds them FlowStep3D's)."""
+    "seconds": s}} for the four baselines and the trivial one-segment answer (`OneSegment`, nothing
+    to select). The motion baselines get the flow `spec` (the estimated flow, as the paper feeds
+    them FlowStep3D's)."""
     from ogc_ref import baselines as B
     from ogc_ref import train as T
     from ogc_ref.progress import Progress
@@ -50,34 +53,36 @@ def run_baselines(
             continue
         t0 = time.perf_counter()
         bar = Progress(None, f"baseline {name}", enabled=show_progress)
-        cands = (candidates or T.ExperimentConfig().baseline_candidates)[m]
-        kw = dict((fixed or {}).get(m, {}))
-        if val:
-            best, table = B.select_params(m, val, cands, **kw)
-        else:
-            best, table = cands[0], []
+        kw, table, free = dict((fixed or {}).get(m, {})), [], B.FREE_PARAM[m]
+        if free is not None:
+            cands = (candidates or T.ExperimentConfig().baseline_candidates)[m]
+            best, table = B.select_params(m, val, cands, **kw) if val else (cands[0], [])
+            kw[free] = best
         bar.update()
-        res = B.evaluate(m, test, **{**kw, B.FREE_PARAM[m]: best})
+        res = B.evaluate(m, test, **kw)
         bar.close()
         out[name] = {
-            "param": {**kw, B.FREE_PARAM[m]: best},
+            "param": kw,
             "selection": [[c, 100.0 * r["F1"]] for c, r in table],
             "test": {k: 100.0 * float(v) for k, v in res.items()},
             "seconds": time.perf_counter() - t0,
         }
-        log(f"{name}: {B.FREE_PARAM[m]}={best} (val F1), test F1 {out[name]['test']['F1']:.1f}")
+        chosen = f"{free}={kw[free]} (val F1), " if free is not None else ""
+        log(f"{name}: {chosen}test F1 {out[name]['test']['F1']:.1f}")
     return out
 
 
 def add_parser(sub):
     p = sub.add_parser(
         "baselines",
-        help="run WardLinkage, DBSCAN, SSC and TrajAffn on the test frames (parameters chosen on val)",
+        help="run WardLinkage, DBSCAN, SSC, TrajAffn and the one-segment answer on the test frames "
+        "(parameters chosen on val)",
         description="The classical baselines of the paper's Table 1 on the same test frames OGC is "
         "scored on: WardLinkage and DBSCAN cluster the xyz of one frame; SSC and TrajAffn segment the "
         "motion given by the flow (the estimated scene flow by default, as in the paper). Each "
         "method's free parameter (number of clusters, or DBSCAN's eps) is chosen by F1 on the "
-        "validation split, and written down with the results.",
+        "validation split, and written down with the results. OneSegment is the trivial answer, "
+        "every point in one segment: what F1 gives for free when one part holds most points.",
         epilog="example:\n  ogc-ref baselines --out runs/base --json runs/base/baselines.json",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

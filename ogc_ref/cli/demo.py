@@ -35,7 +35,9 @@ PAPER_TABLE1 = {
     "OGC": [55.6, 50.6, 65.1, 65.0, 65.2, 60.9, 73.4],
     "OGC_sup": [66.1, 48.7, 62.0, 54.6, 71.7, 66.8, 77.1],
 }
-ORDER = ["WardLinkage", "DBSCAN", "SSC", "TrajAffn", "OGC_sup", "OGC"]
+ORDER = ["OneSegment", "WardLinkage", "DBSCAN", "SSC", "TrajAffn", "OGC_sup", "OGC"]
+# Row labels of results.md where they differ from the key.
+LABELS = {"OneSegment": "one segment (trivial)"}
 
 
 def add_parser(sub):
@@ -297,7 +299,9 @@ def results_markdown(r) -> str:
         f"# OGC demo on `{r['dataset']}` ({r['n_test_frames']} test frames)",
         "",
         "Segmentation on the test split (percent; IoU threshold 0.5 for F1/Pre/Rec, as the paper's "
-        "Table 1). Paper numbers (SAPIEN, full scale) in the last column for reference.",
+        "Table 1). Paper numbers (SAPIEN, full scale) in the last column for reference. The first "
+        "row puts every point in one segment: what the metrics give for free when one part holds "
+        "most of the points.",
         "",
         "| Method | " + " | ".join(METRICS) + " | paper F1 |",
         "|---" * (len(METRICS) + 2) + "|",
@@ -307,12 +311,13 @@ def results_markdown(r) -> str:
             m = r["methods"][name]
             bold = name == "OGC"
             cells = [f"**{m[k]:.1f}**" if bold else f"{m[k]:.1f}" for k in METRICS]
-            lines.append(f"| {name} | " + " | ".join(cells) + f" | {PAPER_TABLE1[name][2]:.1f} |")
+            paper = f"{PAPER_TABLE1[name][2]:.1f}" if name in PAPER_TABLE1 else "—"
+            lines.append(f"| {LABELS.get(name, name)} | " + " | ".join(cells) + f" | {paper} |")
     if r.get("baseline_params"):
         lines += [
             "",
             "Baseline parameters (chosen by F1 on the validation split): "
-            + ", ".join(f"{k} {v}" for k, v in r["baseline_params"].items())
+            + ", ".join(f"{k} {v}" for k, v in r["baseline_params"].items() if v)
             + ".",
         ]
     lines += [

@@ -24,6 +24,7 @@ import numpy as np
 from . import format as gformat
 from .adapters import ADAPTERS, KIND_GROUPS
 
+
 @dataclass
 class Row:
     case: str

@@ -40,7 +40,7 @@ import numpy as np
 from autograd import grad
 from threadpoolctl import threadpool_limits
 
-from ogc_ref import nn, paths, segnet, train
+from ogc_ref import config, inference, nn, paths, segnet, train
 from ogc_ref.data import open_dataset
 from ogc_ref.golden import check as gcheck
 from ogc_ref.golden import format as gformat
@@ -86,17 +86,17 @@ print("rows sum to 1:", np.allclose(mask.sum(-1), 1, atol=1e-5))
 
 # %%
 tr_cfg = dataclasses.replace(
-    train.preset("tiny").train, epochs=EPOCHS, batch_size=4, lr=3e-3, n_points=128, start_steps=[0, 24, 0],
+    config.preset("tiny").train, epochs=EPOCHS, batch_size=4, lr=3e-3, n_points=128, start_steps=[0, 24, 0],
     weights=[10.0, 0.1, 0.1], knn_radius=0.1, ball_q_radius=0.2,  # the official smoothness loss
 )
 pairs = list(ds.pairs("train", flow="gt", max_objects=N_OBJECTS))
 frames = [{"pc": p["pc1"], "segm": p["segm1"]} for p in pairs]
-net_cfg = train.net_config(tr_cfg)
+net_cfg = config.net_config(tr_cfg)
 untrained = segnet.init(np.random.default_rng(tr_cfg.seed), net_cfg)
 res = train.train_model(pairs, None, tr_cfg, invariance=False, show_progress=False)
 scores = {
-    "untrained": train.evaluate_model(untrained, net_cfg, frames, n_points=tr_cfg.n_points),
-    "trained": train.evaluate_model(res.params, res.net_cfg, frames, n_points=tr_cfg.n_points),
+    "untrained": inference.evaluate_model(untrained, net_cfg, frames, n_points=tr_cfg.n_points),
+    "trained": inference.evaluate_model(res.params, res.net_cfg, frames, n_points=tr_cfg.n_points),
 }
 hist = [h["train_loss"] for h in res.history]
 print(f"{len(pairs)} pairs, {EPOCHS} epochs, {res.seconds:.1f} s; train loss {hist[0]:.3f} -> {hist[-1]:.3f}")
@@ -104,8 +104,8 @@ for k, v in scores.items():
     print(f"{k:10s} F1 {v['F1']:5.1f}  mIoU {v['mIoU']:5.1f}  RI {v['RI']:5.1f}")
 
 show = frames[0]
-m_un = train.segment(untrained, net_cfg, show["pc"][None], n_points=tr_cfg.n_points)[0]
-m_tr = train.segment(res.params, res.net_cfg, show["pc"][None], n_points=tr_cfg.n_points)[0]
+m_un = inference.segment(untrained, net_cfg, show["pc"][None], n_points=tr_cfg.n_points)[0]
+m_tr = inference.segment(res.params, res.net_cfg, show["pc"][None], n_points=tr_cfg.n_points)[0]
 fig = plt.figure(figsize=(14, 3.8))
 for i, (title, lab) in enumerate([("ground truth", show["segm"]), ("untrained (argmax)", m_un.argmax(-1)),
                                   ("trained (argmax)", m_tr.argmax(-1))]):

@@ -31,7 +31,7 @@
 # Then the test frames are segmented from single point clouds (no flow at test time) and
 # scored with the metrics of notebook 6, next to the classical baselines of the paper's
 # Table 1 (WardLinkage and DBSCAN on geometry; TrajAffn and SSC on the same flow). Everything
-# here runs `ogc_ref.train.run_ogc` and `ogc_ref.baselines` at a notebook-sized budget on
+# here runs `ogc_ref.iterative.run_ogc` and `ogc_ref.baselines` at a notebook-sized budget on
 # `tiny_data/sapien_tiny`; `ogc-ref demo` runs the same pipeline at a larger one.
 
 # %%
@@ -47,7 +47,7 @@ from IPython.display import Image, display
 from scipy.optimize import linear_sum_assignment
 from threadpoolctl import threadpool_limits
 
-from ogc_ref import baselines, flow, losses, paths, train, viz
+from ogc_ref import baselines, config, flow, inference, iterative, losses, paths, viz
 from ogc_ref.data import augment_transform, open_dataset
 from ogc_ref.golden import check as gcheck
 from ogc_ref.golden import format as gformat
@@ -96,15 +96,15 @@ print("training flow:", spec)
 # `EPOCHS` epochs per round, object-aware ICP with 20 iterations after round 1. The invariance
 # loss is implemented (and verified below), but switched off here (`INVARIANCE_EPOCHS = 0`): in
 # rounds this short, adding it for the last 2 of 6 epochs lowered test F1 from 45.6 to 38.6
-# (measured, `ogc_ref.train`); the paper, too, trains without it first (Appendix A.4).
-# `ogc-ref demo` trains longer and differs in three measured ways (`ogc_ref.train._tiny`,
+# (measured, `ogc_ref.config`); the paper, too, trains without it first (Appendix A.4).
+# `ogc-ref demo` trains longer and differs in three measured ways (`ogc_ref.config._tiny`,
 # docs/train.md): smoothness radii twice the official ones (they are meant for 512 points; at
 # 128 the same neighbours are twice as far) with weight 0.03, the invariance loss in the last
 # round from epoch 11, and 2 seeds probed per round. Note also that an all-in-one-slot mask has
 # zero smoothness *and* zero invariance loss: only the dynamic loss argues against it.
 
 # %%
-cfg = train.preset("tiny")
+cfg = config.preset("tiny")
 cfg.rounds = ROUNDS
 # one seed per round: the preset's restarts (2 seeds probed, the lowest validation loss kept; not
 # part of the paper) would nearly double the cost of these short rounds
@@ -112,7 +112,7 @@ cfg.train = dataclasses.replace(cfg.train, epochs=EPOCHS, aug_transform_epoch=EP
                                 start_steps=[0, SMOOTH_START, 0], lr=LR, restarts=1,
                                 weights=[10.0, 0.1, 0.1], knn_radius=0.1, ball_q_radius=0.2)
 test_frames = list(ds.frames("test", max_objects=MAX_OBJECTS))
-rounds = train.run_ogc(ds, cfg, work / "runs", flow=spec, flow_root=flow_root, max_objects=MAX_OBJECTS,
+rounds = iterative.run_ogc(ds, cfg, work / "runs", flow=spec, flow_root=flow_root, max_objects=MAX_OBJECTS,
                        test_frames=test_frames, show_progress=False, log=print,
                        icp_splits=("train", "val"))  # the flows later rounds train and validate on
 t_train = time.perf_counter() - T0
@@ -147,10 +147,10 @@ plt.show()
 # paper's 40 epochs on 82k pairs). `docs/train.md` has larger measured runs.
 
 # %%
-sel = train.subset(ds, "val", MAX_OBJECTS)
+sel = iterative.subset(ds, "val", MAX_OBJECTS)
 val = list(ds.pairs("val", view_sel=ds.test_view_sel, flow=spec, flow_root=flow_root, **sel))
 test = list(ds.pairs("test", view_sel=ds.test_view_sel, flow=spec, flow_root=flow_root,
-                     **train.subset(ds, "test", MAX_OBJECTS)))
+                     **iterative.subset(ds, "test", MAX_OBJECTS)))
 NAMES = {"ward_linkage": "WardLinkage", "dbscan": "DBSCAN", "traj_affinity": "TrajAffn", "ssc": "SSC"}
 if FAST:  # SSC's sparse coding costs ~1.5 s per frame: left out of the fast setting
     NAMES.pop("ssc")
@@ -179,7 +179,7 @@ for k in order:
 # %%
 best_base = max((k for k in table if k != "OGC (ours)"), key=lambda k: table[k]["F1"])
 pcs = np.stack([p["pc1"] for p in test[:2]])
-ogc_masks = train.segment(final.params, final.net_cfg, pcs, n_points=cfg.train.n_points)
+ogc_masks = inference.segment(final.params, final.net_cfg, pcs, n_points=cfg.train.n_points)
 panels, titles = [], []
 for i in range(len(pcs)):
     gt_i = test[i]["segm1"]
@@ -214,7 +214,7 @@ aug_pcs, aug_flows = augment_transform(np.stack([pair["pc1"], pair["pc2"]]),
 aug_pcs, aug_flows = aug_pcs.astype(np.float64), aug_flows.astype(np.float64)
 frames4 = [aug_pcs[i][None] for i in range(4)]
 flows4 = [aug_flows[i][None] for i in range(4)]
-masks4 = np.stack([train.segment(final.params, final.net_cfg, f.astype(np.float32)) for f in frames4])
+masks4 = np.stack([inference.segment(final.params, final.net_cfg, f.astype(np.float32)) for f in frames4])
 masks4 = 0.9 * masks4.astype(np.float64) + 0.1 / masks4.shape[-1]  # (4, 1, N, K); every slot non-empty
 
 

@@ -4,10 +4,11 @@ Song & Yang, "OGC: Unsupervised 3D Object Segmentation from Rigid Dynamics of Po
 NeurIPS 2022. Submodules are imported on first use (`from ogc_ref import kabsch, losses`).
 
 Floors (each imports only from below):
-1. ops, kabsch, posegraph, matching, metrics, data, viz
-2. nn, losses, icp
+1. ops, kabsch, matching, metrics, data, nn, viz; plumbing: _validate, atomic, paths, progress,
+   threads, optim, posegraph, environment
+2. losses, icp
 3. segnet, flow
-4. train, optim, baselines, golden
+4. config, checkpoint, inference, loop, probe, train, iterative (Algorithm 1), baselines, golden
 5. cli
 """
 
@@ -17,7 +18,8 @@ __version__ = "0.1.0"
 
 _SUBMODULES = {
     "ops", "kabsch", "posegraph", "matching", "metrics", "data", "viz", "nn", "losses", "icp",
-    "segnet", "flow", "train", "optim", "progress", "baselines", "golden", "paths", "threads",
+    "segnet", "flow", "config", "checkpoint", "inference", "loop", "probe", "train", "iterative",
+    "optim", "progress", "baselines", "golden", "paths", "threads", "atomic", "environment",
 }
 
 

@@ -30,17 +30,17 @@ and gradients are the same).
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import math
 import os
-import tempfile
 from dataclasses import dataclass
 
 import autograd.numpy as anp
 import numpy as onp
 from autograd.tracer import getval
 
-from . import nn, ops
+from . import atomic, nn, ops
 from ._validate import check_array
 
 __all__ = [
@@ -509,16 +509,9 @@ def save(path, params, cfg: SegNetConfig) -> None:
     param_shapes(cfg)  # validates cfg
     arrays = to_official_state_dict(params)
     arrays[_CONFIG_KEY] = onp.array(cfg.to_json())
-    folder = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".segnet-", suffix=".npz", dir=folder)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            onp.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    buf = io.BytesIO()
+    onp.savez(buf, **arrays)
+    atomic.write_bytes(path, buf.getvalue())
 
 
 def load(path) -> tuple[dict[str, onp.ndarray], SegNetConfig]:

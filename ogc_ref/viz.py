@@ -144,6 +144,55 @@ def plot_segmentations(pcs, label_sets, titles, out, *, match_to=0, dpi=110, nco
     return out
 
 
+def principal_plane(pc):
+    """2-D coordinates of pc (N, 3) in its plane of largest spread (the first two principal axes):
+    (N, 2). A flat view that shows a part beside the base rather than behind it."""
+    pc = np.asarray(pc, np.float64)
+    c = pc - pc.mean(0)
+    _, _, vt = np.linalg.svd(c, full_matrices=False)
+    xy = c @ vt[:2].T
+    if vt[1] @ np.array([0.0, 1.0, 0.0]) < 0:  # keep "up" (y) pointing up where the plane allows
+        xy[:, 1] = -xy[:, 1]
+    return xy
+
+
+def plot_segmentation_grid(rows, out, *, dpi=120, point_size=6):
+    """A grid of 2-D views: one row per frame, one column per segmentation, colours matched to the
+    ground truth of the row (the first labelling), so a part found by a method has the colour of
+    its ground-truth part.
+
+    rows: list of (name, pc (N, 3), {column title: labels (N,) int}); the first entry of each dict
+    is the reference (the ground truth); every row has the same column titles.
+    out: PNG path. Each point cloud is drawn in its plane of largest spread (`principal_plane`).
+    """
+    plt = _plt()
+    if not rows:
+        raise ValueError("rows must not be empty")
+    cols = list(rows[0][2])
+    if any(list(r[2]) != cols for r in rows):
+        raise ValueError("every row needs the same columns, in the same order")
+    fig, axes = plt.subplots(len(rows), len(cols), figsize=(2.6 * len(cols), 2.6 * len(rows)), squeeze=False)
+    for i, (name, pc, labs) in enumerate(rows):
+        xy = principal_plane(pc)
+        ref = np.asarray(labs[cols[0]], np.int64)
+        for j, title in enumerate(cols):
+            lab = np.asarray(labs[title], np.int64)
+            lab = lab if j == 0 else match_labels(ref, lab)
+            ax = axes[i, j]
+            ax.scatter(xy[:, 0], xy[:, 1], c=label_colors(lab), s=point_size, linewidths=0)
+            ax.set_aspect("equal")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            n_seg = len(np.unique(lab))
+            ax.set_title(f"{title} ({n_seg} segment{'s' if n_seg != 1 else ''})", fontsize=8)
+            if j == 0:
+                ax.set_ylabel(name, fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out
+
+
 def notebook_setup(torch_threads=2, dpi=72):
     """The settings every notebook starts from; returns (fast, have_torch).
 

@@ -130,16 +130,18 @@ def test_restart_probe_raises_worker_died_when_a_worker_is_killed():
     out, seconds, _ = _run("""
         import json
         from ogc_ref import train as T
+        from ogc_ref.config import TrainConfig
         from ogc_ref.data import open_dataset
+        from ogc_ref.loop import stack_pairs
         from ogc_ref.threads import WorkerDied
         from tests.pool_tasks import kill_a_worker_when_it_starts
 
         ds = open_dataset("sapien_tiny")
-        tr = T.stack_pairs(list(ds.pairs("train", flow="gt", max_objects=2)), 64)
-        va = T.stack_pairs(list(ds.pairs("val", flow="gt", max_objects=1)), 64)
-        cfg = T.TrainConfig(segnet="lite", segnet_overrides={"sa_nsample": [[8, 16], [16]], "embed_dim": 32,
-                            "n_head": 2}, n_points=64, batch_size=2, epochs=2, seed=7, restarts=3,
-                            restart_epochs=2)
+        tr = stack_pairs(list(ds.pairs("train", flow="gt", max_objects=2)), 64)
+        va = stack_pairs(list(ds.pairs("val", flow="gt", max_objects=1)), 64)
+        cfg = TrainConfig(segnet="lite", segnet_overrides={"sa_nsample": [[8, 16], [16]], "embed_dim": 32,
+                          "n_head": 2}, n_points=64, batch_size=2, epochs=2, seed=7, restarts=3,
+                          restart_epochs=2)
         killer = kill_a_worker_when_it_starts()
         try:
             T.train_model(tr, va, cfg, show_progress=False, jobs=2)

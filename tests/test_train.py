@@ -5,6 +5,7 @@ import json
 import numpy as np
 import pytest
 
+from ogc_ref import checkpoint, config, inference, iterative, loop
 from ogc_ref import train as T
 from ogc_ref.data import open_dataset
 
@@ -27,15 +28,15 @@ def ds():
 
 @pytest.fixture(scope="module")
 def data(ds):
-    tr = T.stack_pairs(list(ds.pairs("train", flow="gt", max_objects=2)), 64)
-    va = T.stack_pairs(list(ds.pairs("val", flow="gt", max_objects=1)), 64)
+    tr = loop.stack_pairs(list(ds.pairs("train", flow="gt", max_objects=2)), 64)
+    va = loop.stack_pairs(list(ds.pairs("val", flow="gt", max_objects=1)), 64)
     return tr, va
 
 
 def _cfg(**kw):
     d = dict(SMALL)
     d.update(kw)
-    return T.TrainConfig(**d)
+    return config.TrainConfig(**d)
 
 
 def test_short_run_losses_fall_and_finite(data, tmp_path):
@@ -47,15 +48,17 @@ def test_short_run_losses_fall_and_finite(data, tmp_path):
     assert h[-2]["train_dynamic"] < h[0]["train_dynamic"]  # the dynamic loss falls before invariance
     assert h[-1]["invariance"] and not h[0]["invariance"] and "train_invariance" in h[-1]
     assert all(np.isfinite(e["train_loss"]) and np.isfinite(e["val_loss"]) for e in h)
-    m = T.segment(res.params, res.net_cfg, tr[0][:3, 0].copy(), n_points=0)
+    m = inference.segment(res.params, res.net_cfg, tr[0][:3, 0].copy(), n_points=0)
     assert m.shape == (3, 64, 8) and np.all(np.isfinite(m))
     np.testing.assert_allclose(m.sum(-1), 1.0, atol=1e-5)
     # checkpoints: best by validation loss, reloadable with the config
     assert (tmp_path / "best.npz").exists() and (tmp_path / "current.json").exists()
-    params, cfg2, opt, st = T.load_checkpoint(tmp_path / "current.npz")
-    assert T.config_to_dict(cfg2) == T.config_to_dict(cfg) and st["epoch"] == 4 and opt["step"] == st["it"]
+    ck = checkpoint.load(tmp_path / "current.npz")
+    n_steps = 4 * -(-len(tr[0]) // cfg.batch_size)  # every step applied (none skipped)
+    assert config.to_dict(ck.config) == config.to_dict(cfg) and ck.state["epoch"] == 4
+    assert ck.opt_state["step"] == n_steps and ck.n_points == cfg.n_points
     best = int(np.argmin([e["val_loss"] for e in h[2:]])) + 2  # best resets when invariance starts
-    assert T.load_checkpoint(tmp_path / "best.npz")[3]["epoch"] == best + 1
+    assert checkpoint.load(tmp_path / "best.npz").state["epoch"] == best + 1
 
 
 def test_resume_equals_uninterrupted(data, tmp_path):
@@ -65,7 +68,7 @@ def test_resume_equals_uninterrupted(data, tmp_path):
     part = T.train_model(
         tr,
         va,
-        T.TrainConfig(**{**T.config_to_dict(cfg), "epochs": 3}),
+        config.TrainConfig(**{**config.to_dict(cfg), "epochs": 3}),
         out_dir=tmp_path / "b",
         show_progress=False,
         on_epoch=_stop_after(2),
@@ -154,7 +157,7 @@ def test_restart_probe_in_worker_processes_is_the_same(data, tmp_path):
     for k in one.params:
         np.testing.assert_array_equal(two.params[k], one.params[k])
     # the same checkpoint state (so --resume works alike), timings aside
-    st1, st2 = (T.load_checkpoint(tmp_path / j / "current.npz")[3] for j in ("1", "2"))
+    st1, st2 = (checkpoint.load(tmp_path / j / "current.npz").state for j in ("1", "2"))
     for st in (st1, st2):
         for rec in st["history"]:
             rec.pop("seconds")
@@ -200,18 +203,18 @@ def test_restart_probe_gives_a_free_process_the_seed_with_most_epochs_left(data,
 
 def test_non_finite_step_is_skipped(data, monkeypatch):
     tr, va = data
-    orig = T._objective
+    orig = loop.objective
     calls = {"n": 0}
 
-    def poisoned(params, batch, it, net_cfg, cfg, step_w, terms_out):
-        loss = orig(params, batch, it, net_cfg, cfg, step_w, terms_out)
-        if step_w:
+    def poisoned(params, batch, it, net_cfg, cfg, terms_out):
+        loss = orig(params, batch, it, net_cfg, cfg, terms_out)
+        if it is not None:  # a training step (validation passes it=None)
             calls["n"] += 1
             if calls["n"] == 2:
                 return loss * np.nan
         return loss
 
-    monkeypatch.setattr(T, "_objective", poisoned)
+    monkeypatch.setattr(loop, "objective", poisoned)
     res = T.train_model(tr, None, _cfg(epochs=1, seed=2), show_progress=False)
     assert res.skipped_steps == 1 and res.history[0]["skipped"] == 1
     assert all(np.all(np.isfinite(v)) for v in res.params.values())
@@ -226,10 +229,10 @@ def test_supervised_objective_learns(data):
 
 def test_run_ogc_two_rounds_writes_refined_flow(ds, tmp_path):
     tr = _cfg(epochs=2, aug_transform_epoch=1, seed=0)
-    cfg = T.ExperimentConfig(train=tr, rounds=2, flow="gt+noise:0.01")
+    cfg = config.ExperimentConfig(train=tr, rounds=2, flow="gt+noise:0.01")
     test = list(ds.frames("test", max_objects=1))
     msgs = []
-    rounds = T.run_ogc(
+    rounds = iterative.run_ogc(
         ds,
         cfg,
         tmp_path / "run",
@@ -258,12 +261,12 @@ def test_refine_flows_in_worker_processes_is_the_same(ds, tmp_path):
     from ogc_ref import segnet
 
     cfg = _cfg()
-    net_cfg = T.net_config(cfg)
+    net_cfg = config.net_config(cfg)
     params = segnet.init(np.random.default_rng(3), net_cfg)
     kw = dict(n_iter=2, flow_root=tmp_path, sel={"max_objects": 1}, batch_size=2, show_progress=False,
               n_points=64)
-    one = T.refine_flows(params, net_cfg, ds, "val", "gt+noise:0.02", "one", **kw)
-    two = T.refine_flows(params, net_cfg, ds, "val", "gt+noise:0.02", "two", jobs=2, **kw)
+    one = iterative.refine_flows(params, net_cfg, ds, "val", "gt+noise:0.02", "one", **kw)
+    two = iterative.refine_flows(params, net_cfg, ds, "val", "gt+noise:0.02", "two", jobs=2, **kw)
     assert one == two and one["after"]["EPE3D"] != one["before"]["EPE3D"]
     a = ds.pairs("val", flow="one", flow_root=tmp_path, max_objects=1)
     b = ds.pairs("val", flow="two", flow_root=tmp_path, max_objects=1)
@@ -278,7 +281,7 @@ def test_estimated_flow_written_by_the_flow_command_is_reused(ds, tmp_path):
     from ogc_ref import flow as F
     from ogc_ref.cli.train import prepare_flow
 
-    cfg = T.preset("tiny")
+    cfg = config.preset("tiny")
     assert cfg.flow == "estimated" and cfg.flow_name != F.ESTIMATED
     for split in ("train", "val", "test"):
         flows = {n: np.zeros((6, 512, 3), np.float32) for n in ds.names(split, max_objects=1)}
@@ -298,7 +301,7 @@ def test_prepare_flow_uses_the_jobs_it_is_given(ds, tmp_path, monkeypatch):
 
     seen = []
     monkeypatch.setattr(F, "estimate_dataset", lambda *a, jobs, **k: seen.append(jobs) or {})
-    cfg = T.preset("tiny")
+    cfg = config.preset("tiny")
     prepare_flow(ds, cfg, tmp_path / "a", max_objects=1, show_progress=False, splits=("val",), jobs=1)
     prepare_flow(ds, cfg, tmp_path / "b", max_objects=1, show_progress=False, splits=("val",))
     assert seen == [1, min(4, os.cpu_count() or 1)]
@@ -309,7 +312,8 @@ def test_icp_and_eval_commands_on_a_checkpoint(ds, tmp_path, capsys):
     from ogc_ref.cli import main
 
     cfg = _cfg()
-    ck = T.save_checkpoint(tmp_path / "m.npz", segnet.init(np.random.default_rng(5), T.net_config(cfg)), cfg)
+    params = segnet.init(np.random.default_rng(5), config.net_config(cfg))
+    ck = checkpoint.save(tmp_path / "m.npz", params, cfg)
     base = ["--checkpoint", str(ck), "--flow", "gt+noise:0.02", "--iters", "2", "--split", "val",
             "--max-objects", "1", "--flow-root", str(tmp_path / "fp")]
     assert main(["icp", *base, "--out-name", "a", "--jobs", "1", "--json", str(tmp_path / "a.json")]) == 0
@@ -345,10 +349,10 @@ def test_train_command_rounds_resume_and_supervised(tmp_path, capsys):
     s = json.loads((out / "summary.json").read_text())
     assert s["method"] == "OGC" and [r["round"] for r in s["rounds"]] == [1, 2]
     assert s["rounds"][1]["train_flow"] == "flowstep3d_R1" and (out / "flow_preds" / "flowstep3d_R1").is_dir()
-    first = T.load_checkpoint(out / "R2" / "best.npz")[0]
+    first = checkpoint.load(out / "R2" / "best.npz").params
     # --resume on a finished run trains nothing more and keeps the result
     assert main(["train", "--out", str(out), "--flow", "gt+noise:0.01", "--resume", *TRAIN_MINI]) == 0
-    again = T.load_checkpoint(out / "R2" / "best.npz")[0]
+    again = checkpoint.load(out / "R2" / "best.npz").params
     assert all(np.array_equal(first[k], again[k]) for k in first)
     assert main(["train", "--out", str(tmp_path / "sup"), "--supervised", *TRAIN_MINI]) == 0
     s = json.loads((tmp_path / "sup" / "summary.json").read_text())

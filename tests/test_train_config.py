@@ -1,12 +1,12 @@
-"""Optimiser, schedule, configs and checkpoints of ogc_ref.train (no network needed)."""
+"""Optimiser, schedule, configs (ogc_ref.optim, ogc_ref.config) and the BLAS thread limit."""
 
 import json
 
 import numpy as np
 import pytest
 
+from ogc_ref import config as C
 from ogc_ref import optim
-from ogc_ref import train as T
 
 
 def _tree(rng):
@@ -67,42 +67,50 @@ def test_tree_flatten_roundtrip_and_finite():
 
 
 def test_presets_and_paper_values():
-    cfg = T.preset("paper-sapien")
+    cfg = C.preset("paper-sapien")
     tr = cfg.train
     assert (tr.lr, tr.lr_decay, tr.lr_clip, tr.decay_step) == (1e-3, 0.7, 1e-5, 200000)
     assert tr.weights == [10.0, 0.1, 0.1] and tr.batch_size == 32 and tr.epochs == 40
     assert tr.aug_transform_epoch == 20 and tr.n_slot == 8
     assert cfg.rounds == 2 and cfg.icp_iters[:3] == [20, 10, 5]
     assert cfg.sup.objective == "sup" and cfg.sup.weights == [2.0, 0.0] and cfg.sup.batch_size == 128
-    assert T.preset("tiny").train.segnet == "lite"
+    assert C.preset("tiny").train.segnet == "lite"
     with pytest.raises(ValueError, match="unknown preset"):
-        T.preset("nope")
+        C.preset("nope")
 
 
-@pytest.mark.parametrize("suffix", [".json", ".toml"])
-def test_config_roundtrip(tmp_path, suffix):
-    cfg = T.apply_overrides(T.preset("tiny"), ["train.epochs=3", "rounds=3", "flow=gt+noise:0.01"])
-    path = tmp_path / f"cfg{suffix}"
-    T.save_config(path, cfg)
-    back = T.load_config(path)
-    assert T.config_to_dict(back) == T.config_to_dict(cfg)
+def test_config_roundtrip(tmp_path):
+    cfg = C.apply_overrides(C.preset("tiny"), ["train.epochs=3", "rounds=3", "flow=gt+noise:0.01"])
+    path = tmp_path / "cfg.json"
+    C.save(path, cfg)
+    back = C.load(path)
+    assert C.to_dict(back) == C.to_dict(cfg)
     assert back.train.epochs == 3 and back.rounds == 3 and back.flow == "gt+noise:0.01"
+    # by hand: missing fields keep their defaults; broken JSON and unknown fields are named
+    (tmp_path / "part.json").write_text('{"rounds": 1, "train": {"epochs": 2}}')
+    part = C.load(tmp_path / "part.json")
+    assert part.rounds == 1 and part.train.epochs == 2 and part.train.lr == C.TrainConfig().lr
+    (tmp_path / "bad.json").write_text('{"rounds": 1,')
+    with pytest.raises(ValueError, match="bad.json is not valid JSON"):
+        C.load(tmp_path / "bad.json")
+    with pytest.raises(FileNotFoundError):
+        C.load(tmp_path / "none.json")
 
 
 def test_overrides_types_and_errors():
-    cfg = T.apply_overrides(
-        T.ExperimentConfig(), ["train.lr=1", "train.weights=[10, 0.1, 0]", "train.segnet=lite"]
+    cfg = C.apply_overrides(
+        C.ExperimentConfig(), ["train.lr=1", "train.weights=[10, 0.1, 0]", "train.segnet=lite"]
     )
     assert cfg.train.lr == 1.0 and isinstance(cfg.train.lr, float)
     assert cfg.train.weights == [10, 0.1, 0] and cfg.train.segnet == "lite"
     with pytest.raises(ValueError, match="unknown config field"):
-        T.apply_overrides(cfg, ["train.nope=1"])
+        C.apply_overrides(cfg, ["train.nope=1"])
     with pytest.raises(ValueError, match="expected a number"):
-        T.apply_overrides(cfg, ["train.lr=fast"])
+        C.apply_overrides(cfg, ["train.lr=fast"])
     with pytest.raises(ValueError, match="field=value"):
-        T.apply_overrides(cfg, ["train.lr"])
+        C.apply_overrides(cfg, ["train.lr"])
     with pytest.raises(ValueError, match="unknown"):
-        T.config_from_dict(T.TrainConfig, {"bogus": 1})
+        C.from_dict(C.TrainConfig, {"bogus": 1})
 
 
 def test_cli_flags_build_config():
@@ -134,7 +142,7 @@ def test_cli_flags_build_config():
 
 
 def test_atomic_write_leaves_no_temp(tmp_path):
-    T.save_config(tmp_path / "c.json", T.preset("tiny"))
+    C.save(tmp_path / "c.json", C.preset("tiny"))
     assert [p.name for p in tmp_path.iterdir()] == ["c.json"]
     json.loads((tmp_path / "c.json").read_text())
 
@@ -152,7 +160,7 @@ def test_blas_threads_limits_every_runtime_even_in_a_fresh_process():
         "from ogc_ref.threads import limit_threads\n"
         "from threadpoolctl import threadpool_info\n"
         "with limit_threads():\n"
-        "    import ogc_ref.train, ogc_ref.baselines\n"
+        "    import ogc_ref.iterative, ogc_ref.baselines\n"
         "    print(json.dumps([[i['internal_api'], i['num_threads']] for i in threadpool_info()]))\n"
     )
     env = dict(os.environ, OGC_REF_BLAS_THREADS="1")

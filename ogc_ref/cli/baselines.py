@@ -15,7 +15,7 @@ METHODS = {"WardLinkage": "ward_linkage", "DBSCAN": "dbscan", "SSC": "ssc", "Tra
            "OneSegment": "one_segment"}
 
 
-def _frames_with_flow(ds, split, spec, flow_root, sel):
+def frames_with_flow(ds, split, spec, flow_root, sel):
     """The test frames (official test_seg.py frames: frame 1 of each test pair) with the flow of that pair."""
     return list(ds.pairs(split, view_sel=ds.test_view_sel, flow=spec, flow_root=flow_root, **sel))
 
@@ -38,13 +38,13 @@ def run_baselines(
     to select). The motion baselines get the flow `spec` (the estimated flow, as the paper feeds
     them FlowStep3D's)."""
     from ogc_ref import baselines as B
-    from ogc_ref import train as T
+    from ogc_ref import config, iterative
     from ogc_ref.progress import Progress
 
-    val = _frames_with_flow(ds, "val", spec, flow_root, T.subset(ds, "val", max_objects, ids))
+    val = frames_with_flow(ds, "val", spec, flow_root, iterative.subset(ds, "val", max_objects, ids))
     if val_max_frames:
         val = val[:val_max_frames]
-    test = _frames_with_flow(ds, "test", spec, flow_root, T.subset(ds, "test", max_objects, ids))
+    test = frames_with_flow(ds, "test", spec, flow_root, iterative.subset(ds, "test", max_objects, ids))
     if not test:
         raise ValueError("no test frames")
     out = {}
@@ -55,7 +55,7 @@ def run_baselines(
         bar = Progress(None, f"baseline {name}", enabled=show_progress)
         kw, table, free = dict((fixed or {}).get(m, {})), [], B.FREE_PARAM[m]
         if free is not None:
-            cands = (candidates or T.ExperimentConfig().baseline_candidates)[m]
+            cands = (candidates or config.ExperimentConfig().baseline_candidates)[m]
             best, table = B.select_params(m, val, cands, **kw) if val else (cands[0], [])
             kw[free] = best
         bar.update()
@@ -104,9 +104,9 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    from ogc_ref import train as T
+    from ogc_ref import config
 
-    cfg = T.apply_overrides(T.preset("tiny"), [f"flow={json.dumps(args.flow)}"])
+    cfg = config.apply_overrides(config.preset("tiny"), [f"flow={json.dumps(args.flow)}"])
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     ds = open_data(args)

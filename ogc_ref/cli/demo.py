@@ -13,6 +13,10 @@ import json
 import time
 from pathlib import Path
 
+from ogc_ref.environment import fingerprint
+
+from .baselines import METHODS as METHOD_NAMES
+from .baselines import frames_with_flow
 from .train import (
     add_config_args,
     add_data_args,
@@ -75,7 +79,7 @@ def _pct(m):
 
 
 def run(args) -> int:
-    from ogc_ref import train as T
+    from ogc_ref import config, iterative
 
     t_all = time.perf_counter()
     jobs = jobs_from(args)
@@ -92,18 +96,18 @@ def run(args) -> int:
     spec, flow_root, _, _ = prepare_flow(
         ds, cfg, flow_root, max_objects=args.max_objects, ids=ids, show_progress=show, jobs=args.jobs
     )
-    sel_tr = T.subset(ds, "train", args.max_objects, ids)
-    pairs_flow = T._flow_pairs(ds, "train", spec, flow_root, sel_tr, view_sel=cfg.train.view_sels)
-    pairs_zero = T._flow_pairs(ds, "train", "zero", flow_root, sel_tr, view_sel=cfg.train.view_sels)
+    sel_tr = iterative.subset(ds, "train", args.max_objects, ids)
+    pairs_flow = iterative.flow_pairs(ds, "train", spec, flow_root, sel_tr, view_sel=cfg.train.view_sels)
+    pairs_zero = iterative.flow_pairs(ds, "train", "zero", flow_root, sel_tr, view_sel=cfg.train.view_sels)
     flow_metrics = {
-        "zero": _pct_flow(T.flow_quality(pairs_zero)),
-        "estimated": _pct_flow(T.flow_quality(pairs_flow)),
+        "zero": _pct_flow(iterative.flow_quality(pairs_zero)),
+        "estimated": _pct_flow(iterative.flow_quality(pairs_flow)),
     }
     stages["flow"] = time.perf_counter() - t0
     fe = flow_metrics["estimated"]
     log(f"flow ({spec}): EPE3D {fe['EPE3D']:.4f}, AccS {fe['AccS']:.1f}")
 
-    test = ds.frames("test", **T.subset(ds, "test", args.max_objects, ids))
+    test = ds.frames("test", **iterative.subset(ds, "test", args.max_objects, ids))
     test = [dict(f) for f in test]
 
     # 3-4 (OGC_sup, baselines) need nothing from the OGC rounds: with a second core they run beside,
@@ -166,11 +170,13 @@ def run(args) -> int:
         "baseline_params": {k: b["param"] for k, b in base.items()},
         "baseline_selection_val_F1": {k: b["selection"] for k, b in base.items()},
         "checkpoint": str(Path(rounds[-1]["best"]).relative_to(out)) if rounds[-1]["best"] else None,
-        "config": T.config_to_dict(cfg),
-        "environment": environment(),
+        "config": config.to_dict(cfg),
+        "environment": fingerprint(),
     }
     _plot_training(out / "training.png", rounds, sup_hist)
-    _plot_segmentation(out / "segmentation.png", test, res, sup, base, ds, spec, flow_root)
+    sel_test = iterative.subset(ds, "test", args.max_objects, ids)
+    test_pairs = frames_with_flow(ds, "test", spec, flow_root, sel_test)
+    _plot_segmentation(out / "segmentation.png", test, test_pairs, res, sup, base)
     stages["report"] = time.perf_counter() - t0
     results["stage_seconds"] = {k: round(v, 2) for k, v in stages.items()}
     results["seconds"] = round(time.perf_counter() - t_all, 2)
@@ -217,7 +223,7 @@ def _sup_and_baselines(job, ds=None, parts=("sup", "baselines")):
     theirs anyway). Returns {"methods", "stages", "sup", "base"}: test metrics by method name,
     seconds by stage, the OGC_sup TrainResult (None without it) and the baselines' results
     (run_baselines; {} without them)."""
-    from ogc_ref import train as T
+    from ogc_ref import inference, iterative
 
     from .train import open_data
 
@@ -227,11 +233,11 @@ def _sup_and_baselines(job, ds=None, parts=("sup", "baselines")):
     # 3. OGC_sup: the same network on ground-truth masks
     if "sup" in parts and not args.no_sup:
         t0 = time.perf_counter()
-        sup = T.train_sup(
+        sup = iterative.train_sup(
             ds, cfg, out / "ogc_sup", max_objects=args.max_objects, ids=ids, resume=args.resume,
             show_progress=show, log=log,
         )
-        methods["OGC_sup"] = T.evaluate_model(
+        methods["OGC_sup"] = inference.evaluate_model(
             sup.params, sup.net_cfg, test, cfg.sup.val_batch_size, sup.n_points
         )
         stages["ogc_sup"] = time.perf_counter() - t0
@@ -262,29 +268,6 @@ def _sup_and_baselines(job, ds=None, parts=("sup", "baselines")):
 def _pct_flow(m):
     """EPE3D stays in scene units; AccS/AccR/Outlier become percentages (like the paper's tables)."""
     return {k: (float(v) if k == "EPE3D" else 100.0 * float(v)) for k, v in m.items()}
-
-
-def environment() -> dict:
-    """The versions that decide the last bits of results.json: Python, the numerical packages and
-    the BLAS/OpenMP runtimes loaded (with their thread counts). The same seed gives the same
-    results with the same versions; another NumPy or OpenBLAS build may round differently, and
-    training amplifies that (docs/train.md, eighth session)."""
-    import platform
-    from importlib.metadata import PackageNotFoundError, version
-
-    from threadpoolctl import threadpool_info
-
-    out = {"python": platform.python_version(), "machine": platform.machine()}
-    for pkg in ("ogc-ref", "numpy", "scipy", "autograd", "scikit-learn"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:  # a checkout on sys.path without an install
-            out[pkg] = None
-    out["blas"] = sorted(
-        ({k: i.get(k) for k in ("internal_api", "version", "num_threads")} for i in threadpool_info()),
-        key=lambda d: (str(d["internal_api"]), str(d["version"])),
-    )
-    return out
 
 
 def results_markdown(r) -> str:
@@ -414,48 +397,30 @@ def _plot_training(path, rounds, sup_hist):
     plt.close(fig)
 
 
-def _plot_segmentation(path, test, ogc, sup, base, ds, spec, flow_root, n_objects=3):
-    """A few test frames: ground truth, OGC, OGC_sup, WardLinkage side by side."""
+def _plot_segmentation(path, test, test_pairs, ogc, sup, base, n_objects=4):
+    """Test frames of a few objects (one row each): ground truth, OGC, OGC_sup and the best
+    classical baseline of the run, colours matched to the ground truth (`viz.plot_segmentation_grid`).
+    test_pairs: the test pairs whose first frames are `test`, with the flow the baselines read."""
     import numpy as np
 
     from ogc_ref import baselines as B
-    from ogc_ref import train as T
+    from ogc_ref import inference
+    from ogc_ref.viz import plot_segmentation_grid
 
-    frames = test[:: max(1, len(test) // n_objects)][:n_objects]
+    pick = list(range(0, len(test), max(1, len(test) // n_objects)))[:n_objects]
+    frames = [dict(test[i], flow=test_pairs[i]["flow1"]) for i in pick]
+    if any(not np.array_equal(f["pc"], test_pairs[i]["pc1"]) for f, i in zip(frames, pick)):
+        raise ValueError("the test frames and the test pairs are not in the same order")
     pcs = np.asarray([f["pc"] for f in frames], np.float32)
     cols = {"ground truth": [f["segm"] for f in frames]}
-    cols["OGC"] = list(T.segment(ogc.params, ogc.net_cfg, pcs, n_points=ogc.n_points).argmax(-1))
-    if sup is not None:
-        cols["OGC_sup"] = list(T.segment(sup.params, sup.net_cfg, pcs, n_points=sup.n_points).argmax(-1))
-    if "WardLinkage" in base:
-        k = base["WardLinkage"]["param"]["n_clusters"]
-        cols["WardLinkage"] = [B.ward_linkage(f["pc"], k) for f in frames]
-    try:
-        from ogc_ref.viz import plot_segmentations
-    except ImportError:
-        plot_segmentations = None
-    if plot_segmentations is not None:
-        try:
-            plot_segmentations(path, pcs, cols, titles=[f["name"] for f in frames])
-            return
-        except TypeError:
-            pass
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig = plt.figure(figsize=(3 * len(cols), 3 * len(frames)))
-    for i, f in enumerate(frames):
-        for j, (name, labs) in enumerate(cols.items()):
-            ax = fig.add_subplot(len(frames), len(cols), i * len(cols) + j + 1, projection="3d")
-            p = f["pc"]
-            ax.scatter(
-                p[:, 0], p[:, 2], p[:, 1], c=np.asarray(labs[i]) % 10, cmap="tab10", vmin=0, vmax=9, s=2
-            )
-            ax.set_axis_off()
-            if i == 0:
-                ax.set_title(name)
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    for name, r in (("OGC", ogc), ("OGC_sup", sup)):
+        if r is not None:
+            cols[name] = list(inference.segment(r.params, r.net_cfg, pcs, n_points=r.n_points).argmax(-1))
+    classical = {k: v for k, v in base.items() if k in METHOD_NAMES and k != "OneSegment"}
+    if classical:
+        name = max(classical, key=lambda k: classical[k]["test"]["F1"])
+        kw = classical[name]["param"]
+        cols[name] = [B.run(METHOD_NAMES[name], f["pc"], f["flow"], **kw) for f in frames]
+    rows = [(f"{f['name']} view {f['view']}", f["pc"], {c: cols[c][i] for c in cols})
+            for i, f in enumerate(frames)]
+    plot_segmentation_grid(rows, path)

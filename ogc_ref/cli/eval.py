@@ -37,14 +37,15 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    from ogc_ref import train as T
+    from ogc_ref import checkpoint, inference, iterative
 
-    params, net_cfg, n_points = T.load_model(args.checkpoint)
+    ck = checkpoint.load(args.checkpoint)
+    params, net_cfg, n_points = ck.params, ck.net_cfg, ck.n_points
     ds = open_data(args)
-    frames = ds.frames(args.split, **T.subset(ds, args.split, args.max_objects, read_ids(args.ids)))
+    frames = ds.frames(args.split, **iterative.subset(ds, args.split, args.max_objects, read_ids(args.ids)))
     if not len(frames):
         raise ValueError(f"no frames in split {args.split!r} of {ds.root} (after --max-objects/--ids)")
-    m = T.evaluate_model(params, net_cfg, frames, args.batch_size, n_points)
+    m = inference.evaluate_model(params, net_cfg, frames, args.batch_size, n_points)
     print(
         " ".join(f"{k} {m[k]:.1f}" for k in ("AP", "PQ", "F1", "Pre", "Rec", "mIoU", "RI"))
         + f"   ({len(frames)} frames)"

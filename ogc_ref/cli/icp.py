@@ -50,12 +50,13 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    from ogc_ref import train as T
+    from ogc_ref import checkpoint, iterative
 
     if args.iters < 1:
         raise ValueError(f"--iters must be >= 1, got {args.iters}")
     jobs = flow_jobs(args.jobs)
-    params, net_cfg, _ = T.load_model(args.checkpoint)  # n_points: see refine_flows below
+    ck = checkpoint.load(args.checkpoint)  # its n_points: see refine_flows below
+    params, net_cfg = ck.params, ck.net_cfg
     ds = open_data(args)
     ids = read_ids(args.ids)
     flow_root = Path(args.flow_root) if args.flow_root else None
@@ -67,10 +68,10 @@ def run(args) -> int:
     splits = ["train", "val", "test"] if args.split == "all" else [args.split]
     res = {}
     for split in splits:
-        sel = T.subset(ds, split, args.max_objects, ids)
+        sel = iterative.subset(ds, split, args.max_objects, ids)
         if not ds.names(split, **sel):
             continue
-        q = T.refine_flows(
+        q = iterative.refine_flows(
             params,
             net_cfg,
             ds,

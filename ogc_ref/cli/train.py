@@ -99,10 +99,10 @@ def add_config_args(p: argparse.ArgumentParser, *, default_preset="tiny"):
 
 def build_config(args):
     """ExperimentConfig from --preset/--config, then --set, then the per-field flags."""
-    from ogc_ref import train as T
+    from ogc_ref import config
 
-    cfg = T.load_config(args.config) if args.config else T.preset(args.preset)
-    cfg = T.apply_overrides(cfg, args.overrides)
+    cfg = config.load(args.config) if args.config else config.preset(args.preset)
+    cfg = config.apply_overrides(cfg, args.overrides)
     ov = []
     if args.seed is not None:
         ov += [f"train.seed={args.seed}", f"sup.seed={args.seed}"]
@@ -117,7 +117,7 @@ def build_config(args):
         if getattr(args, flag, False):
             w[i] = 0.0
     ov.append(f"train.weights={json.dumps(w)}")
-    cfg = T.apply_overrides(cfg, ov)
+    cfg = config.apply_overrides(cfg, ov)
     if cfg.rounds < 1:
         raise ValueError(f"--rounds must be >= 1, got {cfg.rounds}")
     return cfg
@@ -147,15 +147,15 @@ def start_run(args):
 
     Returns None after printing the configuration when --print-config is given.
     """
-    from ogc_ref import train as T
+    from ogc_ref import config
 
     cfg = build_config(args)
     if args.print_config:
-        print(json.dumps(T.config_to_dict(cfg), indent=2))
+        print(json.dumps(config.to_dict(cfg), indent=2))
         return None
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    T.save_config(out / "config.json", cfg)
+    config.save(out / "config.json", cfg)
     return cfg, out, open_data(args), read_ids(args.ids)
 
 
@@ -174,7 +174,7 @@ def prepare_flow(
     Returns (spec, flow_root, metrics per split or None, seconds)."""
     import time
 
-    from ogc_ref import train as T
+    from ogc_ref import iterative
 
     if cfg.flow != "estimated":
         return cfg.flow, flow_root, None, 0.0
@@ -182,7 +182,7 @@ def prepare_flow(
     splits = splits or ("train", "val", "test")
 
     def complete_as(root, split, set_name):
-        sel = T.subset(ds, split, max_objects, ids)
+        sel = iterative.subset(ds, split, max_objects, ids)
         names = ds.names(split, **sel)
         return (Path(root) / f"{set_name}.json").is_file() and all(
             ds.flow_pred_path(set_name, n, root).is_file() for n in names
@@ -207,7 +207,7 @@ def prepare_flow(
     metrics = {}
     flow_cfg = flow_cfg or {"preset": cfg.flow_preset}
     for split in splits:
-        sel = T.subset(ds, split, max_objects, ids)
+        sel = iterative.subset(ds, split, max_objects, ids)
         if not ds.names(split, **sel):
             continue
         if complete(flow_root, split):
@@ -261,9 +261,9 @@ def add_parser(sub):
 def run_rounds(args, ds, cfg, out_dir, spec, flow_root, ids, test, jobs, show):
     """OGC's rounds (`train.run_ogc`, Algorithm 1) as `ogc-ref train` and `ogc-ref demo` run them:
     the subset, resume and log from the command line `args`, the rest as given."""
-    from ogc_ref import train as T
+    from ogc_ref import iterative
 
-    return T.run_ogc(
+    return iterative.run_ogc(
         ds, cfg, out_dir, flow=spec, flow_root=flow_root, max_objects=args.max_objects, ids=ids,
         resume=args.resume, show_progress=show, log=log, test_frames=test, jobs=jobs,
     )
@@ -297,7 +297,7 @@ def flow_jobs(jobs=None) -> int:
 def run(args) -> int:
     import time
 
-    from ogc_ref import train as T
+    from ogc_ref import inference, iterative
 
     jobs = jobs_from(args)
     started = start_run(args)
@@ -305,10 +305,10 @@ def run(args) -> int:
         return 0
     cfg, out, ds, ids = started
     show = not args.quiet
-    test = None if args.no_test else ds.frames("test", **T.subset(ds, "test", args.max_objects, ids))
+    test = None if args.no_test else ds.frames("test", **iterative.subset(ds, "test", args.max_objects, ids))
     t0 = time.perf_counter()
     if args.supervised:
-        res = T.train_sup(
+        res = iterative.train_sup(
             ds, cfg, out / "sup", max_objects=args.max_objects, ids=ids, resume=args.resume,
             show_progress=show, log=log,
         )
@@ -319,7 +319,7 @@ def run(args) -> int:
             "skipped_steps": res.skipped_steps,
         }
         if test is not None:
-            summary["test"] = T.evaluate_model(res.params, res.net_cfg, test, n_points=res.n_points)
+            summary["test"] = inference.evaluate_model(res.params, res.net_cfg, test, n_points=res.n_points)
     else:
         flow_root = Path(args.flow_root) if args.flow_root else out / "flow_preds"
         spec, flow_root, fm, _ = prepare_flow(

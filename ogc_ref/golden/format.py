@@ -7,12 +7,13 @@ No pickle is ever needed to read them.
 
 from __future__ import annotations
 
+import io
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from .. import atomic
 
 INPUT_PREFIXES = ("in/", "param/")
 
@@ -57,23 +58,12 @@ def tolerance_of(case: dict, key: str) -> tuple[float, float]:
 
 
 def save_npz_atomic(path, arrays: dict[str, np.ndarray]) -> None:
-    """Write an .npz through a temporary file and a rename, so a crash leaves no half file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.npz")
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    """Write an .npz whole or not at all (`ogc_ref.atomic`)."""
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    atomic.write_bytes(path, buf.getvalue())
 
 
 def save_json_atomic(path, obj) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp.json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=1)
-    os.replace(tmp, path)
+    """Write JSON whole or not at all (`ogc_ref.atomic`)."""
+    atomic.write_text(path, json.dumps(obj, indent=1))

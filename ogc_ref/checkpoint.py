@@ -1,0 +1,133 @@
+"""Checkpoints: one format for a trained network, with or without the state to resume training.
+
+A checkpoint is one `.npz` (no pickle): `params/<name>` arrays (the parameter pytree, flattened
+by `optim.tree_flatten`), optionally `opt/m/<name>` and `opt/v/<name>` (Adam's moments), and
+`__meta__`, a JSON document:
+
+    {"format": "ogc-ref-checkpoint/1", "segnet": SegNetConfig fields, "n_points": int,
+     "config": TrainConfig fields or null, "state": {...}, "opt_step": int (with the moments)}
+
+`n_points` is the subsample size the network sees at inference (`TrainConfig.n_points`; 0 = all
+points). `state` is the training loop's (epoch, samples, RNG state, history, ...), so that
+`ogc-ref train --resume` continues bit for bit. A readable copy of the JSON is written next to
+the `.npz` (`best.json` beside `best.npz`); the one inside the `.npz` is the authoritative one.
+Files are written atomically (`ogc_ref.atomic`).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy
+
+from . import atomic
+from .config import TrainConfig, from_dict, net_config, to_dict
+from .optim import tree_flatten, tree_unflatten
+
+__all__ = ["Checkpoint", "save", "load"]
+
+FORMAT = "ogc-ref-checkpoint/1"
+
+
+@dataclass
+class Checkpoint:
+    params: dict  # the network's parameters (official state_dict names -> float32 arrays)
+    net_cfg: object  # its ogc_ref.segnet.SegNetConfig
+    n_points: int  # inference subsample size (0 = all points)
+    config: TrainConfig | None  # the training run's config (None for a network saved on its own)
+    opt_state: dict | None  # Adam's {"step", "m", "v"} when saved for resuming
+    state: dict  # the training loop's state ({} for a network saved on its own)
+
+
+def save(path, params, cfg: TrainConfig | None = None, *, net_cfg=None, n_points=None, opt_state=None,
+         state=None) -> Path:
+    """Write a checkpoint to `path` (.npz) and its JSON to `path` with suffix .json.
+
+    params: parameter pytree. cfg: the TrainConfig it was trained with (gives the network config
+    and n_points), or None together with `net_cfg` (a SegNetConfig) for a network on its own.
+    opt_state / state: what `ogc_ref.train` needs to resume.
+    """
+    import dataclasses
+
+    if cfg is None and net_cfg is None:
+        raise ValueError("save needs the TrainConfig (cfg) or the network's SegNetConfig (net_cfg)")
+    net_cfg = net_cfg if net_cfg is not None else net_config(cfg)
+    n_points = n_points if n_points is not None else (cfg.n_points if cfg is not None else 0)
+    path = Path(path)
+    arrays = {f"params/{k}": numpy.asarray(v) for k, v in tree_flatten(params).items()}
+    meta = {
+        "format": FORMAT,
+        "segnet": json.loads(json.dumps(dataclasses.asdict(net_cfg))),
+        "n_points": int(n_points),
+        "config": to_dict(cfg) if cfg is not None else None,
+        "state": state or {},
+    }
+    if opt_state is not None:
+        arrays.update({f"opt/m/{k}": v for k, v in tree_flatten(opt_state["m"]).items()})
+        arrays.update({f"opt/v/{k}": v for k, v in tree_flatten(opt_state["v"]).items()})
+        meta["opt_step"] = int(opt_state["step"])
+    text = json.dumps(meta, indent=1)
+    arrays["__meta__"] = numpy.frombuffer(text.encode(), dtype=numpy.uint8)
+    buf = io.BytesIO()
+    numpy.savez(buf, **arrays)
+    atomic.write_bytes(path, buf.getvalue())
+    atomic.write_text(path.with_suffix(".json"), text + "\n")
+    return path
+
+
+def load(path) -> Checkpoint:
+    """Read a checkpoint (.npz; a run folder means its best.npz)."""
+    from . import segnet
+
+    path = Path(path)
+    if path.is_dir():
+        path = path / "best.npz"
+    if not path.is_file():
+        raise FileNotFoundError(f"no checkpoint at {path}")
+    try:
+        with numpy.load(path, allow_pickle=False) as z:
+            flat = {k: z[k] for k in z.files}
+    except (ValueError, OSError) as e:  # not an .npz, or a pickled one: refuse with the reason
+        raise ValueError(f"{path} is not an ogc-ref checkpoint (.npz without pickles): {e}") from None
+    if "__meta__" not in flat:
+        raise ValueError(f"{path} is not an ogc-ref checkpoint (no __meta__ entry)")
+    meta = json.loads(bytes(flat.pop("__meta__")).decode())
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{path}: unknown checkpoint format {meta.get('format')!r} (expected {FORMAT!r})")
+    cfg = from_dict(TrainConfig, meta["config"]) if meta.get("config") is not None else None
+    if "segnet" in meta:
+        net_cfg = segnet.SegNetConfig.from_json(json.dumps(meta["segnet"]))
+    elif cfg is not None:
+        net_cfg = net_config(cfg)
+    else:
+        raise ValueError(f"{path}: the checkpoint names neither its network nor its training config")
+    n_points = int(meta.get("n_points", cfg.n_points if cfg is not None else 0))
+    like = segnet.init(numpy.random.default_rng(0), net_cfg)
+    params = _unflatten(path, like, flat, "params/")
+    opt_state = None
+    if "opt_step" in meta:
+        opt_state = {"step": meta["opt_step"], "m": _unflatten(path, like, flat, "opt/m/"),
+                     "v": _unflatten(path, like, flat, "opt/v/")}
+    return Checkpoint(params, net_cfg, n_points, cfg, opt_state, meta.get("state", {}))
+
+
+def _unflatten(path, like, flat, prefix):
+    """The pytree of `like`'s structure from the arrays under `prefix`; missing or extra entries
+    and wrong shapes are named."""
+    got = {k[len(prefix):]: v for k, v in flat.items() if k.startswith(prefix)}
+    want = tree_flatten(like)
+    missing, extra = sorted(set(want) - set(got)), sorted(set(got) - set(want))
+    bad = sorted(k for k in set(want) & set(got) if numpy.shape(want[k]) != numpy.shape(got[k]))
+    if missing or extra or bad:
+        detail = "; ".join(
+            s for s in (
+                f"missing {missing[:5]}" if missing else "",
+                f"unexpected {extra[:5]}" if extra else "",
+                ", ".join(f"{k}: {numpy.shape(got[k])} vs {numpy.shape(want[k])}" for k in bad[:5]),
+            ) if s
+        )
+        raise ValueError(f"{path}: {prefix}* does not match its network config ({detail})")
+    return tree_unflatten(like, got)

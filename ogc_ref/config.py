@@ -1,0 +1,264 @@
+"""Configuration of a training run and of the whole method (Algorithm 1), and the presets.
+
+* `TrainConfig`: one training run of the segmentation network (official `train_seg.py` /
+  `train_seg_sup.py` settings; defaults: `config/seg/sapien/sapien_unsup.yaml`).
+* `ExperimentConfig`: Algorithm 1 (R rounds, object-aware ICP between rounds), OGC_sup and the
+  baselines' parameter search.
+* `PRESETS`: "paper-sapien" (the official SAPIEN settings) and "tiny" (the CPU preset).
+
+Configs are plain dataclasses; `to_dict` / `from_dict` / `save` / `load` move them through JSON,
+and `apply_overrides(cfg, ["train.epochs=3"])` changes fields by dotted name (`--set` on the
+command line).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from . import atomic
+
+__all__ = [
+    "TrainConfig",
+    "ExperimentConfig",
+    "PRESETS",
+    "preset",
+    "to_dict",
+    "from_dict",
+    "save",
+    "load",
+    "apply_overrides",
+    "net_config",
+]
+
+
+@dataclass
+class TrainConfig:
+    """One training run of the segmentation network (defaults: config/seg/sapien/sapien_unsup.yaml)."""
+
+    objective: str = "unsup"  # "unsup" (OGC, flow-supervised losses) | "sup" (OGC_sup, ground-truth masks)
+    segnet: str = "sapien"  # network preset name in ogc_ref.segnet.CONFIGS ("sapien", "lite", ...)
+    segnet_overrides: dict = field(default_factory=dict)  # SegNetConfig fields to change: {"embed_dim": 32}
+    n_slot: int = 8  # K, number of object slots (segnet n_slot)
+    seed: int = 10  # random_seed: network init, shuffling, augmentation
+    epochs: int = 40  # training epochs E per round
+    batch_size: int = 32  # pairs per step (official 32 unsup, 128 sup)
+    lr: float = 1e-3  # Adam learning rate (Appendix A.4)
+    lr_decay: float = 0.7  # lr multiplied by this every `decay_step` samples
+    lr_clip: float = 1e-5  # lr floor
+    decay_step: int = 200000  # samples between lr decays
+    weight_decay: float = 0.0  # Adam L2 weight decay (torch semantics)
+    n_points: int = 0  # FPS-subsample each frame to this many points, in training and inference (0 = all)
+    view_sels: list = field(default_factory=lambda: [[0, 1], [1, 2], [2, 3]])  # frame pairs per object
+    # Losses (paper eqs. 1-3; official UnsupervisedOGCLoss): [dynamic, smooth, invariance]
+    weights: list = field(default_factory=lambda: [10.0, 0.1, 0.1])  # sup: [ce, dice] = [2.0, 0.0]
+    start_steps: list = field(default_factory=lambda: [0, 1000, 0])  # samples before each loss switches on
+    aug_transform_epoch: int = 20  # invariance views + loss from epoch aug_transform_epoch + 1 on
+    aug_scale_low: float = 0.95  # augmentation: per-axis scale range
+    aug_scale_high: float = 1.05
+    aug_degree_range: list = field(default_factory=lambda: [0.0, 180.0, 0.0])  # rotation range (zyx, deg)
+    aug_shift_range: list = field(default_factory=lambda: [0.0, 0.0, 0.0])  # translation range
+    dynamic_loss_norm: int = 2  # dynamic loss: L2 of the rigid-fit residual
+    smooth_w_knn: float = 3.0  # smooth loss: weight of the kNN term
+    smooth_w_ball_q: float = 1.0  # smooth loss: weight of the ball-query term
+    knn_k: int = 8
+    knn_radius: float = 0.1
+    knn_loss_norm: int = 1
+    ball_q_k: int = 16
+    ball_q_radius: float = 0.2
+    ball_q_loss_norm: int = 1
+    invariance_loss_norm: int = 2
+    sup_ce: str = "bce"  # OGC_sup cross-entropy: "bce" | "focal" (use_focal: False)
+    # Not in the official code: seeds seed, seed+1, ... train for restart_epochs epochs each and
+    # the one the validation criterion prefers (no labels) continues to `epochs` (ogc_ref.probe).
+    restarts: int = 1  # networks (seeds) probed; 1 = the official single run
+    restart_epochs: int = 5  # epochs each probed network trains before the choice
+    val_batch_size: int = 32  # batch size for validation / inference (no effect on results)
+
+
+def _sup_default() -> TrainConfig:
+    return TrainConfig(objective="sup", batch_size=128, weights=[2.0, 0.0])
+
+
+@dataclass
+class ExperimentConfig:
+    """Algorithm 1 (R rounds of training + object-aware ICP), OGC_sup and the baselines."""
+
+    train: TrainConfig = field(default_factory=TrainConfig)  # OGC, every round
+    sup: TrainConfig = field(default_factory=_sup_default)  # OGC_sup (config/seg/sapien/sapien_sup.yaml)
+    rounds: int = 2  # R, iterative optimisation rounds; rounds before the last skip the invariance loss
+    icp_iters: list = field(default_factory=lambda: [20, 10, 5, 3])  # OA-ICP iterations after round r
+    icp_temperature: float = 0.01  # OA-ICP soft-correspondence temperature (Appendix A.2)
+    flow: str = "estimated"  # training flow: "estimated" | "gt" | "gt+noise:STD" | "zero" | flow_preds name
+    flow_preset: str = "default"  # ogc_ref.flow preset of the scene-flow estimator ("default", "fast")
+    flow_name: str = "flowstep3d"  # name of the estimated flow predictions; refinements add "_R{r}"
+    baseline_candidates: dict = field(
+        default_factory=lambda: {
+            "ward_linkage": [2, 3, 4, 5, 6, 8],
+            "dbscan": [0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2],
+            "traj_affinity": [2, 3, 4, 5, 6, 8],
+            "ssc": [2, 3, 4, 5, 6, 8],
+        }
+    )  # values of each baseline's free parameter tried on the validation split (n_clusters / eps)
+    # fixed keyword arguments per baseline: {"ssc": {"alpha": 1e-3}}
+    baseline_kwargs: dict = field(default_factory=dict)
+    baseline_val_frames: int = 0  # choose baseline parameters on the first this-many val frames (0 = all)
+    icp_view_sels: list = field(
+        default_factory=lambda: [[0, 1], [1, 0], [1, 2], [2, 1], [2, 3], [3, 2]]
+    )  # pairs whose flow OA-ICP refines (official oa_icp.py)
+
+
+def _paper_sapien() -> ExperimentConfig:
+    return ExperimentConfig()
+
+
+def _tiny() -> ExperimentConfig:
+    """The CPU preset: the whole method in minutes on a few dozen objects (docs/experiments.md).
+
+    * The `lite` network on 128-point furthest-point subsamples (masks interpolated back to all
+      points), batches of 4 pairs, the lr x0.7 every 1000 samples, 15 epochs per round: enough
+      updates for a CPU budget of minutes.
+    * lr 3e-4 for OGC (the paper's 1e-3 for OGC_sup): at 1e-3 the estimated flow's weak
+      multi-rigid signal loses against the smoothness loss and every point falls into one slot.
+    * Smoothness neighbourhoods twice the official radii (0.2 / 0.4): the official ones are meant
+      for 512-point clouds, and at 128 points the same k neighbours lie twice as far (surface
+      spacing ~ 1 / sqrt(N)). Weight 0.03 instead of 0.1: with the larger neighbourhoods 0.1
+      collapses every point into one slot on the estimated flow.
+    * The invariance loss in the last round from epoch 11 (the paper adds it after training
+      without it).
+    * Two seeds probed for 11 epochs (one past the invariance onset, which catches a seed it
+      breaks); the one the validation criterion prefers continues (`restarts`, ogc_ref.probe).
+    """
+    tr = TrainConfig(
+        segnet="lite",
+        n_slot=8,
+        seed=0,
+        epochs=15,
+        batch_size=4,
+        lr=3e-4,
+        decay_step=1000,
+        lr_clip=1e-5,
+        start_steps=[0, 200, 0],
+        aug_transform_epoch=10,
+        n_points=128,
+        knn_radius=0.2,
+        ball_q_radius=0.4,
+        weights=[10.0, 0.03, 0.1],
+        val_batch_size=32,
+        restarts=2,
+        restart_epochs=11,
+    )
+    sup = dataclasses.replace(tr, objective="sup", weights=[2.0, 0.0], lr=1e-3, restarts=1)
+    return ExperimentConfig(train=tr, sup=sup, rounds=2, flow_preset="fast")
+
+
+PRESETS = {"paper-sapien": _paper_sapien, "tiny": _tiny}
+
+
+def preset(name: str) -> ExperimentConfig:
+    """A fresh copy of a named preset ("paper-sapien" | "tiny")."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
+    return PRESETS[name]()
+
+
+def to_dict(cfg) -> dict:
+    """Nested plain dict (lists, numbers, strings) of a config dataclass."""
+    return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+_NESTED = {"train": TrainConfig, "sup": TrainConfig}  # ExperimentConfig fields that are TrainConfigs
+
+
+def from_dict(cls, d: dict):
+    """Build `cls` (TrainConfig | ExperimentConfig) from a dict, refusing unknown keys; fields
+    that are missing keep their defaults."""
+    if not isinstance(d, dict):
+        raise ValueError(f"a {cls.__name__} must be a JSON object, got {type(d).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = set(d) - names
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s) {sorted(unknown)}; known: {sorted(names)}")
+    nested = _NESTED if cls is ExperimentConfig else {}
+    return cls(**{k: from_dict(nested[k], v) if k in nested else v for k, v in d.items()})
+
+
+def save(path, cfg) -> Path:
+    """Write a config as JSON (atomically)."""
+    return atomic.write_text(path, json.dumps(to_dict(cfg), indent=2) + "\n")
+
+
+def load(path, cls=ExperimentConfig):
+    """Read a JSON config written by `save` (or by hand: missing fields keep their defaults)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no config file {path}")
+    try:
+        d = json.loads(path.read_text())
+    except json.JSONDecodeError as e:  # a config by hand: say where it is broken
+        raise ValueError(f"{path} is not valid JSON: {e}") from None
+    return from_dict(cls, d)
+
+
+def _parse_value(text: str, old):
+    try:
+        v = json.loads(text)
+    except json.JSONDecodeError:  # a bare string, as in --set train.segnet=lite
+        v = text
+    if isinstance(old, float) and isinstance(v, int) and not isinstance(v, bool):
+        v = float(v)
+    if isinstance(old, bool) and not isinstance(v, bool):
+        raise ValueError(f"expected true/false, got {text!r}")
+    if isinstance(old, int | float) and not isinstance(old, bool) and not isinstance(v, int | float):
+        raise ValueError(f"expected a number, got {text!r}")
+    if isinstance(old, list) and not isinstance(v, list):
+        raise ValueError(f"expected a JSON list like [1, 2], got {text!r}")
+    if isinstance(old, dict) and not isinstance(v, dict):
+        raise ValueError(f'expected a JSON object like {{"embed_dim": 32}}, got {text!r}')
+    return v
+
+
+def apply_overrides(cfg, overrides):
+    """A copy of `cfg` with "dotted.field=value" overrides (values parsed as JSON, else strings).
+
+    `apply_overrides(ExperimentConfig(), ["rounds=1", "train.epochs=3", "train.weights=[10,0.1,0]"])`
+    """
+    d = to_dict(cfg)
+    for ov in overrides or []:
+        if "=" not in ov:
+            raise ValueError(f"override {ov!r} must look like field=value (e.g. train.epochs=3)")
+        key, text = ov.split("=", 1)
+        node, parts = d, key.strip().split(".")
+        for p in parts[:-1]:
+            if not isinstance(node.get(p), dict):
+                raise ValueError(f"unknown config section {p!r} in {key!r}")
+            node = node[p]
+        if parts[-1] not in node or (isinstance(node[parts[-1]], dict) and not text.lstrip().startswith("{")):
+            raise ValueError(f"unknown config field {key!r}; known here: {sorted(node)}")
+        try:
+            node[parts[-1]] = _parse_value(text, node[parts[-1]])
+        except ValueError as e:
+            raise ValueError(f"--set {key}: {e}") from None
+    return from_dict(type(cfg), d)
+
+
+def net_config(cfg: TrainConfig):
+    """The ogc_ref.segnet config of a TrainConfig (preset `cfg.segnet`, K = `cfg.n_slot`, overrides)."""
+    from . import segnet
+
+    if cfg.segnet not in segnet.CONFIGS:
+        raise ValueError(f"unknown segnet config {cfg.segnet!r}; choose from {sorted(segnet.CONFIGS)}")
+
+    def tup(x):
+        return tuple(tup(v) for v in x) if isinstance(x, list | tuple) else x
+
+    base = segnet.CONFIGS[cfg.segnet]
+    names = {f.name for f in dataclasses.fields(base)}
+    bad = set(cfg.segnet_overrides) - names
+    if bad:
+        raise ValueError(f"segnet_overrides: unknown SegNetConfig fields {sorted(bad)}")
+    net = dataclasses.replace(base, n_slot=cfg.n_slot, **{k: tup(v) for k, v in cfg.segnet_overrides.items()})
+    net.validate()
+    return net

@@ -1,0 +1,65 @@
+"""Inference with a trained network and the official test-set metrics.
+
+    masks = segment(params, net_cfg, pcs, n_points=128)   # (S, N, 3) -> (S, N, K)
+    scores = evaluate_model(params, net_cfg, ds.frames("test"), n_points=128)
+
+With `n_points > 0` the network sees each cloud's furthest-point subsample, as in training
+(`TrainConfig.n_points`), and the masks are interpolated back to all N points (three-NN inverse
+distance: the official `upsample_feat` for large clouds), so the metrics are always on all points.
+"""
+
+from __future__ import annotations
+
+import numpy
+
+__all__ = ["segment", "evaluate_segmentation", "evaluate_model"]
+
+
+def fps_subsample(pc, n_points):
+    """Indices (n_points,) of the furthest-point subsample of pc (N, 3) (official fps_downsample)."""
+    from .data.labels import fps_downsample
+
+    return fps_downsample(pc, n_points)
+
+
+def segment(params, net_cfg, pcs, batch_size=32, n_points=0):
+    """Soft masks for point clouds: pcs (S, N, 3) float32 -> (S, N, K) float32 (rows sum to 1).
+
+    n_points > 0: the network sees each cloud's n_points furthest-point subsample and the masks
+    are interpolated back to all N points. batch_size: clouds per forward pass (no effect on
+    the result).
+    """
+    from . import segnet
+    from .data.labels import upsample_feat
+
+    pcs = numpy.asarray(pcs, numpy.float32)
+    out = []
+    for i in range(0, len(pcs), batch_size):
+        chunk = pcs[i : i + batch_size]
+        if n_points and n_points < chunk.shape[1]:
+            sub = numpy.stack([c[fps_subsample(c, n_points)] for c in chunk])
+            m = numpy.asarray(segnet.apply(params, sub, net_cfg))
+            m = numpy.asarray(upsample_feat(chunk, sub, m))
+        else:
+            m = numpy.asarray(segnet.apply(params, chunk, net_cfg))
+        out.append(m)
+    return numpy.concatenate(out, 0).astype(numpy.float32)
+
+
+def evaluate_segmentation(masks, segms):
+    """Official pooled metrics in percent: masks (S, N, K) soft, segms (S, N) int (S test frames).
+
+    AP/PQ/F1/Pre/Rec pooled over all frames; mIoU/RI averaged per frame (ogc_ref.metrics).
+    """
+    from .metrics import SegmentationEvaluator
+
+    ev = SegmentationEvaluator(ignore_npoint_thresh=0)
+    ev.add(numpy.asarray(masks), numpy.asarray(segms))
+    return {k: 100.0 * float(v) for k, v in ev.result().items()}
+
+
+def evaluate_model(params, net_cfg, frames, batch_size=32, n_points=0):
+    """Segment test frames (a sequence of frame dicts with pc, segm) and score them: {AP, ..., RI} %."""
+    pcs = numpy.asarray([f["pc"] for f in frames], numpy.float32)
+    segms = numpy.asarray([f["segm"] for f in frames], numpy.int64)
+    return evaluate_segmentation(segment(params, net_cfg, pcs, batch_size, n_points), segms)

@@ -1,0 +1,196 @@
+"""Algorithm 1, the iterative optimisation (paper Section 3.3), and OGC_sup.
+
+    rounds = run_ogc(ds, cfg, "runs/x", flow="flowstep3d", flow_root=...)
+
+Round r trains a fresh network on the current flows (`train.train_model`); between rounds
+object-aware ICP (`icp.object_aware_icp`, Appendix A.2) refines the flows of every split with the
+masks of the round's network (`refine_flows`), and round r + 1 learns from them. Rounds before
+the last skip the invariance loss. Every round starts from the same seed, as the official scripts
+rerun `train_seg.py` with the same `random_seed`, so rounds differ only by their flow.
+`train_sup` is the supervised counterpart OGC_sup (official `train_seg_sup.py`).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy
+
+from .config import ExperimentConfig, TrainConfig
+from .inference import evaluate_model, segment
+from .loop import invariance_epoch
+from .progress import Progress
+from .train import train_model
+
+__all__ = ["subset", "flow_pairs", "flow_quality", "refine_flows", "round_config", "train_sup", "run_ogc"]
+
+
+def subset(ds, split, max_objects=None, ids=None) -> dict:
+    """Selection kwargs for ds.pairs/frames: `ids` (names across splits) restricted to this split."""
+    kw = {"max_objects": max_objects}
+    if ids is not None:
+        have = set(ds.names(split))
+        kw["ids"] = [i for i in (str(x) for x in ids) if i in have]
+    return kw
+
+
+def flow_quality(pairs) -> dict:
+    """Flow metrics (official eval_flow, pooled over points) of pairs that carry gt_flow1 and flow1."""
+    from .metrics import eval_flow
+
+    gt = numpy.concatenate([p["gt_flow1"] for p in pairs])[None]
+    pred = numpy.concatenate([p["flow1"] for p in pairs])[None]
+    return eval_flow(gt, pred, epe_norm_thresh=0.01)
+
+
+def flow_pairs(ds, split, flow, flow_root, sel, view_sel=None):
+    """Pairs with `flow` attached as flow1/flow2 and the ground truth as gt_flow1 (for metrics only)."""
+    pf = ds.pairs(split, view_sel=view_sel, flow=flow, flow_root=flow_root, **sel)
+    pg = ds.pairs(split, view_sel=view_sel, flow="gt", flow_root=flow_root, **sel)
+    out = []
+    for a, g in zip(pf, pg):
+        a = dict(a)
+        a["gt_flow1"] = g["flow1"]
+        out.append(a)
+    return out
+
+
+def _refine_chunk(task):
+    """OA-ICP of one chunk of pairs (a worker task): segment both frames, then object_aware_icp."""
+    from .icp import object_aware_icp
+
+    params, net_cfg, pc1, pc2, fl, n_iter, temperature, n_points = task
+    m1 = segment(params, net_cfg, pc1, len(pc1), n_points)
+    m2 = segment(params, net_cfg, pc2, len(pc2), n_points)
+    out = object_aware_icp(pc1, pc2, fl, m1, m2, n_iter=n_iter, temperature=temperature)
+    return numpy.asarray(out, numpy.float32)
+
+
+def refine_flows(params, net_cfg, ds, split, flow_in, flow_out, *, n_iter, temperature=0.01, flow_root=None,
+                 view_sel=None, sel=None, batch_size=16, show_progress=True, n_points=0, jobs=1):
+    """Object-aware ICP (Appendix A.2, official oa_icp.py) on every pair of a split; writes `flow_out`.
+
+    For each object and each of its flow rows (i, j) (official 6 rows), the masks of views i and j
+    from the trained network align the objects, and OA-ICP refines the flow i -> j. The refined
+    flows go to FLOW_ROOT/<flow_out> in the official flow_preds layout. Returns
+    {"before": eval_flow, "after": eval_flow} against the ground truth (EPE3D etc.).
+    jobs > 1: the chunks of `batch_size` pairs are refined in that many worker processes; the
+    chunks are the same as with jobs=1, and so are the flows, bit for bit (at the workers' BLAS
+    thread limit in this process too: `threads.limit_threads`).
+    """
+    from .metrics import eval_flow
+    from .threads import ordered_map
+
+    sel = sel or {}
+    rows = [list(r) for r in (view_sel or ds.flow_pred_view_sel)]
+    pairs = flow_pairs(ds, split, flow_in, flow_root, sel, view_sel=rows)
+    if not pairs:
+        return {"before": {}, "after": {}}
+    pc1, pc2, fl, gt = (numpy.asarray([p[k] for p in pairs], numpy.float32)
+                        for k in ("pc1", "pc2", "flow1", "gt_flow1"))
+    chunks = [slice(i, i + batch_size) for i in range(0, len(pairs), batch_size)]
+    tasks = ((params, net_cfg, pc1[j], pc2[j], fl[j], n_iter, temperature, n_points) for j in chunks)
+    new = numpy.empty_like(fl)
+    bar = Progress(len(pairs), f"OA-ICP {split} ({n_iter} it)", enabled=show_progress)
+    with ordered_map(_refine_chunk, tasks, jobs, len(chunks), what=f"OA-ICP of split {split}") as results:
+        for j, out in zip(chunks, results):
+            new[j] = out
+            bar.update(len(out))
+    bar.close()
+    by_item = {}
+    for k, p in enumerate(pairs):
+        by_item.setdefault(p["name"], []).append(new[k])
+    ds.write_flow_preds(
+        flow_out, split, {n: numpy.stack(v) for n, v in by_item.items()}, view_sel=rows, flow_root=flow_root
+    )
+    return {"before": eval_flow(gt, fl), "after": eval_flow(gt, new)}
+
+
+def round_config(cfg: ExperimentConfig, r: int) -> tuple[TrainConfig, bool]:
+    """(TrainConfig, use invariance) for round r (1-based): rounds before the last skip the invariance
+    loss (Section 3.3)."""
+    return cfg.train, r == cfg.rounds
+
+
+def train_sup(ds, cfg, out_dir, *, max_objects=None, ids=None, resume=False, show_progress=True, log=None):
+    """OGC_sup (official train_seg_sup.py): the same network on the ground-truth masks.
+
+    ds: a Dataset; cfg: ExperimentConfig (its `sup` part is used); pairs of the train and val
+    splits (optionally the first `max_objects` objects or the objects `ids`). Returns TrainResult.
+    """
+    sel_tr, sel_va = subset(ds, "train", max_objects, ids), subset(ds, "val", max_objects, ids)
+    return train_model(
+        ds.pairs("train", view_sel=cfg.sup.view_sels, **sel_tr),
+        ds.pairs("val", view_sel=cfg.sup.view_sels, **sel_va) or None,
+        cfg.sup, out_dir=out_dir, resume=resume, desc="OGC_sup", show_progress=show_progress, log=log,
+    )
+
+
+def _refine_all(res, ds, cfg, r, spec, new, flow_root, max_objects, ids, icp_splits, show_progress, jobs,
+                log):
+    """OA-ICP after round r on every split: {split: {before, after}} (flows written as `new`)."""
+    n_iter = cfg.icp_iters[min(r, len(cfg.icp_iters)) - 1]
+    out = {}
+    for split in icp_splits:
+        sel = subset(ds, split, max_objects, ids)
+        if not ds.names(split, **sel):
+            continue
+        # OA-ICP reads the masks of every point, so the network segments the whole clouds here,
+        # not the n_points subsamples of training
+        q = refine_flows(res.params, res.net_cfg, ds, split, spec, new, n_iter=n_iter,
+                         temperature=cfg.icp_temperature, flow_root=flow_root, view_sel=cfg.icp_view_sels,
+                         sel=sel, batch_size=cfg.train.val_batch_size, show_progress=show_progress,
+                         n_points=0, jobs=jobs)
+        out[split] = q
+        log(f"OA-ICP {split}: EPE3D {q['before']['EPE3D']:.4f} -> {q['after']['EPE3D']:.4f}, "
+            f"AccS {100 * q['before']['AccS']:.1f} -> {100 * q['after']['AccS']:.1f}")
+    return out
+
+
+def run_ogc(ds, cfg: ExperimentConfig, out_dir, *, flow, flow_root=None, max_objects=None, ids=None,
+            resume=False, show_progress=True, log=None, test_frames=None, icp_splits=("train", "val", "test"),
+            jobs=1):
+    """Algorithm 1: R rounds of training, object-aware ICP refining every split's flow between rounds.
+
+    flow: the training flow of round 1 (a data flow spec: a flow_preds name such as "flowstep3d",
+    "gt", "gt+noise:STD", "zero"). Round r > 1 learns from the flow_preds "<flow_name>_R{r-1}"
+    written to `flow_root` (never into the dataset unless flow_root is the dataset's).
+    Checkpoints in out_dir/R{r}/. Returns a list of per-round dicts: flow (quality of the training
+    flow), icp ({split: {before, after}}), history, seconds, best (checkpoint path), OGC (test metrics
+    if test_frames is given), and the final TrainResult under "result". jobs > 1: the seeds of
+    `restarts` train, and the OA-ICP chunks are refined, in that many processes (same result).
+    """
+    log = log or (lambda *a: None)
+    out_dir = Path(out_dir)
+    rounds, spec, res = [], flow, None
+    for r in range(1, cfg.rounds + 1):
+        t0 = time.perf_counter()
+        tr_cfg, inv = round_config(cfg, r)
+        sel_tr, sel_va = subset(ds, "train", max_objects, ids), subset(ds, "val", max_objects, ids)
+        train_pairs = flow_pairs(ds, "train", spec, flow_root, sel_tr, view_sel=tr_cfg.view_sels)
+        val_pairs = flow_pairs(ds, "val", spec, flow_root, sel_va, view_sel=tr_cfg.view_sels)
+        info = {"round": r, "train_flow": spec, "invariance": inv, "flow": flow_quality(train_pairs)}
+        inv_from = invariance_epoch(tr_cfg, inv)
+        log(f"round {r}/{cfg.rounds}: training on flow {spec!r} (EPE3D {info['flow']['EPE3D']:.4f}), "
+            f"invariance {'off' if inv_from is None else f'on from epoch {inv_from}'}")
+        res = train_model(train_pairs, val_pairs or None, tr_cfg, out_dir=out_dir / f"R{r}", invariance=inv,
+                          resume=resume, desc=f"R{r}", show_progress=show_progress, log=log, jobs=jobs)
+        info.update(history=res.history, best=str(res.best_path), skipped_steps=res.skipped_steps)
+        info["train_seconds"] = time.perf_counter() - t0
+        if test_frames is not None:
+            info["OGC"] = evaluate_model(res.params, res.net_cfg, test_frames, tr_cfg.val_batch_size,
+                                         tr_cfg.n_points)
+            log(f"round {r}: test F1 {info['OGC']['F1']:.1f}  AP {info['OGC']['AP']:.1f}")
+        if r < cfg.rounds:
+            t1 = time.perf_counter()
+            new = f"{cfg.flow_name}_R{r}"
+            info["icp"] = _refine_all(res, ds, cfg, r, spec, new, flow_root, max_objects, ids, icp_splits,
+                                      show_progress, jobs, log)
+            info["icp_seconds"] = time.perf_counter() - t1
+            spec = new
+        info["seconds"] = time.perf_counter() - t0
+        rounds.append(info)
+    if rounds:
+        rounds[-1]["result"] = res
+    return rounds

@@ -1,0 +1,238 @@
+"""The training loop of the segmentation network (paper Section 3.3, Appendix A.4; official
+`Trainer.train`).
+
+`train_epochs(state, train, val, cfg, until=E)`: each epoch shuffles the pairs; each batch goes
+through the network (both frames of every pair), the objective (the unsupervised OGC loss of
+`ogc_ref.losses`, or the supervised mask loss for OGC_sup) and one Adam step with the official
+step schedule (lr x0.7 every `decay_step` samples, floor `lr_clip`); then validation, and the
+best parameters so far. A run around it (arrays, resume, seed probe, checkpoints, logging) is
+`ogc_ref.train.train_model`.
+
+Quirks of the official loop that are kept:
+* the losses' step counter is *samples* (`it * batch_size`), so `start_steps` and `decay_step`
+  are sample counts (the smoothness loss is off for the first `start_steps[1]` samples);
+* from epoch `aug_transform_epoch + 1` on, every pair is replaced by two augmented views
+  (4 frames) and the invariance loss joins; the best validation loss is reset then, because the
+  loss changes scale;
+* a step whose loss or gradient is not finite is skipped and counted.
+Difference: the official validation loss divides by (batches + 1); here the plain mean, which
+selects the same best epoch.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import autograd
+import numpy
+
+from .config import TrainConfig, net_config
+from .inference import fps_subsample
+from .optim import adam_init, adam_update, lr_at, tree_all_finite
+from .progress import Progress
+
+__all__ = ["TrainState", "fresh_state", "train_epochs", "objective", "validation_loss", "stack_pairs",
+           "invariance_epoch"]
+
+
+# ------------------------------------------------------------------------------------------ data
+def stack_pairs(pairs, n_points=0):
+    """Materialise pairs into arrays: pcs (S, 2, N, 3), flows (S, 2, N, 3), segms (S, 2, N) int64.
+
+    With n_points > 0 each frame keeps the n_points of its furthest-point subsample (the subsample
+    `inference.segment` uses, so the network always sees the same point density); the flow and
+    label of a kept point stay with it.
+    """
+    pcs, flows, segms = [], [], []
+    for p in pairs:
+        f1, f2, fl1, fl2, s1, s2 = p["pc1"], p["pc2"], p["flow1"], p["flow2"], p["segm1"], p["segm2"]
+        if n_points and n_points < len(f1):
+            i1, i2 = fps_subsample(f1, n_points), fps_subsample(f2, n_points)
+            f1, fl1, s1, f2, fl2, s2 = f1[i1], fl1[i1], s1[i1], f2[i2], fl2[i2], s2[i2]
+        pcs.append(numpy.stack([f1, f2]))
+        flows.append(numpy.stack([fl1, fl2]))
+        segms.append(numpy.stack([s1, s2]))
+    if not pcs:
+        raise ValueError("no training pairs (empty split or subset)")
+    f32 = numpy.float32
+    return numpy.asarray(pcs, f32), numpy.asarray(flows, f32), numpy.asarray(segms, numpy.int64)
+
+
+def _batches(order, bs):
+    return [order[i : i + bs] for i in range(0, len(order), bs)]
+
+
+def _augment(pcs, flows, rng, cfg):
+    """Two augmented views of every pair: (B, 2, N, 3) -> (B, 4, N, 3) (official augment_transform)."""
+    from .data import augment_transform
+
+    out_p, out_f = [], []
+    for b in range(pcs.shape[0]):
+        ap, af = augment_transform(
+            pcs[b], flows[b], rng, scale_low=cfg.aug_scale_low, scale_high=cfg.aug_scale_high,
+            degree_range=tuple(cfg.aug_degree_range), shift_range=tuple(cfg.aug_shift_range), n_view=2,
+        )
+        out_p.append(ap)
+        out_f.append(af)
+    return numpy.asarray(out_p, numpy.float32), numpy.asarray(out_f, numpy.float32)
+
+
+# ------------------------------------------------------------------------------------- objective
+def _unsup_kwargs(cfg: TrainConfig) -> dict:
+    return dict(
+        weights=tuple(cfg.weights),
+        start_steps=tuple(cfg.start_steps),
+        dynamic=dict(loss_norm=cfg.dynamic_loss_norm),
+        smooth=dict(
+            w_knn=cfg.smooth_w_knn,
+            w_ball_q=cfg.smooth_w_ball_q,
+            knn=dict(k=cfg.knn_k, radius=cfg.knn_radius, loss_norm=cfg.knn_loss_norm),
+            ball_q=dict(k=cfg.ball_q_k, radius=cfg.ball_q_radius, loss_norm=cfg.ball_q_loss_norm),
+        ),
+        invariance=dict(loss_norm=cfg.invariance_loss_norm),
+    )
+
+
+def objective(params, batch, it, net_cfg, cfg: TrainConfig, terms_out):
+    """Scalar loss of one batch {pcs (B, T, N, 3), flows (B, T, N, 3), segms (B, T, N)}, T = 2 or 4.
+
+    it: the step in samples (a loss weight is 0 before its start step), or None for validation
+    (every weight on). The loss terms (floats) are written to `terms_out`.
+    OGC (`objective="unsup"`): `losses.ogc_unsup_loss` of the T frames. OGC_sup: frame 1 of each
+    pair only, the one-hot of its own labels (max K objects), `losses.supervised_mask_loss`
+    (official train_seg_sup.py).
+    """
+    from . import losses, segnet
+
+    pcs = batch["pcs"][:, :1] if cfg.objective == "sup" else batch["pcs"]
+    B, T, N, _ = pcs.shape
+    masks = segnet.apply(params, pcs.reshape(B * T, N, 3), net_cfg)
+    K = masks.shape[-1]
+    if cfg.objective == "sup":
+        from .data.labels import batch_segm_to_mask
+
+        gt, _ = batch_segm_to_mask(numpy.minimum(batch["segms"][:, :1].reshape(B * T, N), K - 1), K)
+        loss, terms = losses.supervised_mask_loss(
+            masks, gt, None, ce=cfg.sup_ce, weights=tuple(cfg.weights), return_terms=True
+        )
+    else:
+        masks = masks.reshape(B, T, N, K)
+        frames = lambda a: [a[:, t] for t in range(T)]  # noqa: E731
+        loss, terms = losses.ogc_unsup_loss(
+            frames(pcs), frames(masks), frames(batch["flows"]), it, **_unsup_kwargs(cfg)
+        )
+    terms_out.update({k: float(autograd.tracer.getval(v)) for k, v in terms.items() if k != "sum"})
+    return loss
+
+
+def validation_loss(params, net_cfg, cfg: TrainConfig, pcs, flows, segms):
+    """Mean loss over validation pairs (no augmentation, every loss weight on): (loss, terms)."""
+    tot, sums, n = 0.0, {}, 0
+    for idx in _batches(numpy.arange(len(pcs)), cfg.val_batch_size):
+        terms = {}
+        tot += float(objective(params, {"pcs": pcs[idx], "flows": flows[idx], "segms": segms[idx]},
+                               None, net_cfg, cfg, terms))
+        for k, v in terms.items():
+            sums[k] = sums.get(k, 0.0) + v
+        n += 1
+    return tot / n, {k: v / n for k, v in sums.items()}
+
+
+def invariance_epoch(cfg: TrainConfig, invariance: bool = True):
+    """First epoch (1-based) with the augmented views and the invariance loss, or None when the
+    run has none: not allowed (`invariance`: rounds before the last), not the unsupervised
+    objective, no weight, or its epoch (aug_transform_epoch + 1) after the last."""
+    used = invariance and cfg.objective == "unsup" and cfg.weights[2] > 0
+    return cfg.aug_transform_epoch + 1 if used and cfg.aug_transform_epoch < cfg.epochs else None
+
+
+# ------------------------------------------------------------------------------------------ loop
+@dataclass
+class TrainState:
+    """Everything a run needs to continue: parameters, Adam state, RNG, counters, best, history."""
+
+    params: dict
+    opt: dict
+    rng: numpy.random.Generator  # shuffling and augmentation
+    seed: int
+    epoch: int = 0  # epochs done
+    samples: int = 0  # training samples seen (the losses' and the schedule's step counter)
+    skipped: int = 0  # steps skipped for a non-finite loss or gradient
+    best_val: float = math.inf  # lowest validation loss since the last reset
+    best: dict | None = None  # parameters of that epoch
+    history: list = field(default_factory=list)  # one record per epoch
+    restarts: list = field(default_factory=list)  # [{"seed", "val_loss"}] of the seeds probed first
+
+    def counters(self) -> dict:
+        """The JSON part (for checkpoints)."""
+        return {"seed": self.seed, "epoch": self.epoch, "samples": self.samples, "skipped": self.skipped,
+                "best_val": None if math.isinf(self.best_val) else self.best_val, "history": self.history,
+                "restarts": self.restarts, "rng": self.rng.bit_generator.state}
+
+
+def fresh_state(seed: int, net_cfg) -> TrainState:
+    """A new network from `seed` (its RNG then shuffles and augments)."""
+    from . import segnet
+
+    rng = numpy.random.default_rng(seed)
+    params = segnet.init(rng, net_cfg)
+    return TrainState(params=params, opt=adam_init(params), rng=rng, seed=seed, best=params)
+
+
+def train_epochs(state: TrainState, train, val, cfg: TrainConfig, *, until: int, invariance=True,
+                 callbacks=(), desc="train", show_progress=True) -> TrainState:
+    """Train `state` from epoch state.epoch + 1 to `until` (the loop; `state` is updated and returned).
+
+    train / val: (pcs, flows, segms) arrays from `stack_pairs` (val may be None).
+    callbacks: each is called as cb(state, record, is_best) after every epoch.
+    """
+    net_cfg = net_config(cfg)
+    value_and_grad = autograd.value_and_grad(objective)
+    inv_from = invariance_epoch(cfg, invariance)
+    n_train = len(train[0])
+    for epoch in range(state.epoch + 1, until + 1):
+        t0 = time.perf_counter()
+        aug = inv_from is not None and epoch >= inv_from
+        if epoch == inv_from:
+            state.best_val = math.inf  # the loss changes with the invariance term (official reset)
+        sums, skipped0 = {}, state.skipped
+        order = _batches(state.rng.permutation(n_train), cfg.batch_size)
+        bar = Progress(len(order), f"{desc} epoch {epoch}/{cfg.epochs}", enabled=show_progress)
+        for idx in order:
+            pcs, flows, segms = train[0][idx], train[1][idx], train[2][idx]
+            if aug:
+                pcs, flows = _augment(pcs, flows, state.rng, cfg)
+                segms = numpy.concatenate([segms, segms], axis=1)
+            lr = lr_at(state.samples, lr=cfg.lr, lr_decay=cfg.lr_decay, decay_step=cfg.decay_step,
+                       lr_clip=cfg.lr_clip)
+            terms = {}
+            batch = {"pcs": pcs, "flows": flows, "segms": segms}
+            loss, grads = value_and_grad(state.params, batch, state.samples, net_cfg, cfg, terms)
+            if numpy.isfinite(loss) and tree_all_finite(grads):
+                state.params, state.opt = adam_update(state.params, grads, state.opt, lr,
+                                                      weight_decay=cfg.weight_decay)
+            else:
+                state.skipped += 1
+            state.samples += len(idx)
+            for k, v in {**terms, "loss": float(loss)}.items():
+                sums[k] = sums.get(k, 0.0) + v
+            bar.update(loss=float(loss))
+        bar.close()
+        rec = {"epoch": epoch, "lr": lr, "invariance": aug, "skipped": state.skipped - skipped0}
+        rec.update({f"train_{k}": v / len(order) for k, v in sums.items()})
+        is_best = True
+        if val is not None:
+            vloss, vterms = validation_loss(state.params, net_cfg, cfg, *val)
+            rec.update({"val_loss": vloss, **{f"val_{k}": v for k, v in vterms.items()}})
+            is_best = vloss < state.best_val
+            state.best_val = min(state.best_val, vloss)
+        if is_best:
+            state.best = state.params
+        rec["seconds"] = time.perf_counter() - t0
+        state.epoch = epoch
+        state.history.append(rec)
+        for cb in callbacks:
+            cb(state, rec, is_best)
+    return state

@@ -33,6 +33,7 @@ import dataclasses
 import json
 import math
 import os
+import pickle
 import tempfile
 from dataclasses import dataclass
 
@@ -51,6 +52,7 @@ __all__ = [
     "apply",
     "load_official_state_dict",
     "to_official_state_dict",
+    "read_state_dict",
     "load_checkpoint",
     "save",
     "load",
@@ -442,11 +444,7 @@ def load_official_state_dict(sd, cfg: SegNetConfig | None = None) -> dict[str, o
     Values are returned as float32 arrays with the official shapes.
     """
     cfg = CONFIGS["sapien"] if cfg is None else cfg
-    if isinstance(sd, dict) and "model_state" in sd and not any(k.startswith("SA_modules") for k in sd):
-        sd = sd["model_state"]
-    if not isinstance(sd, dict):
-        raise ValueError(f"state dict must be a dict of arrays, got {type(sd).__name__}")
-    sd = {(k[len("module.") :] if k.startswith("module.") else k): v for k, v in sd.items()}
+    sd = _unwrap(sd)
     want = param_shapes(cfg)
     missing = [k for k in want if k not in sd]
     extra = [k for k in sd if k not in want]
@@ -467,13 +465,37 @@ def load_official_state_dict(sd, cfg: SegNetConfig | None = None) -> dict[str, o
     if missing or extra or bad:
         parts = []
         if missing:
-            parts.append(f"missing keys {missing}")
+            parts.append(f"missing keys {_first(missing)}")
         if extra:
-            parts.append(f"unexpected keys {extra}")
+            parts.append(f"unexpected keys {_first(extra)}")
         if bad:
-            parts.append(f"wrong shapes/dtypes {bad}")
+            parts.append(f"wrong shapes/dtypes {_first(bad)}")
         raise ValueError("state dict does not match the segnet config: " + "; ".join(parts))
     return arrays
+
+
+# Names listed per kind in a mismatch message: a whole other network differs in dozens of keys,
+# and the first few say which part differs.
+_LISTED = 6
+
+
+def _first(items: list) -> str:
+    """`items` as a list literal, cut to the first _LISTED with the total count."""
+    if len(items) <= _LISTED:
+        return str(items)
+    return f"{items[:_LISTED]} (and {len(items) - _LISTED} more, {len(items)} in all)"
+
+
+def _unwrap(sd) -> dict:
+    """The state dict inside an official checkpoint dict, with DataParallel's `module.` dropped."""
+    if isinstance(sd, dict) and "model_state" in sd and not any(
+        isinstance(k, str) and k.startswith("SA_modules") for k in sd
+    ):
+        sd = sd["model_state"]
+    if not isinstance(sd, dict):
+        raise ValueError(f"state dict must be a dict of arrays, got {type(sd).__name__}")
+    return {(k[len("module.") :] if isinstance(k, str) and k.startswith("module.") else k): v
+            for k, v in sd.items()}
 
 
 def to_official_state_dict(params) -> dict[str, onp.ndarray]:
@@ -482,21 +504,63 @@ def to_official_state_dict(params) -> dict[str, onp.ndarray]:
     return {k: onp.array(getval(v), dtype=onp.float32) for k, v in params.items()}
 
 
-def load_checkpoint(path, cfg: SegNetConfig | None = None) -> dict[str, onp.ndarray]:
-    """Official checkpoint file (`.pth` / `.pth.tar`, `{"model_state": state_dict}`) -> params.
+def read_state_dict(path) -> dict:
+    """The state dict of an official checkpoint file (`.pth` / `.pth.tar`) as {name: numpy array}.
 
-    Needs torch (imported here, lazily), loaded with `torch.load(weights_only=True)`: no
-    arbitrary pickled objects are executed.
+    Accepts `{"model_state": state_dict, ...}` (what the official scripts write) or a bare state
+    dict; DataParallel's `module.` prefix is dropped. Needs torch (imported here, lazily); the file
+    is read with `torch.load(weights_only=True)`, so no pickled objects beyond tensors and plain
+    containers are executed. Raises ValueError, naming the file, when torch is missing, the file
+    is not a readable PyTorch checkpoint, holds other objects, or its entries are not tensors.
+    Shapes are not checked here (`load_official_state_dict` does).
     """
     path = os.fspath(path)
-    if not os.path.exists(path):
+    if not os.path.isfile(path):
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
         import torch
-    except ImportError as e:  # pragma: no cover - depends on the environment
-        raise ValueError("reading .pth checkpoints needs torch (pip install torch)") from e
-    sd = torch.load(path, map_location="cpu", weights_only=True)
-    return load_official_state_dict(sd, cfg)
+    except ImportError as e:  # torch is an optional extra
+        raise ValueError(
+            f"reading the PyTorch checkpoint {path} needs torch: pip install 'ogc-ref[torch]'"
+        ) from e
+    try:
+        obj = torch.load(path, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as e:  # weights_only refused a pickled object, or a torn pickle
+        raise ValueError(
+            f"{path}: torch.load(weights_only=True) refused it ({_first_line(e)}); ogc-ref reads "
+            "only tensors and plain containers, because unpickling other objects runs code"
+        ) from None
+    except (RuntimeError, EOFError, KeyError) as e:  # torn zip archive, empty file, not a torch file
+        raise ValueError(
+            f"{path} is not a readable PyTorch checkpoint ({type(e).__name__}: {_first_line(e)})"
+        ) from None
+    try:
+        sd = _unwrap(obj)
+    except ValueError as e:  # a list, a tensor, ...: name the file
+        raise ValueError(f"{path}: {e}") from None
+    out, bad = {}, []
+    for k, v in sd.items():
+        if isinstance(k, str) and isinstance(v, torch.Tensor):
+            out[k] = v.detach().cpu().numpy()
+        else:
+            bad.append(f"{k!r}: {type(v).__name__}")
+    if bad:
+        raise ValueError(f"{path}: state dict entries must be tensors keyed by name, got {_first(bad)}")
+    return out
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip()
+    return text.splitlines()[0] if text else "no message"
+
+
+def load_checkpoint(path, cfg: SegNetConfig | None = None) -> dict[str, onp.ndarray]:
+    """Official checkpoint file (`.pth` / `.pth.tar`, `{"model_state": state_dict}`) -> params.
+
+    `read_state_dict(path)` checked against `cfg` by `load_official_state_dict` (default
+    `CONFIGS["sapien"]`); needs torch.
+    """
+    return load_official_state_dict(read_state_dict(path), cfg)
 
 
 _CONFIG_KEY = "__segnet_config__"

@@ -16,7 +16,7 @@ import sys
 import threading
 
 # Module names under ogc_ref.cli, in the order `ogc-ref --help` lists them.
-COMMANDS = ["golden", "data", "show", "flow", "train", "icp", "eval", "baselines", "demo"]
+COMMANDS = ["golden", "data", "show", "flow", "train", "icp", "eval", "export", "baselines", "demo"]
 
 
 def build_parser() -> argparse.ArgumentParser:

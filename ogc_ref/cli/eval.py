@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from .train import add_data_args, open_data, read_ids
+from .train import add_checkpoint_args, add_data_args, open_data, read_ids
 
 
 def add_parser(sub):
@@ -16,16 +16,12 @@ def add_parser(sub):
         description="Segment every test frame of a split with a trained network and score it against "
         "the ground truth like the official test_seg.py: AP, PQ, F1, precision and recall at IoU 0.5 "
         "pooled over all frames; mIoU and Rand index averaged per frame. Numbers are percentages.",
-        epilog="example:\n  ogc-ref eval --checkpoint runs/ogc/R2/best.npz --data sapien_tiny --split test "
-        "--json runs/ogc/test.json",
+        epilog="examples:\n  ogc-ref eval --checkpoint runs/ogc/R2/best.npz --data sapien_tiny --split test "
+        "--json runs/ogc/test.json\n"
+        "  ogc-ref eval --checkpoint ckpt/seg/sapien/sapien_unsup_R2/best.pth.tar --segnet sapien",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument(
-        "--checkpoint",
-        required=True,
-        metavar="CKPT",
-        help="a checkpoint .npz written by `ogc-ref train` (or its run folder: uses best.npz)",
-    )
+    add_checkpoint_args(p)
     p.add_argument("--split", default="test", choices=["train", "val", "test"], help="split (default: test)")
     p.add_argument("--json", default=None, metavar="OUT", help="also write the metrics to this JSON file")
     p.add_argument(
@@ -37,9 +33,10 @@ def add_parser(sub):
 
 
 def run(args) -> int:
+    from ogc_ref import interop
     from ogc_ref import train as T
 
-    params, net_cfg, n_points = T.load_model(args.checkpoint)
+    params, net_cfg, n_points = interop.load_model(args.checkpoint, args.segnet)
     ds = open_data(args)
     frames = ds.frames(args.split, **T.subset(ds, args.split, args.max_objects, read_ids(args.ids)))
     if not len(frames):

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from .train import add_data_args, add_jobs_arg, flow_jobs, log, open_data, read_ids
+from .train import add_checkpoint_args, add_data_args, add_jobs_arg, flow_jobs, log, open_data, read_ids
 
 
 def add_parser(sub):
@@ -22,7 +22,7 @@ def add_parser(sub):
         "runs/ogc/flow_preds --out-name flowstep3d_R1 --iters 20",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--checkpoint", required=True, metavar="CKPT", help="checkpoint .npz from `ogc-ref train`")
+    add_checkpoint_args(p)
     p.add_argument(
         "--flow",
         required=True,
@@ -50,12 +50,13 @@ def add_parser(sub):
 
 
 def run(args) -> int:
+    from ogc_ref import interop
     from ogc_ref import train as T
 
     if args.iters < 1:
         raise ValueError(f"--iters must be >= 1, got {args.iters}")
     jobs = flow_jobs(args.jobs)
-    params, net_cfg, _ = T.load_model(args.checkpoint)  # n_points: see refine_flows below
+    params, net_cfg, _ = interop.load_model(args.checkpoint, args.segnet)  # n_points: see refine_flows below
     ds = open_data(args)
     ids = read_ids(args.ids)
     flow_root = Path(args.flow_root) if args.flow_root else None

@@ -49,6 +49,24 @@ def add_data_args(p: argparse.ArgumentParser, *, default_data=DEFAULT_DATA):
     )
 
 
+def add_checkpoint_args(p: argparse.ArgumentParser):
+    """--checkpoint (ogc-ref's own or an official .pth) and --segnet (an official .pth's network)."""
+    p.add_argument(
+        "--checkpoint",
+        required=True,
+        metavar="CKPT",
+        help="a checkpoint .npz written by `ogc-ref train` (or its run folder: uses best.npz), a file "
+        "of segnet.save, or an official PyTorch checkpoint .pth/.pth.tar (needs torch)",
+    )
+    p.add_argument(
+        "--segnet",
+        default=None,
+        metavar="NAME|YAML",
+        help="network of an official .pth: sapien, ogcdr, kitti, or the official YAML config it was "
+        "trained with (default: the YAML beside it, MODEL.yaml, as `ogc-ref export` writes)",
+    )
+
+
 def add_config_args(p: argparse.ArgumentParser, *, default_preset="tiny"):
     g = p.add_argument_group("configuration")
     g.add_argument(

@@ -180,7 +180,7 @@ def load_official(path, cfg: segnet.SegNetConfig) -> dict:
         return segnet.load_official_state_dict(sd, cfg)
     except ValueError as e:  # keys or shapes differ from cfg's
         fit = official_config.describe_fit({k: tuple(v.shape) for k, v in sd.items()})
-        hint = f"; its shapes are those of {fit}: pass the YAML it was trained with" if fit else ""
+        hint = f"; its shapes are those of {fit} (--segnet, or the YAML it was trained with)" if fit else ""
         raise ValueError(f"{path} does not fit {official_config.describe(cfg)}: {e}{hint}") from None
 
 

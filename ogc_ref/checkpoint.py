@@ -12,6 +12,9 @@ points). `state` is the training loop's (epoch, samples, RNG state, history, ...
 `ogc-ref train --resume` continues bit for bit. A readable copy of the JSON is written next to
 the `.npz` (`best.json` beside `best.npz`); the one inside the `.npz` is the authoritative one.
 Files are written atomically (`ogc_ref.atomic`).
+
+`load` also reads the official PyTorch checkpoints (`.pth` / `.pth.tar`, `ogc_ref.interop`), whose
+network comes from `segnet=` or the YAML beside them; `ogc-ref export` writes those.
 """
 
 from __future__ import annotations
@@ -27,7 +30,7 @@ from . import atomic
 from .config import TrainConfig, from_dict, net_config, to_dict
 from .optim import tree_flatten, tree_unflatten
 
-__all__ = ["Checkpoint", "save", "load"]
+__all__ = ["Checkpoint", "save", "load", "export_official"]
 
 FORMAT = "ogc-ref-checkpoint/1"
 
@@ -78,10 +81,22 @@ def save(path, params, cfg: TrainConfig | None = None, *, net_cfg=None, n_points
     return path
 
 
-def load(path) -> Checkpoint:
-    """Read a checkpoint (.npz; a run folder means its best.npz)."""
-    from . import segnet
+def load(path, segnet=None) -> Checkpoint:
+    """Read a checkpoint: ogc-ref's own (.npz; a run folder means its best.npz), or an official
+    PyTorch one (.pth / .pth.tar, needs torch) whose network is `segnet` ("sapien", "ogcdr",
+    "kitti" or an official YAML config) or else the YAML beside it (`ogc-ref export` writes one).
+    An official network sees whole clouds (n_points 0), as the official scripts feed them."""
+    from . import interop
+    from . import segnet as segnet_module
 
+    if interop.is_official(path):
+        params, net_cfg = interop.read_official(path, segnet)
+        return Checkpoint(params, net_cfg, 0, None, None, {})
+    if segnet is not None:
+        raise ValueError(
+            f"segnet (--segnet) names the network of an official checkpoint "
+            f"({' or '.join(interop.PTH_SUFFIXES)}); {path} carries its own"
+        )
     path = Path(path)
     if path.is_dir():
         path = path / "best.npz"
@@ -91,7 +106,8 @@ def load(path) -> Checkpoint:
         with numpy.load(path, allow_pickle=False) as z:
             flat = {k: z[k] for k in z.files}
     except (ValueError, OSError) as e:  # not an .npz, or a pickled one: refuse with the reason
-        raise ValueError(f"{path} is not an ogc-ref checkpoint (.npz without pickles): {e}") from None
+        raise ValueError(f"{path} is not an ogc-ref checkpoint (.npz without pickles): {e}; official "
+                         f"PyTorch checkpoints must end in {' or '.join(interop.PTH_SUFFIXES)}") from None
     if "__meta__" not in flat:
         raise ValueError(f"{path} is not an ogc-ref checkpoint (no __meta__ entry)")
     meta = json.loads(bytes(flat.pop("__meta__")).decode())
@@ -99,19 +115,32 @@ def load(path) -> Checkpoint:
         raise ValueError(f"{path}: unknown checkpoint format {meta.get('format')!r} (expected {FORMAT!r})")
     cfg = from_dict(TrainConfig, meta["config"]) if meta.get("config") is not None else None
     if "segnet" in meta:
-        net_cfg = segnet.SegNetConfig.from_json(json.dumps(meta["segnet"]))
+        net_cfg = segnet_module.SegNetConfig.from_json(json.dumps(meta["segnet"]))
     elif cfg is not None:
         net_cfg = net_config(cfg)
     else:
         raise ValueError(f"{path}: the checkpoint names neither its network nor its training config")
     n_points = int(meta.get("n_points", cfg.n_points if cfg is not None else 0))
-    like = segnet.init(numpy.random.default_rng(0), net_cfg)
+    like = segnet_module.init(numpy.random.default_rng(0), net_cfg)
     params = _unflatten(path, like, flat, "params/")
     opt_state = None
     if "opt_step" in meta:
         opt_state = {"step": meta["opt_step"], "m": _unflatten(path, like, flat, "opt/m/"),
                      "v": _unflatten(path, like, flat, "opt/v/")}
     return Checkpoint(params, net_cfg, n_points, cfg, opt_state, meta.get("state", {}))
+
+
+def export_official(src, out, yaml_out=None) -> dict:
+    """Write the ogc-ref checkpoint `src` (a .npz or its run folder) as an official PyTorch
+    checkpoint `out` (.pth / .pth.tar) and its YAML fragment (`interop.write_official`; default
+    beside `out`). Returns write_official's dict; ValueError, nothing written, when the network has
+    no official counterpart (e.g. `lite`) or torch is missing."""
+    from . import interop
+
+    if interop.is_official(src):
+        raise ValueError(f"{src} is already an official checkpoint (src: an ogc-ref .npz or run folder)")
+    ck = load(src)
+    return interop.write_official(ck.params, ck.net_cfg, out, yaml_out, source=str(src), n_points=ck.n_points)
 
 
 def _unflatten(path, like, flat, prefix):

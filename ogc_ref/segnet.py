@@ -30,18 +30,16 @@ and gradients are the same).
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import math
-import os
 from dataclasses import dataclass
 
 import autograd.numpy as anp
 import numpy as onp
 from autograd.tracer import getval
 
-from . import atomic, nn, ops
-from ._validate import check_array
+from . import nn, ops
+from ._validate import check_array, first_few
 
 __all__ = [
     "SegNetConfig",
@@ -51,9 +49,7 @@ __all__ = [
     "apply",
     "load_official_state_dict",
     "to_official_state_dict",
-    "load_checkpoint",
-    "save",
-    "load",
+    "unwrap_state_dict",
 ]
 
 
@@ -442,11 +438,7 @@ def load_official_state_dict(sd, cfg: SegNetConfig | None = None) -> dict[str, o
     Values are returned as float32 arrays with the official shapes.
     """
     cfg = CONFIGS["sapien"] if cfg is None else cfg
-    if isinstance(sd, dict) and "model_state" in sd and not any(k.startswith("SA_modules") for k in sd):
-        sd = sd["model_state"]
-    if not isinstance(sd, dict):
-        raise ValueError(f"state dict must be a dict of arrays, got {type(sd).__name__}")
-    sd = {(k[len("module.") :] if k.startswith("module.") else k): v for k, v in sd.items()}
+    sd = unwrap_state_dict(sd)
     want = param_shapes(cfg)
     missing = [k for k in want if k not in sd]
     extra = [k for k in sd if k not in want]
@@ -467,61 +459,28 @@ def load_official_state_dict(sd, cfg: SegNetConfig | None = None) -> dict[str, o
     if missing or extra or bad:
         parts = []
         if missing:
-            parts.append(f"missing keys {missing}")
+            parts.append(f"missing keys {first_few(missing)}")
         if extra:
-            parts.append(f"unexpected keys {extra}")
+            parts.append(f"unexpected keys {first_few(extra)}")
         if bad:
-            parts.append(f"wrong shapes/dtypes {bad}")
+            parts.append(f"wrong shapes/dtypes {first_few(bad)}")
         raise ValueError("state dict does not match the segnet config: " + "; ".join(parts))
     return arrays
+
+
+def unwrap_state_dict(sd) -> dict:
+    """The state dict inside an official checkpoint dict, with DataParallel's `module.` dropped."""
+    if isinstance(sd, dict) and "model_state" in sd and not any(
+        isinstance(k, str) and k.startswith("SA_modules") for k in sd
+    ):
+        sd = sd["model_state"]
+    if not isinstance(sd, dict):
+        raise ValueError(f"state dict must be a dict of arrays, got {type(sd).__name__}")
+    return {(k[len("module.") :] if isinstance(k, str) and k.startswith("module.") else k): v
+            for k, v in sd.items()}
 
 
 def to_official_state_dict(params) -> dict[str, onp.ndarray]:
     """params -> {official state_dict name: float32 array} (a copy, loadable into MaskFormer3D
     with `{k: torch.from_numpy(v)}`)."""
     return {k: onp.array(getval(v), dtype=onp.float32) for k, v in params.items()}
-
-
-def load_checkpoint(path, cfg: SegNetConfig | None = None) -> dict[str, onp.ndarray]:
-    """Official checkpoint file (`.pth` / `.pth.tar`, `{"model_state": state_dict}`) -> params.
-
-    Needs torch (imported here, lazily), loaded with `torch.load(weights_only=True)`: no
-    arbitrary pickled objects are executed.
-    """
-    path = os.fspath(path)
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"checkpoint not found: {path}")
-    try:
-        import torch
-    except ImportError as e:  # pragma: no cover - depends on the environment
-        raise ValueError("reading .pth checkpoints needs torch (pip install torch)") from e
-    sd = torch.load(path, map_location="cpu", weights_only=True)
-    return load_official_state_dict(sd, cfg)
-
-
-_CONFIG_KEY = "__segnet_config__"
-
-
-def save(path, params, cfg: SegNetConfig) -> None:
-    """Write params + config to an `.npz` (arrays under their official names, the config as a
-    JSON string); no pickle. Atomic: a temporary file in the same folder, then os.replace."""
-    path = os.fspath(path)
-    param_shapes(cfg)  # validates cfg
-    arrays = to_official_state_dict(params)
-    arrays[_CONFIG_KEY] = onp.array(cfg.to_json())
-    buf = io.BytesIO()
-    onp.savez(buf, **arrays)
-    atomic.write_bytes(path, buf.getvalue())
-
-
-def load(path) -> tuple[dict[str, onp.ndarray], SegNetConfig]:
-    """Read a file written by `save` -> (params, cfg). Shapes are checked against the config."""
-    path = os.fspath(path)
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"segnet file not found: {path}")
-    with onp.load(path, allow_pickle=False) as z:
-        if _CONFIG_KEY not in z.files:
-            raise ValueError(f"{path} is not a segnet file (no {_CONFIG_KEY} entry)")
-        cfg = SegNetConfig.from_json(str(z[_CONFIG_KEY][()]))
-        sd = {k: z[k] for k in z.files if k != _CONFIG_KEY}
-    return load_official_state_dict(sd, cfg), cfg

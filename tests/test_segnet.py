@@ -185,31 +185,32 @@ def test_bad_input_shapes():
         segnet.param_shapes(dataclasses.replace(TINY, fp_mlps=((8, 6), (8,))))
 
 
-def test_save_load_round_trip(tmp_path):
+def test_network_checkpoint_round_trip(tmp_path):
+    from ogc_ref import checkpoint
+
     cfg = segnet.CONFIGS["lite"]
     params = segnet.init(np.random.default_rng(4), cfg)
     path = tmp_path / "net.npz"
-    segnet.save(path, params, cfg)
-    assert sorted(os.listdir(tmp_path)) == ["net.npz"]  # no temporary left behind
-    back, cfg2 = segnet.load(path)
-    assert cfg2 == cfg
-    assert all(np.array_equal(back[k], params[k]) for k in params)
+    checkpoint.save(path, params, net_cfg=cfg)
+    assert sorted(os.listdir(tmp_path)) == ["net.json", "net.npz"]  # no temporary left behind
+    ck = checkpoint.load(path)
+    assert ck.net_cfg == cfg and ck.n_points == 0 and ck.config is None
+    assert all(np.array_equal(ck.params[k], params[k]) for k in params)
     with np.load(path, allow_pickle=False) as z:  # readable without pickle
-        assert json.loads(str(z["__segnet_config__"][()]))["n_slot"] == cfg.n_slot
+        assert json.loads(bytes(z["__meta__"]).decode())["segnet"]["n_slot"] == cfg.n_slot
     with pytest.raises(FileNotFoundError):
-        segnet.load(tmp_path / "nope.npz")
-    np.savez(tmp_path / "other.npz", a=np.zeros(2))
-    with pytest.raises(ValueError, match="not a segnet file"):
-        segnet.load(tmp_path / "other.npz")
+        checkpoint.load(tmp_path / "nope.npz")
 
 
-def test_load_checkpoint_pth(tmp_path):
+def test_official_pth_loads_by_name(tmp_path):
     torch = pytest.importorskip("torch")
+    from ogc_ref import checkpoint
+
     cfg = segnet.CONFIGS["sapien"]
     params = segnet.init(np.random.default_rng(5), cfg)
     path = tmp_path / "model_best.pth.tar"
     torch.save({"model_state": {k: torch.from_numpy(v) for k, v in params.items()}}, path)
-    back = segnet.load_checkpoint(path)
+    back = checkpoint.load(path, "sapien").params
     assert all(np.array_equal(back[k], params[k]) for k in params)
 
 

@@ -18,15 +18,13 @@ test 200000+i (stable when counts change). Deterministic: same arguments -> same
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
-from . import fileio
 from . import geometry as G
+from . import synthset
 
 DEG = np.pi / 180
-SPLIT_OFFSET = {"train": 0, "val": 100000, "test": 200000}
+SPLIT_OFFSET = synthset.SPLIT_OFFSET
 # Camera jitter per view (degrees, degrees, length units): small, so that the motion between
 # views is mostly the articulation, as in the official SAPIEN renders.
 CAM_YAW, CAM_TILT, CAM_SHIFT = 5.0, 2.0, 0.02
@@ -243,14 +241,15 @@ def _joint_T(j, q):
     return G.make_T(R, j["origin"] - R @ j["origin"])
 
 
-def _walk(rng, j, n_views):
-    """Joint states over the views: random start, random-sign steps reflected at the limits."""
+def _walk(rng, j, n_views, motion_scale=1.0):
+    """Joint states over the views: random start, random-sign steps (the joint's step range
+    times motion_scale) reflected at the limits."""
     lo, hi = j["lo"], j["hi"]
     q = rng.uniform(lo, hi) if np.isfinite(lo) else rng.uniform(-np.pi, np.pi)
     d = rng.choice([-1.0, 1.0])
     qs = [q]
     for _ in range(n_views - 1):
-        step = rng.uniform(*j["step"])
+        step = rng.uniform(motion_scale * j["step"][0], motion_scale * j["step"][1])
         if not lo <= q + d * step <= hi:
             d = -d
         q = float(np.clip(q + d * step, lo, hi))
@@ -258,8 +257,11 @@ def _walk(rng, j, n_views):
     return qs
 
 
-def make_object(rng, *, n_points=512, n_views=4, template=None):
-    """One object: dict pc (V, N, 3) float32, segm (V, N) int64, trans dict, template name."""
+def make_object(rng, *, n_points=512, n_views=4, template=None, motion_scale=1.0, camera_scale=1.0):
+    """One object: dict pc (V, N, 3) float32, segm (V, N) int64, trans dict, template name.
+
+    motion_scale multiplies the joint steps between views, camera_scale the camera jitter.
+    """
     if template is None:
         names = list(TEMPLATES)
         template = names[rng.choice(len(names), p=np.array(list(TEMPLATES.values())))]
@@ -268,7 +270,7 @@ def make_object(rng, *, n_points=512, n_views=4, template=None):
     P = len(parts)
     poses = np.zeros((P, n_views, 4, 4))
     for p, part in enumerate(parts):
-        qs = _walk(rng, part["joint"], n_views) if part["joint"] else None
+        qs = _walk(rng, part["joint"], n_views, motion_scale) if part["joint"] else None
         for v in range(n_views):
             local = _joint_T(part["joint"], qs[v]) if qs else np.eye(4)
             poses[p, v] = (poses[part["parent"], v] if part["parent"] >= 0 else np.eye(4)) @ local
@@ -287,13 +289,14 @@ def make_object(rng, *, n_points=512, n_views=4, template=None):
     poses_n = poses.copy()
     poses_n[..., :3, 3] = s * (poses[..., :3, 3] - c)
     cams = np.zeros((n_views, 4, 4))
+    yaw, tilt, shift = camera_scale * CAM_YAW, camera_scale * CAM_TILT, camera_scale * CAM_SHIFT
     for v in range(n_views):
         R = (
-            G.rot((0, 1, 0), rng.uniform(-CAM_YAW, CAM_YAW) * DEG)
-            @ G.rot((1, 0, 0), rng.uniform(-CAM_TILT, CAM_TILT) * DEG)
-            @ G.rot((0, 0, 1), rng.uniform(-CAM_TILT, CAM_TILT) * DEG)
+            G.rot((0, 1, 0), rng.uniform(-yaw, yaw) * DEG)
+            @ G.rot((1, 0, 0), rng.uniform(-tilt, tilt) * DEG)
+            @ G.rot((0, 0, 1), rng.uniform(-tilt, tilt) * DEG)
         )
-        cams[v] = G.make_T(R, rng.uniform(-CAM_SHIFT, CAM_SHIFT, 3))
+        cams[v] = G.make_T(R, rng.uniform(-shift, shift, 3))
     prims, owner = [], []
     for p, part in enumerate(parts):
         prims += part["prims"]
@@ -323,40 +326,47 @@ def make_object(rng, *, n_points=512, n_views=4, template=None):
     }
 
 
-def generate(out_dir, *, seed=0, n_train=60, n_val=10, n_test=24, n_points=512, n_views=4, readme=True):
+def generate(
+    out_dir,
+    *,
+    seed=0,
+    n_train=60,
+    n_val=10,
+    n_test=24,
+    n_points=512,
+    n_views=4,
+    motion_scale=1.0,
+    camera_scale=1.0,
+    readme=True,
+):
     """Write a SAPIEN-layout set of synthetic articulated objects to out_dir; returns its meta dict.
 
     Object k of a split comes from default_rng([seed, split offset + k]) alone, so sets with
-    other counts share their first objects.
+    other counts share their first objects. motion_scale multiplies the joint steps between
+    views, camera_scale the per-view camera jitter (both 1: the bundled sapien_tiny).
     """
-    out = Path(out_dir)
-    meta = {}
-    for split, n in (("train", n_train), ("val", n_val), ("test", n_test)):
-        if int(n) < 0:
-            raise ValueError(f"n_{split} must be >= 0, got {n}")
-        ids = [SPLIT_OFFSET[split] + k for k in range(int(n))]
-        for i in ids:
-            obj = make_object(np.random.default_rng([int(seed), i]), n_points=n_points, n_views=n_views)
-            tr = np.empty((), dtype=object)
-            tr[()] = obj["trans"]
-            fileio.write_npz(
-                out / "data" / f"{i:06d}.npz",
-                {"pc": obj["pc"], "segm": obj["segm"], "trans": tr},
-                allow_pickle=True,
-            )
-        meta[split] = ids
-    fileio.write_json(out / "meta.json", meta)
-    if readme:
-        args = f"--seed {seed} --n-train {n_train} --n-val {n_val} --n-test {n_test} --n-points {n_points}"
-        (out / "README.md").write_text(
-            "# Synthetic SAPIEN-like articulated objects (official SAPIEN / MultiBodySync layout)\n\n"
-            f"Generated by ogc-ref, deterministically (same command -> same bytes):\n\n"
-            f"    ogc-ref data synth-sapien {out_dir} {args}\n\n"
-            "Not real SAPIEN data: base + 1-4 moving parts from boxes/cylinders/plates on revolute or\n"
-            "prismatic joints, 4 views with their own joint states and camera poses. `trans` is a pickle\n"
-            "(as in the official files): read with allow_pickle=True / --allow-pickle. See docs/data.md.\n"
-        )
-    return meta
+    counts = synthset.check_counts(n_train, n_val, n_test)
+    n_points = synthset.check_n_points(n_points)
+    ms = synthset.check_scale("motion_scale", motion_scale)
+    cs = synthset.check_scale("camera_scale", camera_scale)
+    args = f"--seed {seed} --n-train {n_train} --n-val {n_val} --n-test {n_test} --n-points {n_points}"
+    if ms != 1.0:
+        args += f" --motion-scale {ms:g}"
+    if cs != 1.0:
+        args += f" --camera-scale {cs:g}"
+    text = (
+        "# Synthetic SAPIEN-like articulated objects (official SAPIEN / MultiBodySync layout)\n\n"
+        f"Generated by ogc-ref, deterministically (same command -> same bytes):\n\n"
+        f"    ogc-ref data synth-sapien {out_dir} {args}\n\n"
+        "Not real SAPIEN data: base + 1-4 moving parts from boxes/cylinders/plates on revolute or\n"
+        "prismatic joints, 4 views with their own joint states and camera poses. `trans` is a pickle\n"
+        "(as in the official files): read with allow_pickle=True / --allow-pickle. See docs/data.md.\n"
+    )
+
+    def make(rng):
+        return make_object(rng, n_points=n_points, n_views=n_views, motion_scale=ms, camera_scale=cs)
+
+    return synthset.write_set(out_dir, make, seed=seed, counts=counts, readme=text if readme else None)
 
 
 def describe(obj) -> str:

@@ -103,3 +103,14 @@ def vertices(p):
 
 def transform(T, x):
     return x @ T[:3, :3].T + T[:3, 3]
+
+
+def inside(p, x, margin=0.0):
+    """Whether points x (n, 3) lie inside the solid primitive p deeper than `margin`: (n,) bool."""
+    loc = (np.asarray(x, np.float64) - p["T"][:3, 3]) @ p["T"][:3, :3]
+    s = p["size"]
+    if p["kind"] == "box":
+        return (np.abs(loc) < s / 2 - margin).all(1)
+    if p["kind"] == "cyl":
+        return (np.hypot(loc[:, 0], loc[:, 2]) < s[0] - margin) & (np.abs(loc[:, 1]) < s[1] / 2 - margin)
+    return np.linalg.norm(loc, axis=1) < s[0] - margin

@@ -1,4 +1,5 @@
-"""`ogc-ref data synth-sapien|synth-room|info`: generate the synthetic sets, describe a dataset."""
+"""`ogc-ref data synth-sapien|synth-mobility|synth-free|synth-room|family|info`: generate the
+synthetic sets and the validation family, describe a dataset."""
 
 from __future__ import annotations
 
@@ -16,13 +17,45 @@ def add_parser(sub):
         "revolute/prismatic joints, 4 views with their own joint states and camera jitter, points in "
         "each view's camera frame. Deterministic: the same arguments give the same bytes.",
     )
-    s.add_argument("out", help="output folder (created)")
-    s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--n-train", type=int, default=60)
-    s.add_argument("--n-val", type=int, default=10)
-    s.add_argument("--n-test", type=int, default=24)
-    s.add_argument("--n-points", type=int, default=512, help="points per view (official: 512)")
+    _split_flags(s, 60, 10, 24)
+    _scale_flags(s)
     s.set_defaults(func=_synth_sapien)
+
+    m = dsub.add_parser(
+        "synth-mobility",
+        help="articulated objects of 20 PartNet-Mobility categories in the official SAPIEN layout",
+        description="Base + 1-3 moving parts (part counts as the SAPIEN test set), joints sweeping "
+        "monotonically over 4 views, per-object viewpoint and per-view camera jitter, surface or scan "
+        "sampling. Deterministic: the same arguments give the same bytes.",
+    )
+    _split_flags(m, 30, 30, 30)
+    _scale_flags(m)
+    m.add_argument("--part-scale", type=float, default=1.0, help="moving-part size relative to the base")
+    m.add_argument("--sampling", choices=["surface", "scan"], default="surface")
+    m.set_defaults(func=_synth_mobility)
+
+    f = dsub.add_parser(
+        "synth-free",
+        help="scenes of 2-5 free rigid parts (spinning, sliding, still) in the official SAPIEN layout",
+        description="Boxes, plates and cylinders touching at rest, each spinning in place, sliding or "
+        "still over 4 views, never interpenetrating; camera jitter; surface or scan sampling. "
+        "Deterministic: the same arguments give the same bytes.",
+    )
+    _split_flags(f, 30, 30, 30)
+    _scale_flags(f)
+    f.add_argument("--n-parts", type=int, nargs=2, default=[2, 5], metavar=("LO", "HI"))
+    f.add_argument("--sampling", choices=["surface", "scan"], default="surface")
+    f.set_defaults(func=_synth_free)
+
+    fam = dsub.add_parser(
+        "family",
+        help="generate members of the validation family (ogc_ref.data.family) where absent or stale",
+        description="Each member has train/val/test splits: choose settings on val, read test only for "
+        "the final report. Prints each member's folder.",
+    )
+    fam.add_argument("names", nargs="*", metavar="NAME", help="members (default: all)")
+    fam.add_argument("--out", required=True, help="folder that holds the members")
+    fam.set_defaults(func=_family)
 
     r = dsub.add_parser(
         "synth-room",
@@ -48,11 +81,30 @@ def add_parser(sub):
     i.set_defaults(func=_info)
 
 
+def _split_flags(p, n_train, n_val, n_test):
+    p.add_argument("out", help="output folder (created)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--n-train", type=int, default=n_train)
+    p.add_argument("--n-val", type=int, default=n_val)
+    p.add_argument("--n-test", type=int, default=n_test)
+    p.add_argument("--n-points", type=int, default=512, help="points per view (official: 512)")
+
+
+def _scale_flags(p):
+    p.add_argument("--motion-scale", type=float, default=1.0, help="multiplies the motion per view")
+    p.add_argument("--camera-scale", type=float, default=1.0, help="multiplies the camera jitter per view")
+
+
+# generate() keywords taken from the parsed arguments when a command has them
+_SETTINGS = ("motion_scale", "camera_scale", "part_scale", "sampling", "n_parts")
+
+
 def _synth(module_name, args) -> int:
-    """Run `ogc_ref.data.<module_name>.generate` with the shared split-size arguments."""
+    """Run `ogc_ref.data.<module_name>.generate` with the split sizes and the command's settings."""
     import importlib
 
     gen = importlib.import_module(f"ogc_ref.data.{module_name}")
+    kw = {k: getattr(args, k) for k in _SETTINGS if hasattr(args, k)}
     splits = gen.generate(
         args.out,
         seed=args.seed,
@@ -60,6 +112,7 @@ def _synth(module_name, args) -> int:
         n_val=args.n_val,
         n_test=args.n_test,
         n_points=args.n_points,
+        **kw,
     )
     print(f"wrote {args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in splits.items()))
     return 0
@@ -71,6 +124,22 @@ def _synth_sapien(args) -> int:
 
 def _synth_room(args) -> int:
     return _synth("synth_room", args)
+
+
+def _synth_mobility(args) -> int:
+    return _synth("synth_mobility", args)
+
+
+def _synth_free(args) -> int:
+    return _synth("synth_free", args)
+
+
+def _family(args) -> int:
+    from ogc_ref.data import family
+
+    for name in args.names or list(family.FAMILY):
+        print(family.ensure(name, args.out), flush=True)
+    return 0
 
 
 def _info(args) -> int:

@@ -660,7 +660,8 @@ def make_object(
     part ids 1..P (1 = base), trans {'cam': (V, 4, 4) camera-to-world, p: (V, 4, 4)
     part-to-world}, category, part_names [P], q: per part its joint states (V,) (None for
     the base), prims and owner (M,): the primitives in their part's frame (scaled as stored)
-    and the part index of each. category / n_moving force the category and the number of moving parts.
+    and the part index of each, eye: the scan camera distance. category / n_moving force the
+    category and the number of moving parts.
     """
     if n_moving is None:
         n_moving = int(rng.choice(list(K_PROB), p=list(K_PROB.values())))
@@ -699,9 +700,8 @@ def make_object(
         tilt=camera_scale * CAM_TILT,
         shift=camera_scale * CAM_SHIFT,
     )
-    pc, segm = views.render(
-        prims, owner, poses, cams, n_points, rng, sampling=sampling, eye=rng.uniform(*EYE)
-    )
+    eye = rng.uniform(*EYE)
+    pc, segm = views.render(prims, owner, poses, cams, n_points, rng, sampling=sampling, eye=eye)
     trans = {"cam": cams, **{p + 1: poses[p] for p in range(P)}}
     return {
         "pc": pc,
@@ -712,6 +712,7 @@ def make_object(
         "q": qs,
         "prims": prims,
         "owner": owner,
+        "eye": eye,
     }
 
 

@@ -1,0 +1,140 @@
+"""The validation family: named synthetic sets, SAPIEN-like and harder, generated on demand.
+
+Every member is a set in the official SAPIEN layout with train / val / test splits (30 / 30 /
+30 objects of 4 views, like the held-out sets the presets are finally checked on). Preset
+values are chosen on the **val** splits only; the **test** splits are read for the final report
+only, never to choose anything. No member is a tuning set and none a check set: the split
+decides the use. The members vary what real data varies (generator, seed, motion per view,
+camera motion, part sizes, point count, surface vs scan sampling); none is shaped to suit the
+method.
+
+    from ogc_ref.data import family
+    root = family.ensure("mobility-s1-scan", "/tmp/family")   # generates it when needed
+    ds = open_dataset(root, allow_pickle=True)
+
+`ensure` keeps a stamp ROOT/<name>.spec.json beside each set: the spec and a hash of the
+generator's source files. A set whose stamp differs (another spec, or changed generator code)
+is generated again; otherwise it is used as it is. Generation is deterministic, so a set is
+the same bytes wherever it is made.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import importlib
+import json
+import shutil
+from pathlib import Path
+
+# Modules whose code determines the bytes of a set, besides the generator itself.
+_SHARED = ("geometry", "views", "raycast", "synthset", "fileio")
+
+
+@dataclasses.dataclass(frozen=True)
+class SetSpec:
+    """One member: `generator` is a module of ogc_ref.data with a `generate(out, **kw)`."""
+
+    description: str
+    generator: str
+    seed: int
+    settings: tuple = ()  # (keyword, value) pairs passed to generate
+    n_train: int = 30
+    n_val: int = 30
+    n_test: int = 30
+    n_points: int = 512
+
+    def kwargs(self) -> dict:
+        kw = dict(self.settings)
+        kw.update(seed=self.seed, n_train=self.n_train, n_val=self.n_val, n_test=self.n_test)
+        kw["n_points"] = self.n_points
+        return kw
+
+
+FAMILY = {
+    "sapien-s1": SetSpec("synth_sapien, seed 1, default settings", "synth_sapien", 1),
+    "sapien-s2-fast": SetSpec(
+        "synth_sapien, seed 2, joint steps x1.5, camera jitter x2",
+        "synth_sapien",
+        2,
+        (("motion_scale", 1.5), ("camera_scale", 2.0)),
+    ),
+    "sapien-s3-slow": SetSpec(
+        "synth_sapien, seed 3, joint steps x0.6, 1024 points",
+        "synth_sapien",
+        3,
+        (("motion_scale", 0.6),),
+        n_points=1024,
+    ),
+    "mobility-s0": SetSpec("synth_mobility, seed 0, default settings, surface sampling", "synth_mobility", 0),
+    "mobility-s1-scan": SetSpec(
+        "synth_mobility, seed 1, scan sampling (visible surfaces only)",
+        "synth_mobility",
+        1,
+        (("sampling", "scan"),),
+    ),
+    "mobility-s2": SetSpec(
+        "synth_mobility, seed 2, joint steps x1.4, camera jitter x2, moving parts x0.75, 1024 points",
+        "synth_mobility",
+        2,
+        (("motion_scale", 1.4), ("camera_scale", 2.0), ("part_scale", 0.75)),
+        n_points=1024,
+    ),
+    "mobility-s3-scan": SetSpec(
+        "synth_mobility, seed 3, scan sampling, joint steps x0.7, moving parts x1.3",
+        "synth_mobility",
+        3,
+        (("sampling", "scan"), ("motion_scale", 0.7), ("part_scale", 1.3)),
+    ),
+    "free-s0": SetSpec("synth_free, seed 0, 2-5 parts, default settings", "synth_free", 0),
+    "free-s1": SetSpec(
+        "synth_free, seed 1, 3-5 parts, steps x0.7, camera jitter x1.5, scan sampling",
+        "synth_free",
+        1,
+        (("n_parts", (3, 5)), ("motion_scale", 0.7), ("camera_scale", 1.5), ("sampling", "scan")),
+    ),
+}
+
+
+def spec(name) -> SetSpec:
+    if name not in FAMILY:
+        raise ValueError(f"name must be one of {sorted(FAMILY)}, got {name!r}")
+    return FAMILY[name]
+
+
+def stamp(name) -> dict:
+    """What a set's bytes depend on: its spec and the sha256 of the generating modules."""
+    s = spec(name)
+    h = hashlib.sha256()
+    for mod in (s.generator, *_SHARED):
+        h.update(Path(importlib.import_module(f"ogc_ref.data.{mod}").__file__).read_bytes())
+    d = dataclasses.asdict(s)
+    d["settings"] = [[k, list(v) if isinstance(v, tuple) else v] for k, v in s.settings]
+    return {"name": name, "spec": d, "code_sha256": h.hexdigest()}
+
+
+def ensure(name, root) -> Path:
+    """The folder root/name holding the member `name`, generated first if it is absent or its
+    stamp (root/name.spec.json) differs from the current one."""
+    s = spec(name)
+    root = Path(root)
+    out, stamp_path = root / name, root / f"{name}.spec.json"
+    want = stamp(name)
+    if out.is_dir() and stamp_path.is_file():
+        try:
+            if json.loads(stamp_path.read_text()) == want:
+                return out
+        except json.JSONDecodeError:
+            pass
+    tmp = root / f".{name}.partial"
+    shutil.rmtree(tmp, ignore_errors=True)
+    gen = importlib.import_module(f"ogc_ref.data.{s.generator}")
+    gen.generate(tmp, **s.kwargs())
+    # the README's command names the final folder
+    readme = tmp / "README.md"
+    readme.write_text(readme.read_text().replace(str(tmp), str(out)))
+    stamp_path.unlink(missing_ok=True)
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.rename(out)
+    stamp_path.write_text(json.dumps(want, indent=1) + "\n")
+    return out

@@ -62,7 +62,8 @@ _HIT = {"box": _hit_box, "cyl": _hit_cyl, "sphere": _hit_sphere}
 def first_hits(prims, origin, dirs):
     """Nearest intersection of each ray origin + t * dirs[r] (t > 0) with the primitives.
 
-    prims: primitives posed in the rays' frame; origin (3,); dirs (R, 3) unit vectors.
+    prims: primitives posed in the rays' frame; origin (3,) or one per ray (R, 3); dirs (R, 3)
+    unit vectors.
     Returns t (R,) float64 (inf where a ray meets nothing) and the primitive index (R,) int64
     (-1 where none).
     """

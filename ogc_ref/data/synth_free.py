@@ -8,7 +8,7 @@ interpenetrating. Over the 4 views each part independently spins in place (about
 through its own centre, per-view increments U(8, 20) deg), slides (along a random direction,
 per-view steps U(3, 7) cm), both times `motion_scale`, or stays still (probabilities 0.45 /
 0.4 / 0.15, at least one part moving); motions whose views would make parts interpenetrate are
-drawn again. Part 1 is just the first part. Scenes are scaled so the bounding box over the
+drawn again, part by part. Part 1 is just the first part. Scenes are scaled so the bounding box over the
 views has its longest side U(0.8, 1.0), centred at the origin; cameras and the "surface" /
 "scan" sampling as in `ogc_ref.data.views` (viewpoint azimuth all around).
 """
@@ -18,7 +18,7 @@ from __future__ import annotations
 import numpy as np
 
 from . import geometry as G
-from . import synthset, views
+from . import raycast, synthset, views
 
 DEG = np.pi / 180
 MOTION_P = {"spin": 0.45, "slide": 0.4, "still": 0.15}
@@ -53,6 +53,16 @@ def _aabb(prim):
     return v.min(0), v.max(0)
 
 
+def _clearance(a, b, u, rng):
+    """How far solid a can translate along the unit vector u before it meets solid b (inf if
+    never): rays from a's vertices and surface samples along u, and from b's against u."""
+    pa = np.concatenate([G.vertices(a), G.sample([a], 400, rng)[0]])
+    pb = np.concatenate([G.vertices(b), G.sample([b], 400, rng)[0]])
+    ta, _ = raycast.first_hits([b], pa, np.tile(u, (len(pa), 1)))
+    tb, _ = raycast.first_hits([a], pb, np.tile(-u, (len(pb), 1)))
+    return float(min(ta.min(), tb.min()))
+
+
 def _place(rng, n_parts):
     """Solids at rest, each touching or nearly touching an earlier one, bounding boxes apart."""
     u = rng.uniform(0.18, 0.32)
@@ -72,12 +82,25 @@ def _place(rng, n_parts):
                     shift[ax] -= 0.5 * (lo[ax] + hi[ax])
                 if side == "top":
                     shift[1] = jhi[1] + gap - lo[1]
-                else:
+                else:  # beside j, bottoms level
+                    shift[1] = jlo[1] - lo[1]
                     ax = 0 if side[0] == "x" else 2
                     shift[ax] = (jhi[ax] + gap - lo[ax]) if side[1] == "+" else (jlo[ax] - gap - hi[ax])
                 prim["T"][:3, 3] += shift
-                lo, hi = lo + shift, hi + shift
-            if all(((lo >= b[1] - 1e-9) | (hi <= b[0] + 1e-9)).any() for b in map(_aabb, prims)):
+                if side == "top":
+                    toward = np.array([0.0, -1.0, 0.0])
+                else:
+                    toward = np.zeros(3)
+                    toward[0 if side[0] == "x" else 2] = -1.0 if side[1] == "+" else 1.0
+                # bounding boxes apart leave true gaps up to a few cm between yawed solids
+                move = _clearance(prim, prims[j], toward, rng) - gap
+                if np.isfinite(move) and move > 0:
+                    prim["T"][:3, 3] += move * toward
+                lo, hi = _aabb(prim)
+                others = [b for i, b in enumerate(map(_aabb, prims)) if i != j]
+            else:
+                others = []
+            if all(((lo >= b[1] - 1e-9) | (hi <= b[0] + 1e-9)).any() for b in others):
                 break
         else:
             raise RuntimeError("synth_free: could not place the parts")
@@ -86,43 +109,58 @@ def _place(rng, n_parts):
     return prims, kinds
 
 
-def _motions(rng, prims, n_views, motion_scale):
-    """Poses (P, V, 4, 4) and motion kinds [P] of the parts over the views."""
-    P = len(prims)
-    kinds = ["still"] * P
-    while all(k == "still" for k in kinds):
-        kinds = [str(rng.choice(list(MOTION_P), p=list(MOTION_P.values()))) for _ in range(P)]
-    poses = np.tile(np.eye(4), (P, n_views, 1, 1))
-    for p, kind in enumerate(kinds):
-        if kind == "still":
-            continue
-        d = rng.normal(size=3)
-        d /= np.linalg.norm(d)
-        lo, hi = SPIN_STEP if kind == "spin" else SLIDE_STEP
-        amount = np.r_[0.0, np.cumsum(rng.uniform(lo, hi, n_views - 1) * motion_scale)]
-        c = prims[p]["T"][:3, 3]
-        for v in range(1, n_views):
-            if kind == "spin":
-                R = G.rot(d, amount[v] * DEG)
-                poses[p, v] = G.make_T(R, c - R @ c)
-            else:
-                poses[p, v] = G.make_T(None, amount[v] * d)
-    return poses, kinds
+def _motion(rng, prim, n_views, motion_scale):
+    """Motion kind and poses (V, 4, 4) of one part over the views (identity at view 0)."""
+    kind = str(rng.choice(list(MOTION_P), p=list(MOTION_P.values())))
+    poses = np.tile(np.eye(4), (n_views, 1, 1))
+    if kind == "still":
+        return kind, poses
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    lo, hi = SPIN_STEP if kind == "spin" else SLIDE_STEP
+    amount = np.r_[0.0, np.cumsum(rng.uniform(lo, hi, n_views - 1) * motion_scale)]
+    c = prim["T"][:3, 3]
+    for v in range(1, n_views):
+        if kind == "spin":
+            R = G.rot(d, amount[v] * DEG)
+            poses[v] = G.make_T(R, c - R @ c)
+        else:
+            poses[v] = G.make_T(None, amount[v] * d)
+    return kind, poses
 
 
-def _interpenetrate(prims, poses, rng, n=600):
-    """Whether in some view a part's surface points lie inside another part (deeper than _CLEAR)."""
+def _collision(prims, local, poses):
+    """A pair (a, b) of parts such that in some view points of a lie inside b deeper than
+    _CLEAR, or None. local: per part, points on its surface at rest (corners included)."""
     P, V = poses.shape[:2]
-    local = [G.sample([p], n, rng)[0] for p in prims]
     for v in range(V):
         posed = [
             {"kind": p["kind"], "T": poses[i, v] @ p["T"], "size": p["size"]} for i, p in enumerate(prims)
         ]
         for a in range(P):
             x = G.transform(poses[a, v], local[a])
-            if any(G.inside(posed[b], x, _CLEAR).any() for b in range(P) if b != a):
-                return True
-    return False
+            for b in range(P):
+                if b != a and G.inside(posed[b], x, _CLEAR).any():
+                    return a, b
+    return None
+
+
+def _motions(rng, prims, n_views, motion_scale, tries=100):
+    """Poses (P, V, 4, 4) and motion kinds [P] without interpenetration in any view (at least
+    one part moving), or None: the motion of one part of a colliding pair is drawn again."""
+    P = len(prims)
+    # corners and rims first: where convex solids start to overlap
+    local = [np.concatenate([G.vertices(p), G.sample([p], 1000, rng)[0]]) for p in prims]
+    drawn = [_motion(rng, p, n_views, motion_scale) for p in prims]
+    for _ in range(tries):
+        kinds = [k for k, _ in drawn]
+        poses = np.stack([T for _, T in drawn])
+        hit = _collision(prims, local, poses)
+        if hit is None and any(k != "still" for k in kinds):
+            return poses, kinds
+        p = int(rng.integers(P)) if hit is None else hit[int(rng.integers(2))]
+        drawn[p] = _motion(rng, prims[p], n_views, motion_scale)
+    return None
 
 
 def check_n_parts(n_parts):
@@ -148,13 +186,10 @@ def make_object(
     P = int(rng.integers(n_parts[0], n_parts[1] + 1))
     for _attempt in range(20):
         prims, shapes = _place(rng, P)
-        for _ in range(30):
-            poses, motions = _motions(rng, prims, n_views, motion_scale)
-            if not _interpenetrate(prims, poses, rng):
-                break
-        else:
-            continue
-        break
+        found = _motions(rng, prims, n_views, motion_scale)
+        if found is not None:
+            poses, motions = found
+            break
     else:
         raise RuntimeError("synth_free: no motion without interpenetration found")
     verts = np.concatenate(

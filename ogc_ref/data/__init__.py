@@ -1,5 +1,6 @@
 """Datasets in the official OGC layouts (SAPIEN/MultiBodySync, OGC-DR, KITTI-SF), augmentation,
-label utilities and the synthetic generators of the bundled sets.
+label utilities, the synthetic generators (of the bundled sets and of the validation family,
+`family`).
 
     ds = open_dataset("sapien_tiny")               # a path, or the name of a bundled set
     for pair in ds.pairs("train", flow="gt"): ...  # pc1, pc2, segm1, segm2, flow1, flow2, name, view_sel
@@ -12,7 +13,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from . import synth_room, synth_sapien
+from . import family, synth_free, synth_mobility, synth_room, synth_sapien
 from .augment import augment_transform
 from .base import FLOW_PRED_VIEW_SEL, TEST_VIEW_SEL, TRAIN_VIEW_SEL, Dataset, LazySeq, parse_flow_spec
 from .fileio import DataError
@@ -48,7 +49,10 @@ __all__ = [
     "ogcdr_flow",
     "parse_flow_spec",
     "synth_sapien",
+    "synth_mobility",
+    "synth_free",
     "synth_room",
+    "family",
     "TRAIN_VIEW_SEL",
     "TEST_VIEW_SEL",
     "FLOW_PRED_VIEW_SEL",

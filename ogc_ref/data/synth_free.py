@@ -2,13 +2,14 @@
 
 A scene is 2-5 (`n_parts`) solids with no base and no joints: boxes of varied aspect, plates
 and cylinders (standing or lying), of comparable sizes (a common size U(0.18, 0.32) per scene,
-each extent times U(0.6, 1.6)), placed at rest touching or nearly touching (gaps U(0, 1 cm)
-between bounding boxes): stacked on another part or side by side on the ground, never
-interpenetrating. Over the 4 views each part independently spins in place (about a random axis
+each extent times U(0.6, 1.6)). At rest each is put on top of or beside an earlier one and
+moved along the contact axis until the gap is U(0, 1 cm): parts touch or nearly touch and never
+interpenetrate. Over the 4 views each part independently spins in place (about a random axis
 through its own centre, per-view increments U(8, 20) deg), slides (along a random direction,
-per-view steps U(3, 7) cm), both times `motion_scale`, or stays still (probabilities 0.45 /
-0.4 / 0.15, at least one part moving); motions whose views would make parts interpenetrate are
-drawn again, part by part. Part 1 is just the first part. Scenes are scaled so the bounding box over the
+per-view steps U(3, 7) cm), both times `motion_scale`, or stays still (drawn with probabilities
+0.45 / 0.4 / 0.15); the motion of one part of a pair that interpenetrates in some view is drawn
+again until none does, with at least one part moving (spinning parts collide more, so fewer of
+them are kept). Part 1 is just the first part. Scenes are scaled so the bounding box over the
 views has its longest side U(0.8, 1.0), centred at the origin; cameras and the "surface" /
 "scan" sampling as in `ogc_ref.data.views` (viewpoint azimuth all around).
 """

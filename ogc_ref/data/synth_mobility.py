@@ -1,4 +1,4 @@
-"""SAPIEN-like articulated objects of 19 PartNet-Mobility categories, in the official SAPIEN
+"""SAPIEN-like articulated objects of 20 PartNet-Mobility categories, in the official SAPIEN
 (MultiBodySync) layout: a second generator beside `synth_sapien`, of another design.
 
 Categories (relative weight): storage furniture 20, table 8, microwave 4, oven 4, dishwasher 4,

@@ -16,6 +16,8 @@ views has its longest side U(0.8, 1.0), centred at the origin; cameras and the "
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from . import geometry as G
@@ -24,9 +26,8 @@ from . import raycast, synthset, views
 DEG = np.pi / 180
 MOTION_P = {"spin": 0.45, "slide": 0.4, "still": 0.15}
 SPIN_STEP, SLIDE_STEP = (8.0, 20.0), (0.03, 0.07)
+# Viewpoint per scene (degrees): all around, from above; camera jitter: views.CAM_YAW etc.
 AZIMUTH, ELEVATION = (-180.0, 180.0), (10.0, 45.0)
-CAM_YAW, CAM_TILT, CAM_SHIFT = 4.0, 2.0, 0.015
-EYE = (2.2, 3.0)
 _CLEAR = 0.003  # points of a part may not lie deeper than this inside another part
 
 
@@ -202,18 +203,18 @@ def make_object(
     poses = np.einsum("pvij,pjk->pvik", poses, np.stack([pr["T"] for pr in prims]))
     poses[..., :3, 3] = s * (poses[..., :3, 3] - 0.5 * (lo + hi))
     scaled = [{"kind": pr["kind"], "T": np.eye(4), "size": pr["size"] * s} for pr in prims]
-    R0 = views.look_at(rng.uniform(*AZIMUTH) * DEG, rng.uniform(*ELEVATION) * DEG)
-    cams = views.cameras(
-        rng,
-        n_views,
-        R0,
-        yaw=camera_scale * CAM_YAW,
-        tilt=camera_scale * CAM_TILT,
-        shift=camera_scale * CAM_SHIFT,
-    )
     owner = np.arange(P)
-    eye = rng.uniform(*EYE)
-    pc, segm = views.render(scaled, owner, poses, cams, n_points, rng, sampling=sampling, eye=eye)
+    pc, segm, cams, eye = views.shoot(
+        rng,
+        scaled,
+        owner,
+        poses,
+        n_points,
+        azimuth=AZIMUTH,
+        elevation=ELEVATION,
+        camera_scale=camera_scale,
+        sampling=sampling,
+    )
     return {
         "pc": pc,
         "segm": segm,
@@ -267,15 +268,14 @@ def generate(
         "pickle: read with allow_pickle=True / --allow-pickle. See docs/data.md.\n"
     )
 
-    def make(rng):
-        return make_object(
-            rng,
-            n_points=n_points,
-            n_views=n_views,
-            motion_scale=ms,
-            camera_scale=cs,
-            n_parts=n_parts,
-            sampling=sampling,
-        )
+    make = functools.partial(
+        make_object,
+        n_points=n_points,
+        n_views=n_views,
+        motion_scale=ms,
+        camera_scale=cs,
+        n_parts=n_parts,
+        sampling=sampling,
+    )
 
     return synthset.write_set(out_dir, make, seed=seed, counts=counts, readme=text if readme else None)

@@ -21,6 +21,8 @@ sampling: `ogc_ref.data.views`.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from . import geometry as G
@@ -30,11 +32,8 @@ DEG = np.pi / 180
 # Moving parts per object, as in the paper's SAPIEN test frames (844 of 2880 with >= 3 parts,
 # 120 with >= 4, base included).
 K_PROB = {1: (2880 - 844) / 2880, 2: (844 - 120) / 2880, 3: 120 / 2880}
-# Viewpoint per object (degrees), camera jitter per view at camera_scale 1 (degrees, degrees,
-# length), camera distance for the scans.
+# Viewpoint per object (degrees); camera jitter and scan distance: views.CAM_YAW etc.
 AZIMUTH, ELEVATION = (-60.0, 60.0), (5.0, 40.0)
-CAM_YAW, CAM_TILT, CAM_SHIFT = 4.0, 2.0, 0.015
-EYE = (2.2, 3.0)
 
 
 # ------------------------------------------------------------------------------ parts and joints
@@ -691,17 +690,17 @@ def make_object(
     s = rng.uniform(0.8, 1.0) / (hi - lo).max()
     poses[..., :3, 3] = s * (poses[..., :3, 3] - 0.5 * (lo + hi))
     prims = [_scaled(pr, s) for pr in prims]
-    R0 = views.look_at(rng.uniform(*AZIMUTH) * DEG, rng.uniform(*ELEVATION) * DEG)
-    cams = views.cameras(
+    pc, segm, cams, eye = views.shoot(
         rng,
-        n_views,
-        R0,
-        yaw=camera_scale * CAM_YAW,
-        tilt=camera_scale * CAM_TILT,
-        shift=camera_scale * CAM_SHIFT,
+        prims,
+        owner,
+        poses,
+        n_points,
+        azimuth=AZIMUTH,
+        elevation=ELEVATION,
+        camera_scale=camera_scale,
+        sampling=sampling,
     )
-    eye = rng.uniform(*EYE)
-    pc, segm = views.render(prims, owner, poses, cams, n_points, rng, sampling=sampling, eye=eye)
     trans = {"cam": cams, **{p + 1: poses[p] for p in range(P)}}
     return {
         "pc": pc,
@@ -755,15 +754,14 @@ def generate(
         "official files): read with allow_pickle=True / --allow-pickle. See docs/data.md.\n"
     )
 
-    def make(rng):
-        return make_object(
-            rng,
-            n_points=n_points,
-            n_views=n_views,
-            motion_scale=ms,
-            camera_scale=cs,
-            part_scale=ps,
-            sampling=sampling,
-        )
+    make = functools.partial(
+        make_object,
+        n_points=n_points,
+        n_views=n_views,
+        motion_scale=ms,
+        camera_scale=cs,
+        part_scale=ps,
+        sampling=sampling,
+    )
 
     return synthset.write_set(out_dir, make, seed=seed, counts=counts, readme=text if readme else None)

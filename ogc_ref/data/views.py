@@ -22,6 +22,10 @@ from . import raycast
 
 DEG = np.pi / 180
 SAMPLING = ("surface", "scan")
+# Camera jitter per view at camera_scale 1 (degrees, degrees, length: small, as between the
+# views of a SAPIEN render) and the camera distance of the scans.
+CAM_YAW, CAM_TILT, CAM_SHIFT = 4.0, 2.0, 0.015
+EYE = (2.2, 3.0)
 
 
 def check_sampling(sampling) -> str:
@@ -113,3 +117,17 @@ def render(prims, owner, poses, cams, n_points, rng, *, sampling="surface", eye=
         pcs.append(x)
         segms.append(part_of + 1)
     return np.stack(pcs).astype(np.float32), np.stack(segms).astype(np.int64)
+
+
+def shoot(rng, prims, owner, poses, n_points, *, azimuth, elevation, camera_scale=1.0, sampling="surface"):
+    """Draw a viewpoint (azimuth, elevation: degree ranges), the views' cameras (jitter times
+    camera_scale) and the scan distance, and sample every view (`render`).
+
+    poses (P, V, 4, 4). Returns pc (V, N, 3) float32, segm (V, N) int64, cams (V, 4, 4), eye.
+    """
+    R0 = look_at(rng.uniform(*azimuth) * DEG, rng.uniform(*elevation) * DEG)
+    cs = camera_scale
+    cams = cameras(rng, poses.shape[1], R0, yaw=cs * CAM_YAW, tilt=cs * CAM_TILT, shift=cs * CAM_SHIFT)
+    eye = rng.uniform(*EYE)
+    pc, segm = render(prims, owner, poses, cams, n_points, rng, sampling=sampling, eye=eye)
+    return pc, segm, cams, eye

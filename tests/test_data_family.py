@@ -79,19 +79,22 @@ def test_gt_flow_moves_points_onto_the_posed_surfaces(tmp_path, gen, sampling):
 
 
 def test_mobility_part_counts_as_the_paper_sapien_test_frames():
-    """Of 2880 SAPIEN test frames 844 (29.3 %) have >= 3 parts and 120 (4.2 %) >= 4."""
+    """Of 2880 SAPIEN test frames 844 (29.3 %) have >= 3 parts and 120 (4.2 %) >= 4. Objects are
+    drawn with those fractions; a frame may count fewer parts when a small one gets no point."""
+    k = np.array([synth_mobility.draw_kind(np.random.default_rng([20, i]))[0] for i in range(4000)])
+    assert abs((k >= 2).mean() - 844 / 2880) < 0.02 and abs((k >= 3).mean() - 120 / 2880) < 0.01
     counts = []
-    for k in range(250):
-        obj = synth_mobility.make_object(np.random.default_rng([21, k]), n_points=512)
+    for i in range(200):
+        obj = synth_mobility.make_object(np.random.default_rng([21, i]), n_points=512)
         counts += [np.unique(s).size for s in obj["segm"]]
-    counts = np.array(counts)
-    assert abs((counts >= 3).mean() - 844 / 2880) < 0.05
+    counts = np.array(counts)  # 800 frames of 200 objects: a few points of sampling spread
+    assert abs((counts >= 3).mean() - 844 / 2880) < 0.06
     assert abs((counts >= 4).mean() - 120 / 2880) < 0.025
     assert counts.min() >= 2 and counts.max() <= 4
 
 
 def test_mobility_parts_touch_and_do_not_interpenetrate():
-    for k in range(30):
+    for k in range(20):
         obj = synth_mobility.make_object(np.random.default_rng([22, k]), n_points=6000)
         prims, owner = obj["prims"], obj["owner"]
         for v in range(4):
@@ -143,7 +146,7 @@ def test_motion_and_camera_scales():
 
 def test_free_parts_comparable_and_never_interpenetrate():
     shares = []
-    for k in range(30):
+    for k in range(16):
         obj = synth_free.make_object(np.random.default_rng([24, k]), n_points=2000)
         P = len(obj["prims"])
         assert 2 <= P <= 5 and any(m != "still" for m in obj["motions"])

@@ -114,3 +114,13 @@ def inside(p, x, margin=0.0):
     if p["kind"] == "cyl":
         return (np.hypot(loc[:, 0], loc[:, 2]) < s[0] - margin) & (np.abs(loc[:, 1]) < s[1] / 2 - margin)
     return np.linalg.norm(loc, axis=1) < s[0] - margin
+
+
+def bounds(prims, owner, poses):
+    """Corners lo, hi (3,) of the axis-aligned box around the primitives over all views: prim i
+    posed by poses[owner[i], v], poses (P, V, 4, 4)."""
+    corners = [vertices(p) for p in prims]
+    pts = np.concatenate(
+        [transform(poses[o, v], c) for c, o in zip(corners, owner) for v in range(poses.shape[1])]
+    )
+    return pts.min(0), pts.max(0)

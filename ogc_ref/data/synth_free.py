@@ -194,10 +194,7 @@ def make_object(
             break
     else:
         raise RuntimeError("synth_free: no motion without interpenetration found")
-    verts = np.concatenate(
-        [G.transform(poses[p, v], G.vertices(pr)) for p, pr in enumerate(prims) for v in range(n_views)]
-    )
-    lo, hi = verts.min(0), verts.max(0)
+    lo, hi = G.bounds(prims, np.arange(P), poses)
     s = rng.uniform(0.8, 1.0) / (hi - lo).max()
     # part frame = the solid's own frame, scaled: pose = motion . placement, translation scaled
     poses = np.einsum("pvij,pjk->pvik", poses, np.stack([pr["T"] for pr in prims]))

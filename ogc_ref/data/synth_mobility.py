@@ -624,6 +624,18 @@ def sweep(rng, joint, n_views, motion_scale=1.0):
     return start + path if sign > 0 else start + total - path
 
 
+def draw_kind(rng, n_moving=None, category=None):
+    """(n_moving, category) of an object: the number of moving parts from K_PROB, then a
+    category having that many, by weight (either given: kept)."""
+    if n_moving is None:
+        n_moving = int(rng.choice(list(K_PROB), p=list(K_PROB.values())))
+    if category is None:
+        names = [c for c, (_, _, ks) in CATEGORIES.items() if n_moving in ks]
+        w = np.array([CATEGORIES[c][1] for c in names], float)
+        category = names[int(rng.choice(len(names), p=w / w.sum()))]
+    return n_moving, category
+
+
 def _scaled(prim, s):
     T = prim["T"].copy()
     T[:3, 3] *= s
@@ -662,12 +674,7 @@ def make_object(
     and the part index of each, eye: the scan camera distance. category / n_moving force the
     category and the number of moving parts.
     """
-    if n_moving is None:
-        n_moving = int(rng.choice(list(K_PROB), p=list(K_PROB.values())))
-    if category is None:
-        names = [c for c, (_, _, ks) in CATEGORIES.items() if n_moving in ks]
-        w = np.array([CATEGORIES[c][1] for c in names], float)
-        category = names[int(rng.choice(len(names), p=w / w.sum()))]
+    n_moving, category = draw_kind(rng, n_moving, category)
     builder, _, ks = CATEGORIES[category]
     if n_moving not in ks:
         raise ValueError(f"n_moving must be one of {list(ks)} for category {category!r}, got {n_moving}")
@@ -683,10 +690,7 @@ def make_object(
             poses[p, v] = (poses[part["parent"], v] if part["parent"] >= 0 else np.eye(4)) @ local
     prims = [pr for part in parts for pr in part["prims"]]
     owner = np.array([p for p, part in enumerate(parts) for _ in part["prims"]])
-    verts = np.concatenate(
-        [G.transform(poses[o, v], G.vertices(pr)) for pr, o in zip(prims, owner) for v in range(n_views)]
-    )
-    lo, hi = verts.min(0), verts.max(0)
+    lo, hi = G.bounds(prims, owner, poses)
     s = rng.uniform(0.8, 1.0) / (hi - lo).max()
     poses[..., :3, 3] = s * (poses[..., :3, 3] - 0.5 * (lo + hi))
     prims = [_scaled(pr, s) for pr in prims]

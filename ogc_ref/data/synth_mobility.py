@@ -12,8 +12,9 @@ the paper (2880 frames: 844 with >= 3 parts, 120 with >= 4): k = 1, 2, 3 with pr
 
 Joints are revolute or prismatic within limits. The 4 views are 4 sequential scans of the
 object articulating: every joint sweeps monotonically, in a direction drawn per joint, by
-per-view increments drawn per step (revolute U(6, 20) deg, prismatic U(12, 30) % of the
-travel, times `motion_scale`; scaled down to fit the limits), from a start that keeps the
+per-view increments drawn per step from the joint's range (doors U(6, 20) deg by default,
+lids and screens U(10, 30), knobs U(20, 60), small levers U(3, 15); prismatic U(12, 30) % of
+the travel; times `motion_scale`; shrunk to fit the limits), from a start that keeps the
 sweep within them. Objects are scaled so that the bounding box over the views has its longest
 side U(0.8, 1.0), centred at the origin. Cameras, viewpoints and the "surface" / "scan"
 sampling: `ogc_ref.data.views`.

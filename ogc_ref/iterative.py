@@ -157,8 +157,10 @@ def run_ogc(ds, cfg: ExperimentConfig, out_dir, *, flow, flow_root=None, max_obj
     "gt", "gt+noise:STD", "zero"). Round r > 1 learns from the flow_preds "<flow_name>_R{r-1}"
     written to `flow_root` (never into the dataset unless flow_root is the dataset's).
     Checkpoints in out_dir/R{r}/. Returns a list of per-round dicts: flow (quality of the training
-    flow), icp ({split: {before, after}}), history, seconds, best (checkpoint path), OGC (test metrics
-    if test_frames is given), and the final TrainResult under "result". jobs > 1: the seeds of
+    flow), icp ({split: {before, after}}), history, selected (the kept epoch's label-free validation
+    statistics: segments per cloud, largest segment's share, dynamic gain, degenerate), restarts,
+    seconds, best (checkpoint path), OGC (test metrics if test_frames is given), and the final
+    TrainResult under "result". jobs > 1: the seeds of
     `restarts` train, and the OA-ICP chunks are refined, in that many processes (same result).
     """
     log = log or (lambda *a: None)
@@ -176,7 +178,8 @@ def run_ogc(ds, cfg: ExperimentConfig, out_dir, *, flow, flow_root=None, max_obj
             f"invariance {'off' if inv_from is None else f'on from epoch {inv_from}'}")
         res = train_model(train_pairs, val_pairs or None, tr_cfg, out_dir=out_dir / f"R{r}", invariance=inv,
                           resume=resume, desc=f"R{r}", show_progress=show_progress, log=log, jobs=jobs)
-        info.update(history=res.history, best=str(res.best_path), skipped_steps=res.skipped_steps)
+        info.update(history=res.history, best=str(res.best_path), skipped_steps=res.skipped_steps,
+                    selected=res.selected, restarts=res.restarts)
         info["train_seconds"] = time.perf_counter() - t0
         if test_frames is not None:
             info["OGC"] = evaluate_model(res.params, res.net_cfg, test_frames, tr_cfg.val_batch_size,

@@ -33,8 +33,8 @@ from .inference import fps_subsample
 from .optim import adam_init, adam_update, lr_at, tree_all_finite
 from .progress import Progress
 
-__all__ = ["TrainState", "fresh_state", "train_epochs", "objective", "validation_loss", "stack_pairs",
-           "invariance_epoch"]
+__all__ = ["TrainState", "fresh_state", "train_epochs", "objective", "validation_loss", "degenerate",
+           "stack_pairs", "invariance_epoch"]
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -95,11 +95,12 @@ def _unsup_kwargs(cfg: TrainConfig) -> dict:
     )
 
 
-def objective(params, batch, it, net_cfg, cfg: TrainConfig, terms_out):
+def objective(params, batch, it, net_cfg, cfg: TrainConfig, terms_out, masks_out=None):
     """Scalar loss of one batch {pcs (B, T, N, 3), flows (B, T, N, 3), segms (B, T, N)}, T = 2 or 4.
 
     it: the step in samples (a loss weight is 0 before its start step), or None for validation
-    (every weight on). The loss terms (floats) are written to `terms_out`.
+    (every weight on). The loss terms (floats) are written to `terms_out`; the masks (B * T, N, K)
+    are appended to `masks_out` if it is a list.
     OGC (`objective="unsup"`): `losses.ogc_unsup_loss` of the T frames. OGC_sup: frame 1 of each
     pair only, the one-hot of its own labels (max K objects), `losses.supervised_mask_loss`
     (official train_seg_sup.py).
@@ -110,6 +111,8 @@ def objective(params, batch, it, net_cfg, cfg: TrainConfig, terms_out):
     B, T, N, _ = pcs.shape
     masks = segnet.apply(params, pcs.reshape(B * T, N, 3), net_cfg)
     K = masks.shape[-1]
+    if masks_out is not None:
+        masks_out.append(numpy.asarray(autograd.tracer.getval(masks)))
     if cfg.objective == "sup":
         from .data.labels import batch_segm_to_mask
 
@@ -128,16 +131,45 @@ def objective(params, batch, it, net_cfg, cfg: TrainConfig, terms_out):
 
 
 def validation_loss(params, net_cfg, cfg: TrainConfig, pcs, flows, segms):
-    """Mean loss over validation pairs (no augmentation, every loss weight on): (loss, terms)."""
-    tot, sums, n = 0.0, {}, 0
+    """Mean loss over validation pairs (no augmentation, every loss weight on): (loss, terms).
+
+    terms: the loss terms, and label-free statistics of the masks (`metrics.mask_statistics` of
+    both frames of every pair: "segments", "largest"); for OGC also "dynamic_one" (the dynamic
+    loss with every point in one slot: what a single rigid motion leaves of the flow) and
+    "dynamic_gain" = 1 - dynamic / dynamic_one (0 for a collapsed network, 1 for masks whose
+    rigid motions explain the flow exactly).
+    """
+    from . import losses
+    from .metrics import mask_statistics
+
+    tot, sums, n, masks = 0.0, {}, 0, []
     for idx in _batches(numpy.arange(len(pcs)), cfg.val_batch_size):
         terms = {}
         tot += float(objective(params, {"pcs": pcs[idx], "flows": flows[idx], "segms": segms[idx]},
-                               None, net_cfg, cfg, terms))
+                               None, net_cfg, cfg, terms, masks))
         for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + v
         n += 1
-    return tot / n, {k: v / n for k, v in sums.items()}
+    terms = {k: v / n for k, v in sums.items()}
+    terms.update(mask_statistics(numpy.concatenate(masks)))
+    if cfg.objective == "unsup":
+        # the same sum over the two frames of a pair, and mean over pairs, as the dynamic term
+        one = numpy.ones(pcs.shape[:1] + pcs.shape[2:3] + (1,), numpy.float64)
+        terms["dynamic_one"] = sum(
+            float(losses.dynamic_loss(pcs[:, t].astype(numpy.float64), one, flows[:, t].astype(numpy.float64),
+                                      loss_norm=cfg.dynamic_loss_norm))
+            for t in range(pcs.shape[1])
+        )
+        terms["dynamic_gain"] = 1.0 - terms["dynamic"] / max(terms["dynamic_one"], 1e-12)
+    return tot / n, terms
+
+
+def degenerate(record, cfg: TrainConfig) -> bool:
+    """Whether an epoch's masks explain almost none of the flow: validation dynamic gain below
+    `cfg.min_dynamic_gain` (every point in one slot, or segments no better than one slot).
+    Label-free; model selection prefers any other epoch or seed to such a one."""
+    gain = record.get("val_dynamic_gain")
+    return gain is not None and gain < cfg.min_dynamic_gain
 
 
 def invariance_epoch(cfg: TrainConfig, invariance: bool = True):
@@ -160,16 +192,19 @@ class TrainState:
     epoch: int = 0  # epochs done
     samples: int = 0  # training samples seen (the losses' and the schedule's step counter)
     skipped: int = 0  # steps skipped for a non-finite loss or gradient
-    best_val: float = math.inf  # lowest validation loss since the last reset
-    best: dict | None = None  # parameters of that epoch
+    best_val: float = math.inf  # validation loss of the best epoch since the last reset
+    best_degenerate: bool = True  # whether that epoch is `degenerate` (True before any)
+    best_epoch: int = 0  # that epoch
+    best: dict | None = None  # its parameters
     history: list = field(default_factory=list)  # one record per epoch
     restarts: list = field(default_factory=list)  # [{"seed", "val_loss"}] of the seeds probed first
 
     def counters(self) -> dict:
         """The JSON part (for checkpoints)."""
         return {"seed": self.seed, "epoch": self.epoch, "samples": self.samples, "skipped": self.skipped,
-                "best_val": None if math.isinf(self.best_val) else self.best_val, "history": self.history,
-                "restarts": self.restarts, "rng": self.rng.bit_generator.state}
+                "best_val": None if math.isinf(self.best_val) else self.best_val,
+                "best_degenerate": self.best_degenerate, "best_epoch": self.best_epoch,
+                "history": self.history, "restarts": self.restarts, "rng": self.rng.bit_generator.state}
 
 
 def fresh_state(seed: int, net_cfg) -> TrainState:
@@ -195,8 +230,8 @@ def train_epochs(state: TrainState, train, val, cfg: TrainConfig, *, until: int,
     for epoch in range(state.epoch + 1, until + 1):
         t0 = time.perf_counter()
         aug = inv_from is not None and epoch >= inv_from
-        if epoch == inv_from:
-            state.best_val = math.inf  # the loss changes with the invariance term (official reset)
+        if epoch == inv_from:  # the loss changes with the invariance term (official reset)
+            state.best_val, state.best_degenerate = math.inf, True
         sums, skipped0 = {}, state.skipped
         order = _batches(state.rng.permutation(n_train), cfg.batch_size)
         bar = Progress(len(order), f"{desc} epoch {epoch}/{cfg.epochs}", enabled=show_progress)
@@ -226,10 +261,13 @@ def train_epochs(state: TrainState, train, val, cfg: TrainConfig, *, until: int,
         if val is not None:
             vloss, vterms = validation_loss(state.params, net_cfg, cfg, *val)
             rec.update({"val_loss": vloss, **{f"val_{k}": v for k, v in vterms.items()}})
-            is_best = vloss < state.best_val
-            state.best_val = min(state.best_val, vloss)
+            rec["degenerate"] = degenerate(rec, cfg)
+            # the lowest validation loss, but never a degenerate epoch over one that is not
+            is_best = (rec["degenerate"], vloss) < (state.best_degenerate, state.best_val)
         if is_best:
             state.best = state.params
+            if val is not None:
+                state.best_val, state.best_degenerate, state.best_epoch = vloss, rec["degenerate"], epoch
         rec["seconds"] = time.perf_counter() - t0
         state.epoch = epoch
         state.history.append(rec)

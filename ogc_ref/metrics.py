@@ -301,6 +301,21 @@ def segmentation_metrics(mask, segm, ignore_npoint_thresh=0) -> dict:
     return SegmentationEvaluator(ignore_npoint_thresh).add(mask, segm).result()
 
 
+def mask_statistics(mask) -> dict:
+    """Label-free statistics of soft masks (B, N, K): {"segments": mean number of distinct argmax
+    slots per cloud, "largest": mean share of the points in the largest of them}.
+
+    A collapse puts every point of every cloud in one slot: segments 1, largest 1.
+    """
+    check_array("mask", mask, ("B", "N", "K"))
+    lab = np.argmax(np.asarray(mask), axis=-1)
+    counts = [np.bincount(row) for row in lab]
+    return {
+        "segments": float(np.mean([np.count_nonzero(c) for c in counts])),
+        "largest": float(np.mean([c.max() / c.sum() for c in counts])),
+    }
+
+
 def eval_flow(gt_flow, pred_flow, epe_norm_thresh=0.01, eps=1e-10) -> dict:
     """Scene-flow metrics (official ``eval_flow``), pooled over all B*N points.
 

@@ -2,7 +2,8 @@
 
 Not in the official code. At CPU scale the seed decides much of the result, so with
 `TrainConfig.restarts = R > 1` the seeds seed, ..., seed + R - 1 train `restart_epochs` epochs
-each and the one with the lowest validation loss continues to `epochs` (no labels are used).
+each and the one with the lowest validation loss continues to `epochs` (no labels are used), a
+degenerate one (`loop.degenerate`: its masks explain almost none of the flow) only if all are.
 
 With jobs > 1 the seeds train in worker processes, epoch by epoch: a free process takes the next
 epoch of the seed with the most epochs left, and the seed's whole state (parameters, Adam moments,
@@ -41,10 +42,14 @@ def probe_seeds(tr, va, cfg: TrainConfig, *, invariance=True, jobs=1, desc="trai
             st = fresh_state(s, net_cfg)
             tried.append(train_epochs(st, tr, va, cfg, until=until, invariance=invariance, callbacks=[line],
                                       desc=f"{desc} seed {s}", show_progress=show_progress))
-    chosen = min(tried, key=lambda st: st.best_val)
-    chosen.restarts = [{"seed": st.seed, "val_loss": st.best_val} for st in tried]
-    log(f"{desc}: seed {chosen.seed} has the lowest validation loss after {until} epochs: "
-        + ", ".join(f"{r['seed']}: {r['val_loss']:.4f}" for r in chosen.restarts))
+    # the same rule as the best epoch (loop.train_epochs): no degenerate seed over one that is not
+    chosen = min(tried, key=lambda st: (st.best_degenerate, st.best_val))
+    chosen.restarts = [{"seed": st.seed, "val_loss": st.best_val, "degenerate": st.best_degenerate}
+                       for st in tried]
+    log(f"{desc}: seed {chosen.seed} chosen after {until} epochs (validation loss"
+        + ("; degenerate seeds last" if any(r["degenerate"] for r in chosen.restarts) else "") + "): "
+        + ", ".join(f"{r['seed']}: {r['val_loss']:.4f}" + (" degenerate" if r["degenerate"] else "")
+                    for r in chosen.restarts))
     return chosen
 
 

@@ -34,7 +34,20 @@ class TrainResult:
     skipped_steps: int  # steps whose gradient was not finite (not applied)
     seconds: float
     n_points: int = 0  # inference subsample size (TrainConfig.n_points)
-    restarts: list = field(default_factory=list)  # [{"seed", "val_loss"}] of the probed seeds
+    restarts: list = field(default_factory=list)  # [{"seed", "val_loss", "degenerate"}] of the probed seeds
+    # the best epoch's validation record: epoch, val_loss, dynamic_gain, segments, largest,
+    # degenerate (label-free: `loop.validation_loss`); {} without validation pairs
+    selected: dict = field(default_factory=dict)
+
+
+def _selected(state) -> dict:
+    """The label-free validation statistics of the epoch the run keeps."""
+    if not state.best_epoch:
+        return {}
+    rec = state.history[state.best_epoch - 1]
+    keys = {"val_loss": "val_loss", "val_dynamic_gain": "dynamic_gain", "val_segments": "segments",
+            "val_largest": "largest", "degenerate": "degenerate"}
+    return {"epoch": state.best_epoch, **{v: rec[k] for k, v in keys.items() if k in rec}}
 
 
 def _saver(out_dir: Path, cfg: TrainConfig):
@@ -60,6 +73,7 @@ def _resumed(out_dir: Path, cfg: TrainConfig) -> TrainState:
     best_val = math.inf if st["best_val"] is None else st["best_val"]
     return TrainState(params=ck.params, opt=ck.opt_state, rng=rng, seed=st.get("seed", cfg.seed),
                       epoch=st["epoch"], samples=st["samples"], skipped=st["skipped"], best_val=best_val,
+                      best_degenerate=st.get("best_degenerate", False), best_epoch=st.get("best_epoch", 0),
                       best=best, history=st["history"], restarts=st.get("restarts", []))
 
 
@@ -102,14 +116,23 @@ def train_model(train_pairs, val_pairs, cfg: TrainConfig, *, out_dir=None, invar
             rec.update(on_epoch(rec, st.params) or {})
         log(f"{desc} epoch {rec['epoch']}: train loss {rec['train_loss']:.4f}"
             + (f", val loss {rec['val_loss']:.4f}" if "val_loss" in rec else "")
+            + (f", {rec['val_segments']:.2f} segments per cloud" if "val_segments" in rec else "")
+            + (f", dynamic gain {rec['val_dynamic_gain']:.2f}" if "val_dynamic_gain" in rec else "")
             + (" (best)" if is_best else "")
             + (f", {rec['skipped']} non-finite steps skipped" if rec["skipped"] else ""))
 
     callbacks = [report] + ([save] if save is not None else [])
     state = train_epochs(state, tr, va, cfg, until=cfg.epochs, invariance=invariance, callbacks=callbacks,
                          desc=desc, show_progress=show_progress)
+    selected = _selected(state)
+    if selected.get("degenerate"):
+        log(f"{desc}: warning: every epoch is degenerate (collapsed): the kept epoch {selected['epoch']} "
+            f"explains {100 * selected['dynamic_gain']:.0f} % of what one rigid motion leaves of the "
+            f"validation flow, with {selected['segments']:.2f} segments per cloud; the flow may hold "
+            "too little motion, or see docs/train.md on collapse")
     return TrainResult(
         params=state.best, net_cfg=net_cfg, history=state.history,
         best_path=(out_dir / "best.npz") if out_dir is not None else None, skipped_steps=state.skipped,
         seconds=time.perf_counter() - t_start, n_points=cfg.n_points, restarts=state.restarts,
+        selected=selected,
     )

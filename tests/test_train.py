@@ -362,3 +362,117 @@ def test_train_command_rounds_resume_and_supervised(tmp_path, capsys):
     assert main(["train", "--out", str(tmp_path / "bad"), *TRAIN_MINI, "--set", "train.epoch=3"]) == 2
     assert "train.epoch" in capsys.readouterr().err
     assert not (tmp_path / "bad" / "R1").exists()
+
+
+# --------------------------------------------------------------------- label-free model selection
+def test_mask_statistics_of_hand_made_masks():
+    from ogc_ref.metrics import mask_statistics
+
+    one = np.zeros((2, 10, 4))
+    one[..., 0] = 1.0
+    assert mask_statistics(one) == {"segments": 1.0, "largest": 1.0}
+    split = one.copy()
+    split[1, :3] = [0.1, 0.7, 0.1, 0.1]  # cloud 1: 7 points in slot 0, 3 in slot 1
+    st = mask_statistics(split)
+    assert st["segments"] == 1.5 and st["largest"] == pytest.approx((1.0 + 0.7) / 2)
+    with pytest.raises(ValueError, match="mask"):
+        mask_statistics(np.zeros((10, 4)))
+
+
+def test_validation_gain_is_zero_for_one_slot_and_one_for_true_parts(data, monkeypatch):
+    """With the ground-truth flow, masks of the true parts explain the flow (gain ~1); one slot
+    explains nothing beyond one rigid motion (gain 0, 1 segment): that is the collapse."""
+    from ogc_ref import segnet
+    from ogc_ref.data.labels import batch_segm_to_mask
+
+    cfg = _cfg()
+    pcs, flows, segms = data[1]
+
+    def one_slot(params, pc, net_cfg):
+        m = np.zeros(pc.shape[:2] + (net_cfg.n_slot,), np.float32)
+        m[..., 0] = 1.0
+        return m
+
+    monkeypatch.setattr(segnet, "apply", one_slot)
+    _, terms = loop.validation_loss(None, config.net_config(cfg), cfg, pcs, flows, segms)
+    assert terms["segments"] == 1.0 and terms["largest"] == 1.0
+    assert abs(terms["dynamic_gain"]) < 1e-6 and terms["dynamic_one"] > 0
+    assert loop.degenerate({"val_dynamic_gain": terms["dynamic_gain"]}, cfg)
+
+    truth = {}
+    for t in range(2):
+        for b in range(len(pcs)):
+            truth[pcs[b, t].tobytes()] = batch_segm_to_mask(segms[b, t][None], 8)[0][0]
+
+    def true_parts(params, pc, net_cfg):
+        return np.stack([truth[c.tobytes()] for c in np.asarray(pc)]).astype(np.float32)
+
+    monkeypatch.setattr(segnet, "apply", true_parts)
+    _, terms = loop.validation_loss(None, config.net_config(cfg), cfg, pcs, flows, segms)
+    assert terms["dynamic_gain"] > 0.99 and terms["segments"] > 1.5
+    assert not loop.degenerate({"val_dynamic_gain": terms["dynamic_gain"]}, cfg)
+
+
+def _fake_validation(monkeypatch, by_epoch):
+    """validation_loss replaced: epoch e (1-based, counted per seed run) gives by_epoch(seed, e) =
+    (loss, gain)."""
+    calls = {}
+
+    def fake(params, net_cfg, cfg, pcs, flows, segms):
+        seed = calls["seed"]
+        calls[seed] = calls.get(seed, 0) + 1
+        loss, gain = by_epoch(seed, calls[seed])
+        return loss, {"dynamic": 0.0, "smooth": 0.0, "dynamic_gain": gain, "segments": 2.0, "largest": 0.5}
+
+    orig_fresh = loop.fresh_state
+
+    def fresh(seed, net_cfg):
+        calls["seed"] = seed
+        return orig_fresh(seed, net_cfg)
+
+    monkeypatch.setattr(loop, "validation_loss", fake)
+    monkeypatch.setattr(loop, "fresh_state", fresh)
+    from ogc_ref import probe
+
+    monkeypatch.setattr(probe, "fresh_state", fresh)
+    monkeypatch.setattr(T, "fresh_state", fresh)
+
+
+def test_best_epoch_is_never_a_degenerate_one_when_another_is_not(data, monkeypatch):
+    tr, va = data
+    # epoch 2 has the lowest loss but explains nothing of the flow (collapsed)
+    table = {1: (0.30, 0.40), 2: (0.10, 0.01), 3: (0.20, 0.35)}
+    _fake_validation(monkeypatch, lambda seed, e: table[e])
+    res = T.train_model(tr, va, _cfg(epochs=3, seed=1), show_progress=False)
+    assert [h["degenerate"] for h in res.history] == [False, True, False]
+    assert res.selected["epoch"] == 3 and res.selected["degenerate"] is False
+    assert res.selected["dynamic_gain"] == 0.35 and res.selected["segments"] == 2.0
+
+
+def test_all_degenerate_keeps_the_lowest_loss_and_warns(data, monkeypatch):
+    tr, va = data
+    table = {1: (0.30, 0.01), 2: (0.10, 0.02), 3: (0.20, 0.0)}
+    _fake_validation(monkeypatch, lambda seed, e: table[e])
+    msgs = []
+    res = T.train_model(tr, va, _cfg(epochs=3, seed=1), show_progress=False, log=msgs.append)
+    assert res.selected["epoch"] == 2 and res.selected["degenerate"] is True
+    assert any("warning: every epoch is degenerate" in m for m in msgs)
+
+
+def test_probe_prefers_a_seed_that_is_not_degenerate(data, monkeypatch):
+    tr, va = data
+    # seed 7 collapses to the lowest loss; seed 8 learns parts at a higher loss
+    _fake_validation(monkeypatch, lambda seed, e: (0.05, 0.0) if seed == 7 else (0.2, 0.3))
+    res = T.train_model(tr, va, _cfg(epochs=2, seed=7, restarts=2, restart_epochs=1), show_progress=False)
+    assert [r["degenerate"] for r in res.restarts] == [True, False]
+    assert res.history[0]["val_loss"] == 0.2 and res.selected["degenerate"] is False
+
+
+def test_run_ogc_reports_the_kept_epoch(ds, tmp_path):
+    tr = _cfg(epochs=1, seed=0)
+    cfg = config.ExperimentConfig(train=tr, rounds=1, flow="gt")
+    rounds = iterative.run_ogc(ds, cfg, tmp_path / "run", flow="gt", flow_root=tmp_path / "fp", max_objects=1,
+                               show_progress=False)
+    sel = rounds[0]["selected"]
+    assert sel["epoch"] == 1 and set(sel) >= {"val_loss", "dynamic_gain", "segments", "largest", "degenerate"}
+    assert 1.0 <= sel["segments"] <= 8 and 0 < sel["largest"] <= 1

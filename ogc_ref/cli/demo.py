@@ -164,6 +164,7 @@ def run(args) -> int:
                     else {}
                 ),
                 "skipped_steps": r["skipped_steps"],
+                "selected": r["selected"],
             }
             for r in rounds
         ],
@@ -329,6 +330,15 @@ def results_markdown(r) -> str:
             + " | ".join(f"{f[k]:.4f}" if k == "EPE3D" else f"{f[k]:.1f}" for k in FLOW_METRICS)
             + f" | {rd['OGC']['F1']:.1f} | {rd['OGC']['AP']:.1f} |"
         )
+    for rd in r["rounds"]:
+        sel = rd.get("selected") or {}
+        if sel:
+            lines.append(
+                f"\nRound {rd['round']} keeps epoch {sel['epoch']} (label-free, on the validation pairs): "
+                f"{sel['segments']:.2f} segments per cloud, the largest holding {100 * sel['largest']:.0f} % "
+                f"of the points; its masks explain {100 * sel['dynamic_gain']:.0f} % of what one rigid "
+                "motion leaves of the flow" + (" -- COLLAPSED" if sel.get("degenerate") else "") + "."
+            )
     for rd in r["rounds"]:
         for split, q in rd.get("icp", {}).items():
             lines.append(

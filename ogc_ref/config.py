@@ -61,6 +61,11 @@ class TrainConfig:
     aug_degree_range: list = field(default_factory=lambda: [0.0, 180.0, 0.0])  # rotation range (zyx, deg)
     aug_shift_range: list = field(default_factory=lambda: [0.0, 0.0, 0.0])  # translation range
     dynamic_loss_norm: int = 2  # dynamic loss: L2 of the rigid-fit residual
+    # Not in the official code: > 0 measures the dynamic loss in units of the training flow's own
+    # one-motion residual r1 (the dynamic loss with every point in one slot, label-free): the
+    # dynamic weight becomes weights[0] * dynamic_unit / r1, so the balance with the (unitless)
+    # smoothness loss does not depend on how much motion the flow holds. 0 = the official weight.
+    dynamic_unit: float = 0.0
     smooth_w_knn: float = 3.0  # smooth loss: weight of the kNN term
     smooth_w_ball_q: float = 1.0  # smooth loss: weight of the ball-query term
     knn_k: int = 8

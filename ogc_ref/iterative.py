@@ -179,7 +179,7 @@ def run_ogc(ds, cfg: ExperimentConfig, out_dir, *, flow, flow_root=None, max_obj
         res = train_model(train_pairs, val_pairs or None, tr_cfg, out_dir=out_dir / f"R{r}", invariance=inv,
                           resume=resume, desc=f"R{r}", show_progress=show_progress, log=log, jobs=jobs)
         info.update(history=res.history, best=str(res.best_path), skipped_steps=res.skipped_steps,
-                    selected=res.selected, restarts=res.restarts)
+                    selected=res.selected, restarts=res.restarts, weights=res.weights)
         info["train_seconds"] = time.perf_counter() - t0
         if test_frames is not None:
             info["OGC"] = evaluate_model(res.params, res.net_cfg, test_frames, tr_cfg.val_batch_size,

@@ -34,7 +34,7 @@ from .optim import adam_init, adam_update, lr_at, tree_all_finite
 from .progress import Progress
 
 __all__ = ["TrainState", "fresh_state", "train_epochs", "objective", "validation_loss", "degenerate",
-           "stack_pairs", "invariance_epoch"]
+           "one_motion_residual", "effective_weights", "stack_pairs", "invariance_epoch"]
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -139,7 +139,6 @@ def validation_loss(params, net_cfg, cfg: TrainConfig, pcs, flows, segms):
     "dynamic_gain" = 1 - dynamic / dynamic_one (0 for a collapsed network, 1 for masks whose
     rigid motions explain the flow exactly).
     """
-    from . import losses
     from .metrics import mask_statistics
 
     tot, sums, n, masks = 0.0, {}, 0, []
@@ -153,13 +152,8 @@ def validation_loss(params, net_cfg, cfg: TrainConfig, pcs, flows, segms):
     terms = {k: v / n for k, v in sums.items()}
     terms.update(mask_statistics(numpy.concatenate(masks)))
     if cfg.objective == "unsup":
-        # the same sum over the two frames of a pair, and mean over pairs, as the dynamic term
-        one = numpy.ones(pcs.shape[:1] + pcs.shape[2:3] + (1,), numpy.float64)
-        terms["dynamic_one"] = sum(
-            float(losses.dynamic_loss(pcs[:, t].astype(numpy.float64), one, flows[:, t].astype(numpy.float64),
-                                      loss_norm=cfg.dynamic_loss_norm))
-            for t in range(pcs.shape[1])
-        )
+        # summed over the two frames of a pair, as the dynamic term is
+        terms["dynamic_one"] = pcs.shape[1] * one_motion_residual(pcs, flows, cfg.dynamic_loss_norm)
         terms["dynamic_gain"] = 1.0 - terms["dynamic"] / max(terms["dynamic_one"], 1e-12)
     return tot / n, terms
 
@@ -170,6 +164,29 @@ def degenerate(record, cfg: TrainConfig) -> bool:
     Label-free; model selection prefers any other epoch or seed to such a one."""
     gain = record.get("val_dynamic_gain")
     return gain is not None and gain < cfg.min_dynamic_gain
+
+
+def one_motion_residual(pcs, flows, loss_norm=2) -> float:
+    """The dynamic loss with every point in one slot, averaged over pairs and frames: what one rigid
+    motion per frame leaves of the flow (label-free). pcs, flows: (S, T, N, 3)."""
+    from . import losses
+
+    one = numpy.ones(pcs.shape[:1] + pcs.shape[2:3] + (1,), numpy.float64)
+    return float(numpy.mean([
+        float(losses.dynamic_loss(pcs[:, t].astype(numpy.float64), one, flows[:, t].astype(numpy.float64),
+                                  loss_norm=loss_norm))
+        for t in range(pcs.shape[1])
+    ]))
+
+
+def effective_weights(cfg: TrainConfig, train) -> list:
+    """The loss weights a run trains with: cfg.weights, with the dynamic weight in units of the
+    training flow's one-motion residual when cfg.dynamic_unit > 0 (`TrainConfig.dynamic_unit`)."""
+    w = list(cfg.weights)
+    if cfg.objective == "unsup" and cfg.dynamic_unit > 0:
+        r1 = one_motion_residual(train[0], train[1], cfg.dynamic_loss_norm)
+        w[0] = w[0] * cfg.dynamic_unit / max(r1, 1e-9)
+    return w
 
 
 def invariance_epoch(cfg: TrainConfig, invariance: bool = True):

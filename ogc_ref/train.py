@@ -10,6 +10,7 @@ probe chooses (`cfg.restarts > 1`, `ogc_ref.probe`) or from a fresh network, run
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -19,7 +20,7 @@ import numpy
 
 from . import checkpoint, probe
 from .config import TrainConfig, net_config, to_dict
-from .loop import TrainState, fresh_state, stack_pairs, train_epochs
+from .loop import TrainState, effective_weights, fresh_state, stack_pairs, train_epochs
 
 __all__ = ["TrainResult", "train_model"]
 
@@ -38,6 +39,7 @@ class TrainResult:
     # the best epoch's validation record: epoch, val_loss, dynamic_gain, segments, largest,
     # degenerate (label-free: `loop.validation_loss`); {} without validation pairs
     selected: dict = field(default_factory=dict)
+    weights: list = field(default_factory=list)  # the loss weights trained with (TrainConfig.dynamic_unit)
 
 
 def _selected(state) -> dict:
@@ -100,11 +102,17 @@ def train_model(train_pairs, val_pairs, cfg: TrainConfig, *, out_dir=None, invar
     net_cfg = net_config(cfg)
     out_dir = Path(out_dir) if out_dir is not None else None
     save = _saver(out_dir, cfg) if out_dir is not None else None
+    # the loop trains with the effective loss weights; checkpoints keep the config as given
+    weights = effective_weights(cfg, tr)
+    run_cfg = dataclasses.replace(cfg, weights=weights) if weights != list(cfg.weights) else cfg
+    if run_cfg is not cfg:
+        log(f"{desc}: dynamic weight {weights[0]:.4g} (dynamic_unit {cfg.dynamic_unit} over the training "
+            f"flow's one-motion residual {cfg.dynamic_unit * cfg.weights[0] / weights[0]:.4g})")
     if resume and out_dir is not None and (out_dir / "current.npz").exists():
         state = _resumed(out_dir, cfg)
         log(f"{desc}: resumed after epoch {state.epoch}")
     elif cfg.restarts > 1 and va is not None:
-        state = probe.probe_seeds(tr, va, cfg, invariance=invariance, jobs=jobs, desc=desc,
+        state = probe.probe_seeds(tr, va, run_cfg, invariance=invariance, jobs=jobs, desc=desc,
                                   show_progress=show_progress, log=log)
         if save is not None:
             save(state)
@@ -122,8 +130,8 @@ def train_model(train_pairs, val_pairs, cfg: TrainConfig, *, out_dir=None, invar
             + (f", {rec['skipped']} non-finite steps skipped" if rec["skipped"] else ""))
 
     callbacks = [report] + ([save] if save is not None else [])
-    state = train_epochs(state, tr, va, cfg, until=cfg.epochs, invariance=invariance, callbacks=callbacks,
-                         desc=desc, show_progress=show_progress)
+    state = train_epochs(state, tr, va, run_cfg, until=cfg.epochs, invariance=invariance,
+                         callbacks=callbacks, desc=desc, show_progress=show_progress)
     selected = _selected(state)
     if selected.get("degenerate"):
         log(f"{desc}: warning: every epoch is degenerate (collapsed): the kept epoch {selected['epoch']} "
@@ -134,5 +142,5 @@ def train_model(train_pairs, val_pairs, cfg: TrainConfig, *, out_dir=None, invar
         params=state.best, net_cfg=net_cfg, history=state.history,
         best_path=(out_dir / "best.npz") if out_dir is not None else None, skipped_steps=state.skipped,
         seconds=time.perf_counter() - t_start, n_points=cfg.n_points, restarts=state.restarts,
-        selected=selected,
+        selected=selected, weights=weights,
     )

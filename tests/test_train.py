@@ -476,3 +476,25 @@ def test_run_ogc_reports_the_kept_epoch(ds, tmp_path):
     sel = rounds[0]["selected"]
     assert sel["epoch"] == 1 and set(sel) >= {"val_loss", "dynamic_gain", "segments", "largest", "degenerate"}
     assert 1.0 <= sel["segments"] <= 8 and 0 < sel["largest"] <= 1
+
+
+def test_dynamic_unit_measures_the_dynamic_loss_in_the_flows_one_motion_residual(data):
+    tr, va = data
+    from ogc_ref import losses
+
+    r1 = loop.one_motion_residual(tr[0], tr[1])
+    one = np.ones(tr[0].shape[:1] + tr[0].shape[2:3] + (1,))
+    by_hand = np.mean([float(losses.dynamic_loss(tr[0][:, t].astype(float), one, tr[1][:, t].astype(float)))
+                       for t in range(2)])
+    assert r1 == pytest.approx(by_hand) and r1 > 0
+    cfg = _cfg(epochs=1, seed=3, dynamic_unit=0.02)
+    w = loop.effective_weights(cfg, tr)
+    assert w[0] == pytest.approx(cfg.weights[0] * 0.02 / r1) and w[1:] == cfg.weights[1:]
+    assert loop.effective_weights(_cfg(), tr) == _cfg().weights  # 0: the official weights
+    res = T.train_model(tr, va, cfg, show_progress=False)
+    ref = T.train_model(tr, va, _cfg(epochs=1, seed=3, weights=w), show_progress=False)
+    assert res.weights == w and all(np.array_equal(res.params[k], ref.params[k]) for k in ref.params)
+    # the flow's scale no longer matters: twice the flow (and twice r1), the same dynamic weight x r1
+    tr2 = (tr[0], 2 * tr[1], tr[2])
+    w2 = loop.effective_weights(cfg, tr2)
+    assert w2[0] * loop.one_motion_residual(tr2[0], tr2[1]) == pytest.approx(w[0] * r1)

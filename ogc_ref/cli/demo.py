@@ -79,7 +79,7 @@ def _pct(m):
 
 
 def run(args) -> int:
-    from ogc_ref import config, iterative
+    from ogc_ref import iterative
 
     t_all = time.perf_counter()
     jobs = jobs_from(args)
@@ -144,7 +144,25 @@ def run(args) -> int:
 
     # 5. report
     t0 = time.perf_counter()
-    results = {
+    results = _results(args, cfg, out, jobs, spec, test, methods, flow_metrics, rounds, base)
+    _plot_training(out / "training.png", rounds, sup_hist)
+    sel_test = iterative.subset(ds, "test", args.max_objects, ids)
+    test_pairs = frames_with_flow(ds, "test", spec, flow_root, sel_test)
+    _plot_segmentation(out / "segmentation.png", test, test_pairs, res, sup, base)
+    stages["report"] = time.perf_counter() - t0
+    results["stage_seconds"] = {k: round(v, 2) for k, v in stages.items()}
+    results["seconds"] = round(time.perf_counter() - t_all, 2)
+    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    (out / "results.md").write_text(results_markdown(results))
+    print((out / "results.md").read_text())
+    return 0
+
+
+def _results(args, cfg, out, jobs, spec, test, methods, flow_metrics, rounds, base) -> dict:
+    """results.json without the timings (added by `run`)."""
+    from ogc_ref import config
+
+    return {
         "dataset": str(args.data),
         "split": "test",
         "n_test_frames": len(test),
@@ -174,17 +192,6 @@ def run(args) -> int:
         "config": config.to_dict(cfg),
         "environment": fingerprint(),
     }
-    _plot_training(out / "training.png", rounds, sup_hist)
-    sel_test = iterative.subset(ds, "test", args.max_objects, ids)
-    test_pairs = frames_with_flow(ds, "test", spec, flow_root, sel_test)
-    _plot_segmentation(out / "segmentation.png", test, test_pairs, res, sup, base)
-    stages["report"] = time.perf_counter() - t0
-    results["stage_seconds"] = {k: round(v, 2) for k, v in stages.items()}
-    results["seconds"] = round(time.perf_counter() - t_all, 2)
-    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
-    (out / "results.md").write_text(results_markdown(results))
-    print((out / "results.md").read_text())
-    return 0
 
 
 def _side_job(task):

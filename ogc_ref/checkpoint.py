@@ -5,12 +5,14 @@ by `optim.tree_flatten`), optionally `opt/m/<name>` and `opt/v/<name>` (Adam's m
 `__meta__`, a JSON document:
 
     {"format": "ogc-ref-checkpoint/1", "segnet": SegNetConfig fields, "n_points": int,
-     "config": TrainConfig fields or null, "state": {...}, "opt_step": int (with the moments)}
+     "input_scale": float, "config": TrainConfig fields or null, "state": {...}, "opt_step": int}
 
 `n_points` is the subsample size the network sees at inference (`TrainConfig.n_points`; 0 = all
-points). `state` is the training loop's (epoch, samples, RNG state, history, ...), so that
-`ogc-ref train --resume` continues bit for bit. A readable copy of the JSON is written next to
-the `.npz` (`best.json` beside `best.npz`); the one inside the `.npz` is the authoritative one.
+points) and `input_scale` the length its input is divided by (`TrainConfig.input_scale`, resolved
+when it is derived from the data). `state` is the training loop's (epoch, samples, RNG state,
+history, ...), so that `ogc-ref train --resume` continues bit for bit. A readable copy of the
+JSON is written next to the `.npz` (`best.json` beside `best.npz`); the one inside the `.npz` is
+the authoritative one.
 Files are written atomically (`ogc_ref.atomic`).
 
 `load` also reads the official PyTorch checkpoints (`.pth` / `.pth.tar`, `ogc_ref.interop`), whose
@@ -40,17 +42,19 @@ class Checkpoint:
     params: dict  # the network's parameters (official state_dict names -> float32 arrays)
     net_cfg: object  # its ogc_ref.segnet.SegNetConfig
     n_points: int  # inference subsample size (0 = all points)
+    input_scale: float  # the network sees clouds / input_scale
     config: TrainConfig | None  # the training run's config (None for a network saved on its own)
     opt_state: dict | None  # Adam's {"step", "m", "v"} when saved for resuming
     state: dict  # the training loop's state ({} for a network saved on its own)
 
 
-def save(path, params, cfg: TrainConfig | None = None, *, net_cfg=None, n_points=None, opt_state=None,
-         state=None) -> Path:
+def save(path, params, cfg: TrainConfig | None = None, *, net_cfg=None, n_points=None, input_scale=None,
+         opt_state=None, state=None) -> Path:
     """Write a checkpoint to `path` (.npz) and its JSON to `path` with suffix .json.
 
     params: parameter pytree. cfg: the TrainConfig it was trained with (gives the network config
     and n_points), or None together with `net_cfg` (a SegNetConfig) for a network on its own.
+    input_scale: the length unit the network was trained with (default cfg.input_scale, or 1).
     opt_state / state: what `ogc_ref.train` needs to resume.
     """
     import dataclasses
@@ -59,12 +63,17 @@ def save(path, params, cfg: TrainConfig | None = None, *, net_cfg=None, n_points
         raise ValueError("save needs the TrainConfig (cfg) or the network's SegNetConfig (net_cfg)")
     net_cfg = net_cfg if net_cfg is not None else net_config(cfg)
     n_points = n_points if n_points is not None else (cfg.n_points if cfg is not None else 0)
+    if input_scale is None:
+        input_scale = cfg.input_scale if cfg is not None else 1.0
+    if not input_scale > 0:
+        raise ValueError(f"input_scale must be > 0 (the resolved length unit), got {input_scale}")
     path = Path(path)
     arrays = {f"params/{k}": numpy.asarray(v) for k, v in tree_flatten(params).items()}
     meta = {
         "format": FORMAT,
         "segnet": json.loads(json.dumps(dataclasses.asdict(net_cfg))),
         "n_points": int(n_points),
+        "input_scale": float(input_scale),
         "config": to_dict(cfg) if cfg is not None else None,
         "state": state or {},
     }
@@ -91,7 +100,7 @@ def load(path, segnet=None) -> Checkpoint:
 
     if interop.is_official(path):
         params, net_cfg = interop.read_official(path, segnet)
-        return Checkpoint(params, net_cfg, 0, None, None, {})
+        return Checkpoint(params, net_cfg, 0, 1.0, None, None, {})
     if segnet is not None:
         raise ValueError(
             f"segnet (--segnet) names the network of an official checkpoint "
@@ -121,13 +130,14 @@ def load(path, segnet=None) -> Checkpoint:
     else:
         raise ValueError(f"{path}: the checkpoint names neither its network nor its training config")
     n_points = int(meta.get("n_points", cfg.n_points if cfg is not None else 0))
+    input_scale = float(meta.get("input_scale", 1.0))
     like = segnet_module.init(numpy.random.default_rng(0), net_cfg)
     params = _unflatten(path, like, flat, "params/")
     opt_state = None
     if "opt_step" in meta:
         opt_state = {"step": meta["opt_step"], "m": _unflatten(path, like, flat, "opt/m/"),
                      "v": _unflatten(path, like, flat, "opt/v/")}
-    return Checkpoint(params, net_cfg, n_points, cfg, opt_state, meta.get("state", {}))
+    return Checkpoint(params, net_cfg, n_points, input_scale, cfg, opt_state, meta.get("state", {}))
 
 
 def export_official(src, out, yaml_out=None) -> dict:
@@ -140,7 +150,8 @@ def export_official(src, out, yaml_out=None) -> dict:
     if interop.is_official(src):
         raise ValueError(f"{src} is already an official checkpoint (src: an ogc-ref .npz or run folder)")
     ck = load(src)
-    return interop.write_official(ck.params, ck.net_cfg, out, yaml_out, source=str(src), n_points=ck.n_points)
+    return interop.write_official(ck.params, ck.net_cfg, out, yaml_out, source=str(src), n_points=ck.n_points,
+                                  input_scale=ck.input_scale)
 
 
 def _unflatten(path, like, flat, prefix):

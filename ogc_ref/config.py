@@ -51,6 +51,12 @@ class TrainConfig:
     decay_step: int = 200000  # samples between lr decays
     weight_decay: float = 0.0  # Adam L2 weight decay (torch semantics)
     n_points: int = 0  # FPS-subsample each frame to this many points, in training and inference (0 = all)
+    # Not in the official code: the length unit of the network's input. Clouds and flows are
+    # divided by it in training, inference and object-aware ICP, so that every length of the
+    # method (network and smoothness radii, the dynamic loss, the OA-ICP temperature) applies at
+    # the scale the preset was made for. 1 = the data as it is (official); 0 = derived from the
+    # training clouds, label-free: their median RMS radius over `inference.REFERENCE_RADIUS`.
+    input_scale: float = 1.0
     view_sels: list = field(default_factory=lambda: [[0, 1], [1, 2], [2, 3]])  # frame pairs per object
     # Losses (paper eqs. 1-3; official UnsupervisedOGCLoss): [dynamic, smooth, invariance]
     weights: list = field(default_factory=lambda: [10.0, 0.1, 0.1])  # sup: [ce, dice] = [2.0, 0.0]

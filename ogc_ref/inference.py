@@ -12,7 +12,11 @@ from __future__ import annotations
 
 import numpy
 
-__all__ = ["segment", "evaluate_segmentation", "evaluate_model"]
+__all__ = ["segment", "evaluate_segmentation", "evaluate_model", "cloud_scale", "REFERENCE_RADIUS"]
+
+# The RMS radius (about the centroid) of the clouds the presets are made for: SAPIEN-like objects
+# scaled to about a unit box, as the official SAPIEN data is (sapien_tiny: median 0.349 at 128 points).
+REFERENCE_RADIUS = 0.35
 
 
 def fps_subsample(pc, n_points):
@@ -22,17 +26,34 @@ def fps_subsample(pc, n_points):
     return fps_downsample(pc, n_points)
 
 
-def segment(params, net_cfg, pcs, batch_size=32, n_points=0):
+def cloud_scale(pcs) -> float:
+    """The length unit that brings clouds pcs (S, N, 3) to the presets' scale: the median over clouds
+    of the RMS distance of a cloud's points to its centroid, over REFERENCE_RADIUS (label-free)."""
+    pcs = numpy.asarray(pcs, numpy.float64)
+    if pcs.ndim != 3 or pcs.shape[-1] != 3 or not len(pcs):
+        raise ValueError(f"pcs must have shape (S, N, 3) with S > 0, got {pcs.shape}")
+    c = pcs - pcs.mean(axis=1, keepdims=True)
+    rms = numpy.sqrt((c**2).sum(-1).mean(-1))
+    scale = float(numpy.median(rms)) / REFERENCE_RADIUS
+    if not numpy.isfinite(scale) or scale <= 0:
+        raise ValueError(f"the clouds have no extent to derive a scale from (median RMS radius {scale})")
+    return scale
+
+
+def segment(params, net_cfg, pcs, batch_size=32, n_points=0, input_scale=1.0):
     """Soft masks for point clouds: pcs (S, N, 3) float32 -> (S, N, K) float32 (rows sum to 1).
 
     n_points > 0: the network sees each cloud's n_points furthest-point subsample and the masks
-    are interpolated back to all N points. batch_size: clouds per forward pass (no effect on
-    the result).
+    are interpolated back to all N points. input_scale: the network sees pcs / input_scale
+    (`TrainConfig.input_scale`, as it was trained). batch_size: clouds per forward pass (no effect
+    on the result).
     """
     from . import segnet
     from .data.labels import upsample_feat
 
     pcs = numpy.asarray(pcs, numpy.float32)
+    if input_scale != 1.0:
+        pcs = (pcs / numpy.float32(input_scale)).astype(numpy.float32)
     out = []
     for i in range(0, len(pcs), batch_size):
         chunk = pcs[i : i + batch_size]
@@ -58,8 +79,8 @@ def evaluate_segmentation(masks, segms):
     return {k: 100.0 * float(v) for k, v in ev.result().items()}
 
 
-def evaluate_model(params, net_cfg, frames, batch_size=32, n_points=0):
+def evaluate_model(params, net_cfg, frames, batch_size=32, n_points=0, input_scale=1.0):
     """Segment test frames (a sequence of frame dicts with pc, segm) and score them: {AP, ..., RI} %."""
     pcs = numpy.asarray([f["pc"] for f in frames], numpy.float32)
     segms = numpy.asarray([f["segm"] for f in frames], numpy.int64)
-    return evaluate_segmentation(segment(params, net_cfg, pcs, batch_size, n_points), segms)
+    return evaluate_segmentation(segment(params, net_cfg, pcs, batch_size, n_points, input_scale), segms)

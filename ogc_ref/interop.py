@@ -72,13 +72,15 @@ def _tmp_beside(path: Path) -> str:
     return tmp
 
 
-def write_official(params, cfg: segnet.SegNetConfig, out, yaml_out=None, *, source="", n_points=0) -> dict:
+def write_official(params, cfg: segnet.SegNetConfig, out, yaml_out=None, *, source="", n_points=0,
+                   input_scale=1.0) -> dict:
     """Write a network as an official checkpoint `out` plus its YAML fragment.
 
     params / cfg: the network (its SegNetConfig must have an official counterpart).
     out: the `.pth` / `.pth.tar` to write; yaml_out: the fragment (default `yaml_beside(out)`).
     source: where the network comes from (a comment in the YAML); n_points: the subsample size it
-    was trained for (0 = whole clouds; a comment too, the official scripts feed whole clouds).
+    was trained for (0 = whole clouds; a comment too, the official scripts feed whole clouds);
+    input_scale: the length unit its input was divided by (a comment: the official scripts do not).
     Returns {"pth", "yaml", "segnet" (official name), "n_params", "n_points"}. Raises ValueError,
     writing nothing, when the network has no official counterpart or torch is missing.
     """
@@ -108,6 +110,9 @@ def write_official(params, cfg: segnet.SegNetConfig, out, yaml_out=None, *, sour
     ]
     if n_points:
         comments.append(f"Trained on {n_points}-point subsamples; the official scripts feed whole clouds.")
+    if input_scale != 1.0:
+        comments.append(f"Trained on clouds divided by {input_scale:.6g}; the official scripts do not "
+                        "divide them.")
     text = official_config.to_yaml(cfg, comments)
     tensors = {"model_state": {k: torch.from_numpy(v) for k, v in state["model_state"].items()}}
     for folder in {out.parent, yaml_out.parent}:
@@ -124,7 +129,8 @@ def write_official(params, cfg: segnet.SegNetConfig, out, yaml_out=None, *, sour
             if os.path.exists(tmp):
                 os.unlink(tmp)
     n_params = sum(int(v.size) for v in state["model_state"].values())
-    return {"pth": out, "yaml": yaml_out, "segnet": name, "n_params": n_params, "n_points": n_points}
+    return {"pth": out, "yaml": yaml_out, "segnet": name, "n_params": n_params, "n_points": n_points,
+            "input_scale": input_scale}
 
 
 def read_state_dict(path) -> dict:

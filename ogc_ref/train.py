@@ -20,6 +20,7 @@ import numpy
 
 from . import checkpoint, probe
 from .config import TrainConfig, net_config, to_dict
+from .inference import cloud_scale
 from .loop import TrainState, effective_weights, fresh_state, stack_pairs, train_epochs
 
 __all__ = ["TrainResult", "train_model"]
@@ -35,6 +36,7 @@ class TrainResult:
     skipped_steps: int  # steps whose gradient was not finite (not applied)
     seconds: float
     n_points: int = 0  # inference subsample size (TrainConfig.n_points)
+    input_scale: float = 1.0  # the length unit the network's input is divided by (resolved)
     restarts: list = field(default_factory=list)  # [{"seed", "val_loss", "degenerate"}] of the probed seeds
     # the best epoch's validation record: epoch, val_loss, dynamic_gain, segments, largest,
     # degenerate (label-free: `loop.validation_loss`); {} without validation pairs
@@ -52,14 +54,15 @@ def _selected(state) -> dict:
     return {"epoch": state.best_epoch, **{v: rec[k] for k, v in keys.items() if k in rec}}
 
 
-def _saver(out_dir: Path, cfg: TrainConfig):
+def _saver(out_dir: Path, cfg: TrainConfig, input_scale: float):
     """Callback: best.npz when the epoch is the best, current.npz (with Adam's state) always."""
 
     def save(state, rec=None, is_best=True):
         if is_best:
-            checkpoint.save(out_dir / "best.npz", state.best, cfg, state=state.counters())
-        checkpoint.save(out_dir / "current.npz", state.params, cfg, opt_state=state.opt,
-                        state=state.counters())
+            checkpoint.save(out_dir / "best.npz", state.best, cfg, input_scale=input_scale,
+                            state=state.counters())
+        checkpoint.save(out_dir / "current.npz", state.params, cfg, input_scale=input_scale,
+                        opt_state=state.opt, state=state.counters())
 
     return save
 
@@ -91,7 +94,8 @@ def train_model(train_pairs, val_pairs, cfg: TrainConfig, *, out_dir=None, invar
     cfg.restarts > 1 (needs val_pairs): seeds cfg.seed, cfg.seed + 1, ... are probed for
     cfg.restart_epochs epochs and the chosen one continues (`ogc_ref.probe`, in `jobs` worker
     processes: the same result as jobs=1 at the workers' BLAS thread limit, which every ogc-ref
-    command sets). Returns a TrainResult.
+    command sets). cfg.input_scale 0: the length unit is derived from the training clouds
+    (`inference.cloud_scale`) and recorded in the checkpoints and the result. Returns a TrainResult.
     """
     t_start = time.perf_counter()
     log = log or (lambda *a: None)
@@ -100,8 +104,14 @@ def train_model(train_pairs, val_pairs, cfg: TrainConfig, *, out_dir=None, invar
     if val_pairs is not None:
         va = val_pairs if isinstance(val_pairs, tuple) else stack_pairs(val_pairs, cfg.n_points)
     net_cfg = net_config(cfg)
+    # every length in the unit the network sees: clouds and flows divided by it (`input_scale`)
+    scale = cloud_scale(tr[0].reshape((-1,) + tr[0].shape[2:])) if cfg.input_scale == 0 else cfg.input_scale
+    if scale != 1.0:
+        tr = _in_unit(tr, scale)
+        va = _in_unit(va, scale) if va is not None else None
+        log(f"{desc}: lengths in units of {scale:.4g} (input_scale)")
     out_dir = Path(out_dir) if out_dir is not None else None
-    save = _saver(out_dir, cfg) if out_dir is not None else None
+    save = _saver(out_dir, cfg, scale) if out_dir is not None else None
     # the loop trains with the effective loss weights; checkpoints keep the config as given
     weights = effective_weights(cfg, tr)
     run_cfg = dataclasses.replace(cfg, weights=weights) if weights != list(cfg.weights) else cfg
@@ -141,6 +151,13 @@ def train_model(train_pairs, val_pairs, cfg: TrainConfig, *, out_dir=None, invar
     return TrainResult(
         params=state.best, net_cfg=net_cfg, history=state.history,
         best_path=(out_dir / "best.npz") if out_dir is not None else None, skipped_steps=state.skipped,
-        seconds=time.perf_counter() - t_start, n_points=cfg.n_points, restarts=state.restarts,
-        selected=selected, weights=weights,
+        seconds=time.perf_counter() - t_start, n_points=cfg.n_points, input_scale=scale,
+        restarts=state.restarts, selected=selected, weights=weights,
     )
+
+
+def _in_unit(arrays, scale):
+    """(pcs, flows, segms) with the clouds and flows divided by `scale`."""
+    pcs, flows, segms = arrays
+    s = numpy.float32(scale)
+    return (pcs / s).astype(numpy.float32), (flows / s).astype(numpy.float32), segms

@@ -498,3 +498,33 @@ def test_dynamic_unit_measures_the_dynamic_loss_in_the_flows_one_motion_residual
     tr2 = (tr[0], 2 * tr[1], tr[2])
     w2 = loop.effective_weights(cfg, tr2)
     assert w2[0] * loop.one_motion_residual(tr2[0], tr2[1]) == pytest.approx(w[0] * r1)
+
+
+def test_input_scale_makes_the_method_independent_of_the_data_scale(ds, data, tmp_path):
+    """Twice as large objects with input_scale 2 (or derived, 0) train and segment exactly as the
+    original ones with input_scale 1; the checkpoint carries the unit to inference and OA-ICP."""
+    from ogc_ref import segnet
+
+    tr, va = data
+    big = lambda a: (2 * a[0], 2 * a[1], a[2])  # noqa: E731  (a power of two: exact in float32)
+    ref = T.train_model(tr, va, _cfg(epochs=1, seed=4), show_progress=False)
+    two = T.train_model(big(tr), big(va), _cfg(epochs=1, seed=4, input_scale=2.0), out_dir=tmp_path,
+                        show_progress=False)
+    assert two.input_scale == 2.0 and all(np.array_equal(ref.params[k], two.params[k]) for k in ref.params)
+    assert checkpoint.load(tmp_path / "best.npz").input_scale == 2.0
+    s = inference.cloud_scale(tr[0].reshape(-1, *tr[0].shape[2:]))
+    assert inference.cloud_scale(2 * tr[0].reshape(-1, *tr[0].shape[2:])) == pytest.approx(2 * s)
+    auto = T.train_model(big(tr), big(va), _cfg(epochs=1, seed=4, input_scale=0.0), show_progress=False)
+    assert auto.input_scale == pytest.approx(2 * s)
+    pcs = tr[0][:2, 0]
+    np.testing.assert_array_equal(inference.segment(ref.params, ref.net_cfg, pcs),
+                                  inference.segment(ref.params, ref.net_cfg, 2 * pcs, input_scale=2.0))
+    with pytest.raises(ValueError, match="input_scale must be > 0"):
+        checkpoint.save(tmp_path / "x.npz", ref.params, _cfg(), input_scale=0.0)
+    # OA-ICP in the network's unit: the refined flow of the doubled data is twice the original's
+    params = segnet.init(np.random.default_rng(3), config.net_config(_cfg()))
+    p = ds.pairs("val", flow="gt+noise:0.02", max_objects=1)[0]
+    task = lambda k, s: (params, config.net_config(_cfg()), k * p["pc1"][None], k * p["pc2"][None],  # noqa: E731
+                         k * p["flow1"][None], 2, 0.01, 64, s)
+    one, double = iterative._refine_chunk(task(1, 1.0)), iterative._refine_chunk(task(2, 2.0))
+    np.testing.assert_array_equal(2 * one, double)

@@ -246,7 +246,7 @@ def _sup_and_baselines(job, ds=None, parts=("sup", "baselines")):
             show_progress=show, log=log,
         )
         methods["OGC_sup"] = inference.evaluate_model(
-            sup.params, sup.net_cfg, test, cfg.sup.val_batch_size, sup.n_points
+            sup.params, sup.net_cfg, test, cfg.sup.val_batch_size, sup.n_points, sup.input_scale
         )
         stages["ogc_sup"] = time.perf_counter() - t0
         log(f"OGC_sup: test F1 {methods['OGC_sup']['F1']:.1f} ({stages['ogc_sup']:.0f} s)")
@@ -432,7 +432,8 @@ def _plot_segmentation(path, test, test_pairs, ogc, sup, base, n_objects=4):
     cols = {"ground truth": [f["segm"] for f in frames]}
     for name, r in (("OGC", ogc), ("OGC_sup", sup)):
         if r is not None:
-            cols[name] = list(inference.segment(r.params, r.net_cfg, pcs, n_points=r.n_points).argmax(-1))
+            m = inference.segment(r.params, r.net_cfg, pcs, n_points=r.n_points, input_scale=r.input_scale)
+            cols[name] = list(m.argmax(-1))
     classical = {k: v for k, v in base.items() if k in METHOD_NAMES and k != "OneSegment"}
     if classical:
         name = max(classical, key=lambda k: classical[k]["test"]["F1"])

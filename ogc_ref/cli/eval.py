@@ -41,7 +41,7 @@ def run(args) -> int:
     frames = ds.frames(args.split, **iterative.subset(ds, args.split, args.max_objects, read_ids(args.ids)))
     if not len(frames):
         raise ValueError(f"no frames in split {args.split!r} of {ds.root} (after --max-objects/--ids)")
-    m = inference.evaluate_model(params, net_cfg, frames, args.batch_size, n_points)
+    m = inference.evaluate_model(params, net_cfg, frames, args.batch_size, n_points, ck.input_scale)
     print(
         " ".join(f"{k} {m[k]:.1f}" for k in ("AP", "PQ", "F1", "Pre", "Rec", "mIoU", "RI"))
         + f"   ({len(frames)} frames)"

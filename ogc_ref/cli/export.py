@@ -44,6 +44,9 @@ def run(args) -> int:
     model_file, dataset = official_config.OFFICIAL[r["segnet"]]
     print(f"wrote {r['pth']} ({r['n_params']:,} parameters, the network of {model_file})")
     print(f"wrote {r['yaml']} (dataset: '{dataset}' and the segnet: block for the official config)")
+    if r["input_scale"] != 1.0:
+        print(f"note: trained on clouds divided by {r['input_scale']:.6g} (input_scale); the official "
+              "scripts feed them as they are, so scale the data by the same factor there")
     if r["n_points"]:
         print(
             f"note: trained on {r['n_points']}-point subsamples; the official scripts feed whole clouds "

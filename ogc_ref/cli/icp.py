@@ -82,7 +82,8 @@ def run(args) -> int:
             temperature=args.temperature,
             flow_root=flow_root,
             sel=sel,
-            n_points=0,  # whole clouds, as the rounds of `ogc-ref train` do (train.run_ogc says why)
+            n_points=0,  # whole clouds, as the rounds of `ogc-ref train` do (iterative.run_ogc says why)
+            input_scale=ck.input_scale,
             jobs=jobs,
         )
         res[split] = q

@@ -337,7 +337,8 @@ def run(args) -> int:
             "skipped_steps": res.skipped_steps,
         }
         if test is not None:
-            summary["test"] = inference.evaluate_model(res.params, res.net_cfg, test, n_points=res.n_points)
+            summary["test"] = inference.evaluate_model(res.params, res.net_cfg, test, n_points=res.n_points,
+                                                       input_scale=res.input_scale)
     else:
         flow_root = Path(args.flow_root) if args.flow_root else out / "flow_preds"
         spec, flow_root, fm, _ = prepare_flow(

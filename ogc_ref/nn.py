@@ -154,15 +154,14 @@ def _psq(a, b=None):
 
 
 # --------------------------------------------------------------------------- GroupNorm (+ReLU)
-# The forward's centred input `d` and per-channel 1/std are needed by the backward. Recomputing
-# them would cost four extra passes, so the raw forward leaves them here and the VJP maker,
-# which autograd calls right after the forward inside the same primitive call, takes them
-# (checking the id of the output it belongs to; otherwise it recomputes). Untraced calls overwrite
-# the slot, so it holds at most one array.
-_GN_SAVED: list = [None]
+# The backward needs the forward's centred input `d` and per-channel 1/std. Recomputing them
+# there would cost four more passes, so the public function computes them once and hands them
+# to the primitive as constant arguments; the primitive's VJP is the derivative of the whole
+# GroupNorm wrt x (statistics included) and reads them from its arguments.
 
 
 def _gn_stats(x, groups, eps):
+    """Raw x (B, P, C) -> d = x - group mean (B, P, C) and 1/std per channel (B, C), dtype of x."""
     B, P, C = x.shape
     cg = C // groups
     n = P * cg
@@ -170,10 +169,14 @@ def _gn_stats(x, groups, eps):
     d = x - onp.repeat(mu, cg, axis=1).astype(x.dtype)[:, None, :]
     var = _psq(d).reshape(B, groups, cg).sum(axis=2) / n
     rstd = 1.0 / onp.sqrt(var + eps)  # (B, G)
-    return d, rstd.astype(x.dtype)
+    return d, onp.repeat(rstd.astype(x.dtype), cg, axis=1)
 
 
-@primitive
+def _check_groups(name, C, groups):
+    if C % groups:
+        raise ValueError(f"{name}: {C} channels are not divisible by {groups} groups")
+
+
 def group_norm(x, gamma, beta, groups=4, eps=GN_EPS, relu=False):
     """torch.nn.GroupNorm(groups, C) on channels-last data, optionally followed by ReLU.
 
@@ -181,30 +184,23 @@ def group_norm(x, gamma, beta, groups=4, eps=GN_EPS, relu=False):
     gamma, beta: (C,). Channel c is in group c // (C / groups), as in torch.
     Returns (B, P, C) with the dtype of x.
     """
-    B, P, C = x.shape
-    if C % groups:
-        raise ValueError(f"group_norm: {C} channels are not divisible by {groups} groups")
-    d, rstd = _gn_stats(x, groups, eps)
-    rstd_c = onp.repeat(rstd, C // groups, axis=1)  # (B, C)
+    _check_groups("group_norm", anp.shape(x)[2], groups)
+    d, rstd_c = _gn_stats(getval(x), groups, eps)
+    return _group_norm_p(x, gamma, beta, d, rstd_c, groups, relu)
+
+
+@primitive
+def _group_norm_p(x, gamma, beta, d, rstd_c, groups, relu):
+    """GroupNorm(+ReLU) of x from its statistics d = x - mean (B, P, C), rstd_c (B, C)."""
     y = onp.multiply(d, (gamma * rstd_c)[:, None, :])
     y += beta
     if relu:
         onp.maximum(y, 0, out=y)
-    _GN_SAVED[0] = (id(y), d, rstd_c)
     return y
 
 
 def _group_norm_vjp(argnums, ans, args, kwargs):
-    x, gamma = args[0], args[1]
-    groups = kwargs.get("groups", args[3] if len(args) > 3 else 4)
-    eps = kwargs.get("eps", args[4] if len(args) > 4 else GN_EPS)
-    do_relu = kwargs.get("relu", args[5] if len(args) > 5 else False)
-    saved, _GN_SAVED[0] = _GN_SAVED[0], None
-    if saved is not None and saved[0] == id(ans):
-        d, rstd_c = saved[1], saved[2]
-    else:  # not produced by the call just made (should not happen): recompute
-        d, rstd = _gn_stats(x, groups, eps)
-        rstd_c = onp.repeat(rstd, x.shape[2] // groups, axis=1)
+    x, gamma, _, d, rstd_c, groups, do_relu = args
     B, P, C = x.shape
     cg = C // groups
     n = P * cg
@@ -232,13 +228,13 @@ def _group_norm_vjp(argnums, ans, args, kwargs):
             elif a == 2:
                 out.append(s_g.sum(axis=0))
             else:
-                raise NotImplementedError("group_norm has no gradient wrt groups/eps/relu")
+                raise NotImplementedError("group_norm has no gradient wrt its statistics or options")
         return tuple(out)
 
     return vjp
 
 
-defvjp_argnums(group_norm, _group_norm_vjp)
+defvjp_argnums(_group_norm_p, _group_norm_vjp)
 
 
 # --------------------------------------------------------------------------- conv + GroupNorm fused
@@ -249,10 +245,11 @@ defvjp_argnums(group_norm, _group_norm_vjp)
 # (multi-threaded BLAS) plus ~4 elementwise passes, instead of ~15 passes of the plain form.
 # Numerics: var = E[z^2] - mean^2 is formed in float64 from the float32 Gram; its relative
 # error is ~eps32 * (1 + mean^2 / var), negligible for the GroupNorm inputs met here.
-_LGN_SAVED: list = [None]
+# As for `group_norm`, the statistics are computed once and passed to the primitive.
 
 
 def _lgn_stats(x, W, groups, eps):
+    """Raw x (B, P, Cin), W (Cout, Cin) -> float64 (sx (B, Cin), G (B, Cin, Cin), mu_c, rstd_c (B, Cout))."""
     B, P, _ = x.shape
     C = W.shape[0]
     cg = C // groups
@@ -265,10 +262,9 @@ def _lgn_stats(x, W, groups, eps):
     mu = s1.reshape(B, groups, cg).sum(axis=2) / n
     var = onp.maximum(s2.reshape(B, groups, cg).sum(axis=2) / n - mu * mu, 0.0)
     rstd = 1.0 / onp.sqrt(var + eps)
-    return sx, G, onp.repeat(mu, cg, axis=1), onp.repeat(rstd, cg, axis=1)  # float64, (B, C) stats
+    return sx, G, onp.repeat(mu, cg, axis=1), onp.repeat(rstd, cg, axis=1)
 
 
-@primitive
 def linear_group_norm(x, W, gamma, beta, groups=4, eps=GN_EPS, relu=False):
     """1x1 conv without bias, then torch.nn.GroupNorm(groups, Cout), then optional ReLU.
 
@@ -276,11 +272,16 @@ def linear_group_norm(x, W, gamma, beta, groups=4, eps=GN_EPS, relu=False):
     The same function as `group_norm(linear(x, W), ...)`, computed through the Gram matrix
     (see above); statistics per sample b over all P positions of each channel group.
     """
-    C = W.shape[0]
-    if C % groups:
-        raise ValueError(f"linear_group_norm: {C} channels are not divisible by {groups} groups")
+    _check_groups("linear_group_norm", anp.shape(W)[0], groups)
+    stats = _lgn_stats(getval(x), getval(W), groups, eps)
+    return _linear_group_norm_p(x, W, gamma, beta, stats, groups, relu)
+
+
+@primitive
+def _linear_group_norm_p(x, W, gamma, beta, stats, groups, relu):
+    """linear_group_norm from the statistics `stats` = _lgn_stats(x, W, groups, eps)."""
     dt = onp.result_type(x, W)
-    sx, G, mu_c, rstd_c = _lgn_stats(x, W, groups, eps)
+    _, _, mu_c, rstd_c = stats
     scale = onp.asarray(gamma, onp.float64) * rstd_c  # (B, C)
     shift = onp.asarray(beta, onp.float64) - mu_c * scale
     Ws = (onp.asarray(W, onp.float64).T[None, :, :] * scale[:, None, :]).astype(dt)  # (B, Cin, C)
@@ -288,20 +289,11 @@ def linear_group_norm(x, W, gamma, beta, groups=4, eps=GN_EPS, relu=False):
     y += shift.astype(dt)[:, None, :]
     if relu:
         onp.maximum(y, 0, out=y)
-    _LGN_SAVED[0] = (id(y), sx, G, mu_c, rstd_c)
     return y
 
 
 def _linear_group_norm_vjp(argnums, ans, args, kwargs):
-    x, W, gamma = args[0], args[1], args[2]
-    groups = kwargs.get("groups", args[4] if len(args) > 4 else 4)
-    eps = kwargs.get("eps", args[5] if len(args) > 5 else GN_EPS)
-    do_relu = kwargs.get("relu", args[6] if len(args) > 6 else False)
-    saved, _LGN_SAVED[0] = _LGN_SAVED[0], None
-    if saved is not None and saved[0] == id(ans):
-        sx, G, mu_c, rstd_c = saved[1:]
-    else:  # not produced by the call just made (should not happen): recompute
-        sx, G, mu_c, rstd_c = _lgn_stats(x, W, groups, eps)
+    x, W, gamma, _, (sx, G, mu_c, rstd_c), groups, do_relu = args
     B, P, _ = x.shape
     C = W.shape[0]
     cg = C // groups
@@ -337,13 +329,13 @@ def _linear_group_norm_vjp(argnums, ans, args, kwargs):
             elif a == 3:
                 out.append(s_g.sum(axis=0).astype(dt))
             else:
-                raise NotImplementedError("linear_group_norm has no gradient wrt groups/eps/relu")
+                raise NotImplementedError("linear_group_norm has no gradient wrt its statistics or options")
         return tuple(out)
 
     return vjp
 
 
-defvjp_argnums(linear_group_norm, _linear_group_norm_vjp)
+defvjp_argnums(_linear_group_norm_p, _linear_group_norm_vjp)
 
 
 def conv_gn(x, W, gamma, beta, groups=4, relu=True):

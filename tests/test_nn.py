@@ -191,22 +191,24 @@ def test_linear_group_norm_grad_and_equivalence(relu):
     check_grads(f, modes=["rev"], order=1)(x, W, gamma, beta)
 
 
-def test_saved_state_fallback_recomputes():
-    """The VJP makers recompute the forward statistics when the saved slot does not match."""
+def test_no_module_state():
+    """The layers keep nothing between calls: no mutable module-level containers in nn."""
+    state = [k for k, v in vars(nn).items() if not k.startswith("__") and isinstance(v, list | dict | set)]
+    assert state == []
+
+
+def test_interleaved_calls_keep_their_own_statistics():
+    """Two GroupNorms traced before either backward: each VJP uses its own forward's statistics."""
     r = _rng()
-    x, W = r.normal(size=(2, 6, 5)), r.normal(size=(8, 5))
+    x1, x2 = r.normal(size=(2, 6, 8)), 3.0 + 2.0 * r.normal(size=(2, 9, 8))
+    W = r.normal(size=(8, 8))
     gamma, beta = r.normal(size=8), r.normal(size=8)
-    g = r.normal(size=(2, 6, 8))
-    z = nn.linear(x, W)
-    y = nn.group_norm(z, gamma, beta, groups=4)
-    a = nn._group_norm_vjp((0, 1, 2), y, (z, gamma, beta), {"groups": 4})(g)
-    nn._GN_SAVED[0] = None
-    b = nn._group_norm_vjp((0, 1, 2), y, (z, gamma, beta), {"groups": 4})(g)
-    for u, v in zip(a, b):
-        np.testing.assert_allclose(u, v, rtol=1e-12)
-    y = nn.linear_group_norm(x, W, gamma, beta, groups=4)
-    a = nn._linear_group_norm_vjp((0, 1, 2, 3), y, (x, W, gamma, beta), {"groups": 4})(g)
-    nn._LGN_SAVED[0] = None
-    b = nn._linear_group_norm_vjp((0, 1, 2, 3), y, (x, W, gamma, beta), {"groups": 4})(g)
-    for u, v in zip(a, b):
-        np.testing.assert_allclose(u, v, rtol=1e-12)
+    G1, G2 = r.normal(size=(2, 6, 8)), r.normal(size=(2, 9, 8))
+
+    def both(x1, x2):
+        a = nn.group_norm(x1, gamma, beta, groups=4)
+        b = nn.linear_group_norm(x2, W, gamma, beta, groups=4)
+        c = nn.linear_group_norm(x1, W, gamma, beta, groups=2)
+        return anp.sum(G1 * a) + anp.sum(G2 * b) + anp.sum(G1 * c)
+
+    check_grads(both, modes=["rev"], order=1)(x1, x2)

@@ -11,6 +11,12 @@ per op; on a SAPIEN set-abstraction branch (B=8, 256 centres x 64 neighbours) th
 network ~15x slower than torch. The fused GroupNorm(+ReLU) below does its statistics and its
 backward in a handful of passes and keeps one saved array.
 
+Fast and plain forms: beside each primitive is `<name>_reference`, the same function written as
+its formula in autograd.numpy (autograd derives its gradient). The references are slow and
+used by no model code; tests/test_nn.py asserts that each pair agrees in value and gradient
+(float64 to ~1e-12, float32 to rounding), so a reader can take the short form as the meaning
+of the long one. `relu` is its own formula and has none.
+
 Semantics follow torch: GroupNorm / LayerNorm use the biased variance and eps = 1e-5 inside
 the square root; `l2_normalize` is `F.normalize` (x / max(|x|, 1e-12)); max-pool sends the
 gradient to the first maximal neighbour (torch's CPU max_pool2d keeps the first maximum).
@@ -38,6 +44,13 @@ __all__ = [
     "softmax",
     "l2_normalize",
     "multi_head_attention",
+    "linear_reference",
+    "group_norm_reference",
+    "linear_group_norm_reference",
+    "max_pool_reference",
+    "layer_norm_reference",
+    "softmax_reference",
+    "l2_normalize_reference",
 ]
 
 GN_EPS = 1e-5  # torch.nn.GroupNorm default
@@ -88,6 +101,7 @@ def linear(x, W, b=None):
 
     x: (..., Cin); W: (Cout, Cin) (torch layout); b: (Cout,) or None -> (..., Cout).
     Done as one 2-D matmul over the flattened leading axes so BLAS sees a contiguous block.
+    Equals `linear_reference` (values and gradients).
     """
     x2 = x.reshape(-1, x.shape[-1])
     y = x2 @ W.T
@@ -116,6 +130,12 @@ def _linear_vjp(argnums, ans, args, kwargs):
 
 
 defvjp_argnums(linear, _linear_vjp)
+
+
+def linear_reference(x, W, b=None):
+    """`linear` as the formula x W^T + b, differentiated by autograd. Shapes as `linear`."""
+    y = anp.matmul(x, anp.transpose(W))
+    return y if b is None else y + b
 
 
 # --------------------------------------------------------------------------- accurate sums over P
@@ -182,7 +202,8 @@ def group_norm(x, gamma, beta, groups=4, eps=GN_EPS, relu=False):
 
     x: (B, P, C), statistics per sample b and channel group over all P positions;
     gamma, beta: (C,). Channel c is in group c // (C / groups), as in torch.
-    Returns (B, P, C) with the dtype of x.
+    Returns (B, P, C) with the dtype of x. Equals `group_norm_reference` (values and
+    gradients, to rounding).
     """
     _check_groups("group_norm", anp.shape(x)[2], groups)
     d, rstd_c = _gn_stats(getval(x), groups, eps)
@@ -237,6 +258,21 @@ def _group_norm_vjp(argnums, ans, args, kwargs):
 defvjp_argnums(_group_norm_p, _group_norm_vjp)
 
 
+def group_norm_reference(x, gamma, beta, groups=4, eps=GN_EPS, relu=False):
+    """`group_norm` as the formula (x - mean) / sqrt(var + eps) * gamma + beta, then ReLU.
+
+    x: (B, P, C); gamma, beta: (C,) -> (B, P, C). Mean and biased variance per sample over
+    the P positions and C / groups channels of each group; autograd differentiates it.
+    """
+    B, P, C = anp.shape(x)
+    _check_groups("group_norm_reference", C, groups)
+    xg = anp.reshape(x, (B, P, groups, C // groups))
+    mu = anp.mean(xg, axis=(1, 3), keepdims=True)
+    var = anp.mean((xg - mu) ** 2, axis=(1, 3), keepdims=True)
+    y = anp.reshape((xg - mu) / anp.sqrt(var + eps), (B, P, C)) * gamma + beta
+    return anp.where(y > 0, y, 0.0) if relu else y
+
+
 # --------------------------------------------------------------------------- conv + GroupNorm fused
 # With z = x W^T, the GroupNorm statistics of z follow from the per-sample Gram matrix
 # G_b = x_b^T x_b and column sums s_b of x (sum z = W s, sum z^2 = diag(W G W^T)), and the
@@ -271,6 +307,7 @@ def linear_group_norm(x, W, gamma, beta, groups=4, eps=GN_EPS, relu=False):
     x: (B, P, Cin); W: (Cout, Cin); gamma, beta: (Cout,) -> (B, P, Cout), dtype of x.
     The same function as `group_norm(linear(x, W), ...)`, computed through the Gram matrix
     (see above); statistics per sample b over all P positions of each channel group.
+    Equals `linear_group_norm_reference` (values and gradients, to rounding).
     """
     _check_groups("linear_group_norm", anp.shape(W)[0], groups)
     stats = _lgn_stats(getval(x), getval(W), groups, eps)
@@ -338,6 +375,11 @@ def _linear_group_norm_vjp(argnums, ans, args, kwargs):
 defvjp_argnums(_linear_group_norm_p, _linear_group_norm_vjp)
 
 
+def linear_group_norm_reference(x, W, gamma, beta, groups=4, eps=GN_EPS, relu=False):
+    """`linear_group_norm` as its definition: the conv, then the GroupNorm formula. Shapes as there."""
+    return group_norm_reference(linear_reference(x, W), gamma, beta, groups, eps, relu)
+
+
 def conv_gn(x, W, gamma, beta, groups=4, relu=True):
     """1x1 conv (no bias) + GroupNorm + optional ReLU: the official `Conv2d/Conv1d(bn=GroupNorm)`.
 
@@ -353,6 +395,7 @@ def max_pool(x):
 
     The gradient goes to one neighbour per (r, c), the first maximal one, as in torch.
     Keep S in the middle so each row block (S, C) stays contiguous.
+    Equals `max_pool_reference` (values and gradients, ties included).
     """
     return x.max(axis=1)
 
@@ -376,10 +419,23 @@ def _max_pool_vjp(ans, x):
 defvjp(max_pool, _max_pool_vjp)
 
 
+def max_pool_reference(x):
+    """`max_pool` as "the value of the first maximal neighbour": x (R, S, C) -> (R, C).
+
+    out[r, c] = x[r, s*, c] with s* the first argmax over s, so autograd sends the gradient
+    to s* alone (`anp.max` would share it among tied maxima).
+    """
+    first = onp.argmax(getval(x), axis=1)  # (R, C)
+    return anp.sum(x * (onp.arange(anp.shape(x)[1])[None, :, None] == first[:, None, :]), axis=1)
+
+
 # --------------------------------------------------------------------------- LayerNorm
 @primitive
 def layer_norm(x, gamma, beta, eps=LN_EPS):
-    """torch.nn.LayerNorm over the last axis. x: (..., E); gamma, beta: (E,)."""
+    """torch.nn.LayerNorm over the last axis. x: (..., E); gamma, beta: (E,).
+
+    Equals `layer_norm_reference` (values and gradients, to rounding).
+    """
     mu = x.mean(axis=-1, keepdims=True)
     d = x - mu
     rstd = 1.0 / onp.sqrt((d * d).mean(axis=-1, keepdims=True) + eps)
@@ -418,10 +474,17 @@ def _layer_norm_vjp(argnums, ans, args, kwargs):
 defvjp_argnums(layer_norm, _layer_norm_vjp)
 
 
+def layer_norm_reference(x, gamma, beta, eps=LN_EPS):
+    """`layer_norm` as the formula (x - mean) / sqrt(var + eps) * gamma + beta over the last axis."""
+    mu = anp.mean(x, axis=-1, keepdims=True)
+    var = anp.mean((x - mu) ** 2, axis=-1, keepdims=True)
+    return (x - mu) / anp.sqrt(var + eps) * gamma + beta
+
+
 # --------------------------------------------------------------------------- softmax
 @primitive
 def softmax(x, axis=-1):
-    """exp(x - max) / sum over `axis` (torch.softmax)."""
+    """exp(x - max) / sum over `axis` (torch.softmax). Equals `softmax_reference`."""
     e = onp.exp(x - x.max(axis=axis, keepdims=True))
     e /= e.sum(axis=axis, keepdims=True)
     return e
@@ -430,10 +493,17 @@ def softmax(x, axis=-1):
 defvjp(softmax, lambda ans, x, axis=-1: lambda g: ans * (g - (g * ans).sum(axis=axis, keepdims=True)))
 
 
+def softmax_reference(x, axis=-1):
+    """`softmax` as exp(x) / sum exp(x), differentiated by autograd (the max shift cancels)."""
+    e = anp.exp(x - anp.max(x, axis=axis, keepdims=True))
+    return e / anp.sum(e, axis=axis, keepdims=True)
+
+
 # --------------------------------------------------------------------------- L2 normalise
 @primitive
 def l2_normalize(x, axis=-1, eps=NORMALIZE_EPS):
-    """F.normalize: x / max(||x||_2, eps) along `axis`."""
+    """F.normalize: x / max(||x||_2, eps) along `axis`. Equals `l2_normalize_reference`
+    (and, unlike it, has a finite gradient at x = 0)."""
     n = onp.sqrt((x * x).sum(axis=axis, keepdims=True))
     return x / onp.maximum(n, eps)
 
@@ -450,6 +520,11 @@ def _l2_normalize_vjp(ans, x, axis=-1, eps=NORMALIZE_EPS):
 
 
 defvjp(l2_normalize, _l2_normalize_vjp)
+
+
+def l2_normalize_reference(x, axis=-1, eps=NORMALIZE_EPS):
+    """`l2_normalize` as the formula x / max(sqrt(sum x^2), eps), differentiated by autograd."""
+    return x / anp.maximum(anp.sqrt(anp.sum(x * x, axis=axis, keepdims=True)), eps)
 
 
 # --------------------------------------------------------------------------- attention

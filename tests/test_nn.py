@@ -177,13 +177,11 @@ def test_torch_parity():
 
 
 @pytest.mark.parametrize("relu", [False, True])
-def test_linear_group_norm_grad_and_equivalence(relu):
+def test_linear_group_norm_grad(relu):
     r = _rng()
     x = np.abs(r.normal(size=(2, 7, 5))) + 0.2
     W = r.normal(size=(8, 5))
     gamma, beta = r.normal(size=8), r.normal(size=8)
-    ref = nn.group_norm(nn.linear(x, W), gamma, beta, groups=4, relu=relu)
-    np.testing.assert_allclose(nn.linear_group_norm(x, W, gamma, beta, groups=4, relu=relu), ref, atol=1e-12)
     if relu:
         u = nn.group_norm(nn.linear(x, W), gamma, beta, groups=4)
         beta = beta + np.where(np.abs(u) < 0.05, 0.1, 0).max(axis=(0, 1))
@@ -212,3 +210,62 @@ def test_interleaved_calls_keep_their_own_statistics():
         return anp.sum(G1 * a) + anp.sum(G2 * b) + anp.sum(G1 * c)
 
     check_grads(both, modes=["rev"], order=1)(x1, x2)
+
+
+# ------------------------------------------------------------------ fast forms == plain forms
+def _agreement_cases(r):
+    """name -> (fast, plain, args, differentiable argnums); every primitive and its reference."""
+    x = r.normal(size=(2, 6, 8)) + 0.3
+    xl = r.normal(size=(2, 2048, 8)) + 0.3  # long enough for the chunked position sums
+    W, W5 = r.normal(size=(8, 8)), r.normal(size=(12, 8))
+    g8, b8, g12, b12 = r.normal(size=8), r.normal(size=8), r.normal(size=12), r.normal(size=12)
+    pool = r.normal(size=(3, 5, 4))
+    pool[0, 3] = pool[0, 1] = pool[0].max(axis=0) + 1.0  # tied maxima: the first one gets it all
+    tiny = 1e-14 * x  # norms below the 1e-12 clamp: the map is x / eps there
+    gn = lambda relu: (lambda x, g, b: nn.group_norm(x, g, b, 4, relu=relu),  # noqa: E731
+                       lambda x, g, b: nn.group_norm_reference(x, g, b, 4, relu=relu))
+    lgn = lambda relu: (lambda x, W, g, b: nn.linear_group_norm(x, W, g, b, 4, relu=relu),  # noqa: E731
+                        lambda x, W, g, b: nn.linear_group_norm_reference(x, W, g, b, 4, relu=relu))
+    return {
+        "linear": (nn.linear, nn.linear_reference, (x, W5, b12), (0, 1, 2)),
+        "linear_no_bias": (nn.linear, nn.linear_reference, (x, W5), (0, 1)),
+        "group_norm": (*gn(False), (x, g8, b8), (0, 1, 2)),
+        "group_norm_relu": (*gn(True), (x, g8, b8), (0, 1, 2)),
+        "group_norm_long": (*gn(True), (xl, g8, b8), (0, 1, 2)),
+        "linear_group_norm": (*lgn(False), (x, W5, g12, b12), (0, 1, 2, 3)),
+        "linear_group_norm_relu": (*lgn(True), (x, W5, g12, b12), (0, 1, 2, 3)),
+        "linear_group_norm_long": (*lgn(True), (xl, W, g8, b8), (0, 1, 2, 3)),
+        "max_pool": (nn.max_pool, nn.max_pool_reference, (pool,), (0,)),
+        "layer_norm": (nn.layer_norm, nn.layer_norm_reference, (x, g8, b8), (0, 1, 2)),
+        "softmax_last": (nn.softmax, nn.softmax_reference, (x,), (0,)),
+        "softmax_axis1": (lambda x: nn.softmax(x, 1), lambda x: nn.softmax_reference(x, 1), (x,), (0,)),
+        "l2_normalize": (nn.l2_normalize, nn.l2_normalize_reference, (x,), (0,)),
+        "l2_normalize_below_eps": (nn.l2_normalize, nn.l2_normalize_reference, (tiny,), (0,)),
+    }
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("name", list(_agreement_cases(_rng())))
+def test_fast_form_equals_plain_form(name, dtype):
+    """Each primitive (hand-written VJP) equals its `*_reference` formula in value and gradient."""
+    r = _rng()
+    fast, plain, args, argnums = _agreement_cases(r)[name]
+    args = tuple(a.astype(dtype) for a in args)
+    # measured: <= 2.2e-15 (float64) and <= 8e-7 (float32) relative to the largest entry
+    tol = 1e-13 if dtype == np.float64 else 2e-6
+    y, y_ref = fast(*args), plain(*args)
+    assert y.dtype == y_ref.dtype == dtype
+    _assert_close(y, y_ref, tol)
+    G = r.normal(size=y.shape).astype(dtype)
+    g = grad(lambda *a: anp.sum(G * fast(*a)), argnums)(*args)
+    g_ref = grad(lambda *a: anp.sum(G * plain(*a)), argnums)(*args)
+    for a, b in zip(g, g_ref):
+        assert a.dtype == b.dtype == dtype
+        _assert_close(a, b, tol)
+
+
+def _assert_close(a, b, tol):
+    """max |a - b| within tol of the larger of max |b| and 1."""
+    scale = max(float(np.max(np.abs(b))), 1.0)
+    err = float(np.max(np.abs(np.asarray(a, np.float64) - b)))
+    assert err <= tol * scale, (err, scale)

@@ -24,7 +24,9 @@ grouped (B, M, S, 3 + C) tensor is never built; narrow inputs (level 0: xyz + xy
 with `ops.query_and_group` and go through the fused conv+GroupNorm (`nn.linear_group_norm`).
 The first conv of each FP layer runs before the three-point interpolation (which is linear).
 The last SA conv's ReLU is applied after the max over neighbours (ReLU is monotone, so values
-and gradients are the same).
+and gradients are the same). `_set_abstraction_reference` and `_feature_propagation_reference`
+compute the same two stages in the official order with the plain layers; tests/test_segnet.py
+asserts that each fast stage equals its reference in value and gradient.
 """
 
 from __future__ import annotations
@@ -283,6 +285,7 @@ def _set_abstraction(params, cfg, i, xyz, feats, npoint, inter):
     """One SA level (MSG): FPS centres, per branch kNN-in-radius grouping, shared MLP, max.
 
     xyz: (B, N, 3); feats: (B, N, C) -> new_xyz (B, M, 3), new_feats (B, M, sum of branch widths).
+    Equals `_set_abstraction_reference` (values and gradients, to rounding).
     """
     B = xyz.shape[0]
     fps_idx = ops.furthest_point_sample(getval(xyz), npoint)  # (B, M) int64
@@ -327,9 +330,31 @@ def _set_abstraction(params, cfg, i, xyz, feats, npoint, inter):
     return new_xyz, new_feats
 
 
+def _set_abstraction_reference(params, cfg, i, xyz, feats, npoint):
+    """`_set_abstraction` in the official order, with the plain `nn.*_reference` layers.
+
+    Per branch: gather the neighbourhood [x_j - c, f_j] (B, M, S, 3 + C), the shared MLP
+    (1x1 conv, GroupNorm, ReLU) on every neighbour, max over the S neighbours. Shapes as there.
+    """
+    B = anp.shape(xyz)[0]
+    new_xyz = ops.gather(xyz, ops.furthest_point_sample(getval(xyz), npoint))
+    outs = []
+    for j, widths in enumerate(cfg.sa_mlps[i]):
+        h = ops.query_and_group(cfg.sa_radii[i][j], cfg.sa_nsample[i][j], xyz, new_xyz, feats)
+        _, M, S, cin = anp.shape(h)
+        h = anp.reshape(h, (B, M * S, cin))
+        for k in range(len(widths)):
+            name = _sa_name(i, j, k)
+            h = nn.linear_group_norm_reference(h, _w2(params, f"{name}.conv.weight"), *_gn(params, name),
+                                               groups=cfg.gn_groups, relu=True)
+        outs.append(anp.max(anp.reshape(h, (B, M, S, widths[-1])), axis=2))
+    return new_xyz, anp.concatenate(outs, axis=2)
+
+
 def _feature_propagation(params, cfg, i, unknown, known, skip, coarse):
     """FP module i: interpolate `coarse` (B, M, C2) from `known` to `unknown` (B, N, 3), concat
-    [interpolated, skip (B, N, C1)], shared MLP -> (B, N, fp_mlps[i][-1])."""
+    [interpolated, skip (B, N, C1)], shared MLP -> (B, N, fp_mlps[i][-1]).
+    Equals `_feature_propagation_reference` (values and gradients, to rounding)."""
     c_int, _ = _fp_in_channels(cfg, i)
     w0 = _w2(params, f"{_fp_name(i, 0)}.conv.weight")
     # first conv before the (linear) interpolation: on M coarse points instead of N
@@ -343,6 +368,16 @@ def _feature_propagation(params, cfg, i, unknown, known, skip, coarse):
         else:
             w = _w2(params, f"{name}.conv.weight")
             h = nn.linear_group_norm(h, w, g, b, groups=cfg.gn_groups, relu=True)
+    return h
+
+
+def _feature_propagation_reference(params, cfg, i, unknown, known, skip, coarse):
+    """`_feature_propagation` in the official order: interpolate, concat, then every conv."""
+    h = anp.concatenate([ops.interpolate_features(unknown, known, coarse), skip], axis=2)
+    for k in range(len(cfg.fp_mlps[i])):
+        name = _fp_name(i, k)
+        h = nn.linear_group_norm_reference(h, _w2(params, f"{name}.conv.weight"), *_gn(params, name),
+                                           groups=cfg.gn_groups, relu=True)
     return h
 
 

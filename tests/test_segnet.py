@@ -248,3 +248,78 @@ def test_odd_sizes_and_coincident_points_finite():
         np.testing.assert_allclose(mask.sum(-1), 1, atol=1e-5)
         g = grad(lambda p, pc=pc: anp.sum(segnet.apply(p, pc, cfg)[..., 0]))(params)
         assert all(np.all(np.isfinite(v)) for v in g.values())
+
+
+# A TINY variant whose level-1 branch is wide (3 + 20 > _GROUPED_MAX_CIN input channels), so both
+# set-abstraction paths run, with a three-layer branch (a ReLU between convs) and radii small
+# enough that far neighbours are replaced by the nearest one (tied maxima over duplicates).
+STAGES = dataclasses.replace(TINY, sa_radii=((0.2, 1.2), (0.3,)), sa_mlps=(((4, 4, 8), (4, 12)), ((8, 8),)))
+
+
+def _sa(fn, i, npoint):
+    """new_feats of SA level i as a function of (params, xyz, feats)."""
+    extra = (None,) if fn is segnet._set_abstraction else ()  # the fast form's `inter` dict
+    return lambda p, xyz, f: fn(p, STAGES, i, xyz, f, npoint, *extra)[1]
+
+
+def _fp(fn, i, unknown, known):
+    """FP module i as a function of (params, skip, coarse)."""
+    return lambda p, skip, coarse: fn(p, STAGES, i, unknown, known, skip, coarse)
+
+
+def _stage_cases(rng, dtype):
+    """name -> (fast, plain, args after params) for each SA level and FP module of STAGES."""
+    from ogc_ref import ops
+
+    pc = _cloud(rng, 2, 32, dtype)
+    xyz1 = ops.gather(pc, ops.furthest_point_sample(pc, 16))
+    xyz2 = ops.gather(xyz1, ops.furthest_point_sample(xyz1, 8))
+    feats1 = rng.normal(size=(2, 16, STAGES.sa_in_channels(1))).astype(dtype)
+    c_int = [segnet._fp_in_channels(STAGES, i)[0] for i in range(2)]
+    coarse0, coarse1 = (rng.normal(size=(2, n, c)).astype(dtype) for n, c in zip((16, 8), c_int))
+    fast_sa, plain_sa = segnet._set_abstraction, segnet._set_abstraction_reference
+    fast_fp, plain_fp = segnet._feature_propagation, segnet._feature_propagation_reference
+    return {
+        "sa_level0_grouped": (_sa(fast_sa, 0, 16), _sa(plain_sa, 0, 16), (pc, pc)),
+        "sa_level1_conv_first": (_sa(fast_sa, 1, 8), _sa(plain_sa, 1, 8), (xyz1, feats1)),
+        "fp_module0": (_fp(fast_fp, 0, pc, xyz1), _fp(plain_fp, 0, pc, xyz1), (pc, coarse0)),
+        "fp_module1": (_fp(fast_fp, 1, xyz1, xyz2), _fp(plain_fp, 1, xyz1, xyz2), (feats1, coarse1)),
+    }
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("name", ["sa_level0_grouped", "sa_level1_conv_first", "fp_module0", "fp_module1"])
+def test_fast_stage_equals_plain_stage(name, dtype):
+    """The grouped + fused and the conv-before-grouping SA paths, and conv-before-interpolation
+    FP, equal the official-order stages built from the plain layers, in value and gradient."""
+    assert 3 + STAGES.sa_in_channels(0) <= segnet._GROUPED_MAX_CIN < 3 + STAGES.sa_in_channels(1)
+    rng = np.random.default_rng(4)
+    params = {k: v.astype(dtype) for k, v in segnet.init(rng, STAGES).items()}
+    fast, plain, args = _stage_cases(rng, dtype)[name]
+    y, y_ref = fast(params, *args), plain(params, *args)
+    G = rng.normal(size=y.shape).astype(dtype)
+    argnums = tuple(range(1 + len(args)))
+    g = grad(lambda *a: anp.sum(G * fast(*a)), argnums)(params, *args)
+    g_ref = grad(lambda *a: anp.sum(G * plain(*a)), argnums)(params, *args)
+    pairs = [(y, y_ref)] + [(g[0][k], g_ref[0][k]) for k in params] + list(zip(g[1:], g_ref[1:]))
+    # measured: <= 1.8e-15 (float64) and <= 3.3e-7 (float32) relative to the largest entry
+    tol = 1e-13 if dtype == np.float64 else 2e-6
+    for a, b in pairs:
+        assert a.dtype == b.dtype == dtype
+        err = float(np.max(np.abs(a.astype(np.float64) - b)))
+        assert err <= tol * max(float(np.max(np.abs(b))), 1.0), err
+
+
+def test_stage_cases_replace_far_neighbours():
+    """The SA inputs above (same rng draws) have neighbours beyond the radius, replaced by the nearest."""
+    from ogc_ref import ops
+
+    rng = np.random.default_rng(4)
+    segnet.init(rng, STAGES)
+    cases = _stage_cases(rng, np.float64)
+    for i, name, npoint in ((0, "sa_level0_grouped", 16), (1, "sa_level1_conv_first", 8)):
+        xyz = cases[name][2][0]
+        centres = ops.gather(xyz, ops.furthest_point_sample(xyz, npoint))
+        dist, _ = ops.knn(STAGES.sa_nsample[i][0], centres, xyz)
+        r = STAGES.sa_radii[i][0]
+        assert np.any(dist > r) and np.any(dist[..., 1:] <= r), name

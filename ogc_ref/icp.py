@@ -17,11 +17,12 @@ import numpy as onp
 from autograd.tracer import getval
 
 from ._validate import check_array, check_positive
-from .kabsch import rotation_from_covariance
+from .kabsch import kabsch_forward, rotation_from_covariance
 from .matching import match_mask_by_iou
 from .ops import gather, knn
 
-__all__ = ["interpolate_mask_by_flow", "weighted_kabsch_flow", "object_aware_icp", "fit_slot_motions"]
+__all__ = ["interpolate_mask_by_flow", "weighted_kabsch_flow", "object_aware_icp", "fit_slot_motions",
+           "fit_slot_motions_reference"]
 
 
 def interpolate_mask_by_flow(pc1, pc2, mask1, flow1, k: int = 1):
@@ -55,6 +56,7 @@ def fit_slot_motions(pc, target, mask):
     pc, target: (B, N, 3); mask: (B, N, K) weights of each point for each slot.
     Returns R (B, K, 3, 3), t (B, K, 3) float64 fitting target ~ R pc + t per slot, official
     ``fit_motion_svd_batch`` semantics (slots with zero total weight: R = I, t = 0).
+    All slots in one pass through the uncentred second moment; equals `fit_slot_motions_reference`.
     """
     p = onp.asarray(pc, onp.float64)
     q = onp.asarray(target, onp.float64)
@@ -76,13 +78,31 @@ def fit_slot_motions(pc, target, mask):
     return R, t
 
 
+def fit_slot_motions_reference(pc, target, mask):
+    """`fit_slot_motions` as one centred weighted Kabsch fit per slot (`kabsch_forward`)."""
+    p, q, m = (onp.asarray(a, onp.float64) for a in (pc, target, mask))
+    fits = [kabsch_forward(p, q, m[..., k])[:2] for k in range(m.shape[2])]
+    return onp.stack([R for R, _ in fits], axis=1), onp.stack([t for _, t in fits], axis=1)
+
+
 def _blend_motions(pc, mask, R, t):
-    """sum_k mask[n, k] (R_k p_n + t_k) - p_n  (B, N, 3) float64."""
+    """sum_k mask[n, k] (R_k p_n + t_k) - p_n  (B, N, 3) float64.
+
+    Blends the matrices per point first (one 3x3 per point, not K moved copies of the cloud);
+    equals `_blend_motions_reference`.
+    """
     p = onp.asarray(pc, onp.float64)
     m = onp.asarray(mask, onp.float64)
     B, K = t.shape[:2]
     Rn = (m @ R.reshape(B, K, 9)).reshape(B, -1, 3, 3)  # mask-blended matrix per point
     return (Rn @ p[..., None])[..., 0] + m @ t - p
+
+
+def _blend_motions_reference(pc, mask, R, t):
+    """`_blend_motions` as the formula: every slot's motion applied to the cloud, mask-weighted."""
+    p, m = onp.asarray(pc, onp.float64), onp.asarray(mask, onp.float64)
+    moved = onp.einsum("bkij,bnj->bnki", R, p) + t[:, None, :, :]  # (B, N, K, 3)
+    return (m[..., None] * moved).sum(axis=2) - p
 
 
 def _check_pc_flow_mask(pc, flow, mask, dims):
@@ -112,7 +132,7 @@ def _soft_correspondence_flow(x, y_aug_t, C, inv_tau, buf):
     1e-10, applied to pc2 - without ever normalising the N x M matrix: with
     E = exp(-(D - D_min) / tau) (the softmax numerator) and Z its row sum,
     corr @ pc2 = (E C) @ pc2 / max(sum(E C), 1e-10 Z). Returns (N, 3) = corr @ pc2.
-    buf: (N, M) scratch array of the compute dtype.
+    buf: (N, M) scratch array of the compute dtype. Equals `_soft_correspondence_flow_reference`.
     """
     dt = buf.dtype
     y = y_aug_t[:3].T
@@ -153,6 +173,21 @@ def _soft_correspondence_flow(x, y_aug_t, C, inv_tau, buf):
         Z = onp.exp(d.min(1, keepdims=True) - d).sum(1)
         den[small] = onp.maximum(s[small], dt.type(1e-10) * Z)
     return num[:, :3] / den[:, None]
+
+
+def _soft_correspondence_flow_reference(x, y, C, temperature):
+    """`_soft_correspondence_flow` as the official formula, with the full N x M matrices.
+
+    x: (N, 3) warped frame-1 points, y: (M, 3) pc2, C: (N, M) consistency -> corr @ y (N, 3),
+    corr = softmax(-cdist(x, y) / tau) * C with rows divided by max(row sum, 1e-10).
+    """
+    dist = onp.sqrt(((x[:, None, :] - y[None, :, :]) ** 2).sum(-1))  # cdist (N, M)
+    logits = -dist / x.dtype.type(temperature)
+    soft = onp.exp(logits - logits.max(axis=1, keepdims=True))
+    soft /= soft.sum(axis=1, keepdims=True)  # softmax over the points of pc2
+    corr = soft * C
+    corr /= onp.maximum(corr.sum(axis=1, keepdims=True), x.dtype.type(1e-10))
+    return corr @ y
 
 
 def object_aware_icp(pc1, pc2, flow, mask1, mask2, n_iter: int = 10, temperature: float = 0.01,

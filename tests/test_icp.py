@@ -173,3 +173,46 @@ def test_bad_inputs(rng):
         interpolate_mask_by_flow(pc, pc, m, pc, k=0)
     with pytest.raises(ValueError, match="mask must be"):
         weighted_kabsch_flow(pc, pc, np.zeros((1, 9, 2), np.float32))
+
+
+# ------------------------------------------------------------------ fast forms == plain forms
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("tau", [0.01, 0.05])
+def test_soft_correspondence_flow_equals_formula(rng, dtype, tau):
+    """The augmented-matmul kernel (no normalised N x M matrix) equals softmax(-cdist / tau) * C,
+    renormalised with the 1e-10 clamp, @ pc2; rows 0-2 have C = 0, rows 3-5 hit the clamp."""
+    from ogc_ref import icp
+
+    N, M = 70, 60
+    x = rng.uniform(-0.5, 0.5, size=(N, 3))
+    y = x[:M] + 0.02 * rng.normal(size=(M, 3))
+    x[-4:] += 3.0  # far from every point of pc2: exp(-D / tau) underflows off the nearest one
+    C = rng.uniform(size=(N, M))
+    C[:3] = 0.0
+    C[3:6] *= 1e-12
+    x, y, C = (a.astype(dtype) for a in (x, y, C))
+    y_aug_t = np.ones((4, M), dtype)
+    y_aug_t[:3] = y.T
+    fast = icp._soft_correspondence_flow(x, y_aug_t, C, 1.0 / tau, np.empty((N, M), dtype))
+    plain = icp._soft_correspondence_flow_reference(x, y, C, tau)
+    assert fast.dtype == plain.dtype == dtype
+    np.testing.assert_array_equal(fast[:3], 0.0)
+    assert np.abs(fast[3:6]).min() > 1e-4  # the clamp rows still move
+    # measured: 2e-15 (float64), 7.5e-7 (float32, the |x|^2 + |y|^2 - 2 x.y rounding)
+    np.testing.assert_allclose(fast, plain, rtol=0, atol=1e-13 if dtype == np.float64 else 5e-6)
+
+
+def test_slot_motions_and_blend_equal_per_slot_formulas(rng):
+    """One-pass per-slot Kabsch and the matrix blend equal a Kabsch fit per slot and the
+    mask-weighted sum of the moved clouds; empty slots (all weights 0) give R = I, t = 0."""
+    from ogc_ref import icp
+
+    pc1, _, gt, mask1, _, _ = _two_part_pair(rng, n=128)
+    noisy = pc1 + gt + 0.01 * rng.normal(size=gt.shape)
+    for mask in (mask1, (mask1 > 0.5).astype(np.float32)):  # soft, and hard with two empty slots
+        R, t = icp.fit_slot_motions(pc1, noisy, mask)
+        R_ref, t_ref = icp.fit_slot_motions_reference(pc1, noisy, mask)
+        np.testing.assert_allclose(R, R_ref, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(t, t_ref, rtol=0, atol=1e-12)
+        blend, blend_ref = icp._blend_motions(pc1, mask, R, t), icp._blend_motions_reference(pc1, mask, R, t)
+        np.testing.assert_allclose(blend, blend_ref, rtol=0, atol=1e-14)

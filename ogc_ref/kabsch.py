@@ -32,10 +32,12 @@ from __future__ import annotations
 import autograd.numpy as np
 import numpy as onp
 from autograd.extend import defvjp_argnums, primitive
+from autograd.tracer import getval
 
 from ._validate import check_array
 
-__all__ = ["weighted_kabsch", "apply_transform", "kabsch_forward", "rotation_from_covariance"]
+__all__ = ["weighted_kabsch", "weighted_kabsch_reference", "apply_transform", "kabsch_forward",
+           "rotation_from_covariance"]
 
 # Relative threshold on lambda_i + lambda_j (in units of s1) below which the rotation about the
 # corresponding axis is treated as undetermined (zero derivative instead of a division by ~0).
@@ -185,7 +187,8 @@ def weighted_kabsch(pc1, pc2, weights=None):
     ``mask=None`` branch). Returns R (B, 3, 3), t (B, 3) in the input dtype (computed in
     float64). Differentiable wrt pc1, pc2 and weights (analytic VJP, finite for repeated
     singular values). Rows whose weights sum to 0 give R = I, t = 0 and a zero gradient
-    (the official code gives NaN gradients there).
+    (the official code gives NaN gradients there). Equals `weighted_kabsch_reference` where
+    that is defined (distinct singular values, non-zero weights).
     """
     dims: dict = {}
     check_array("pc1", pc1, ("B", "N", 3), dims)
@@ -196,6 +199,28 @@ def weighted_kabsch(pc1, pc2, weights=None):
         check_array("weights", weights, ("B", "N"), dims)
         out = _kabsch_p(pc1, pc2, weights)
     return np.reshape(out[:, :9], (-1, 3, 3)), out[:, 9:]
+
+
+def weighted_kabsch_reference(pc1, pc2, weights=None):
+    """`weighted_kabsch` as the formulas of the module docstring, differentiated by autograd.
+
+    Shapes as `weighted_kabsch`; computed in the input dtype. autograd's SVD VJP divides by
+    s_i^2 - s_j^2, so the gradient is only finite for distinct singular values (the fast
+    polar-factor VJP has no such limit), and weights summing to 0 give NaN, as officially.
+    """
+    if weights is None:  # the official mask=None branch: plain means
+        weights = onp.ones(np.shape(pc1)[:2], dtype=getval(pc1).dtype)
+    w = np.sum(weights, axis=1)[:, None]
+    mu1 = np.sum(weights[..., None] * pc1, axis=1) / w
+    mu2 = np.sum(weights[..., None] * pc2, axis=1) / w
+    x1c, x2c = pc1 - mu1[:, None, :], pc2 - mu2[:, None, :]
+    S = np.matmul(np.swapaxes(x1c, 1, 2), weights[..., None] * x2c)  # X1c^T diag(m) X2c
+    U, _, Vt = np.linalg.svd(S, full_matrices=False)
+    V = np.swapaxes(Vt, 1, 2)
+    d = onp.sign(onp.linalg.det(getval(V) @ onp.swapaxes(getval(U), 1, 2)))  # piecewise constant
+    D = onp.stack([onp.ones_like(d), onp.ones_like(d), d], axis=1)[:, None, :]  # diag(1, 1, d)
+    R = np.matmul(V * D, np.swapaxes(U, 1, 2))
+    return R, mu2 - np.matmul(R, mu1[..., None])[..., 0]
 
 
 def apply_transform(R, t, pc):

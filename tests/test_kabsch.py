@@ -7,7 +7,7 @@ import pytest
 from autograd.test_util import check_grads
 from scipy.spatial.transform import Rotation
 
-from ogc_ref.kabsch import apply_transform, weighted_kabsch
+from ogc_ref.kabsch import apply_transform, weighted_kabsch, weighted_kabsch_reference
 
 from .conftest import load_official
 
@@ -16,13 +16,13 @@ def _rot(rng, B):
     return Rotation.random(B, random_state=int(rng.integers(1 << 31))).as_matrix()
 
 
-def _grads(pc1, pc2, w, seed=1):
+def _grads(pc1, pc2, w, seed=1, fit=weighted_kabsch):
     r = np.random.default_rng(seed)
     W1 = r.normal(size=(pc1.shape[0], 3, 3))
     W2 = r.normal(size=(pc1.shape[0], 3))
 
     def f(a, b, c):
-        R, t = weighted_kabsch(a, b, c)
+        R, t = fit(a, b, c)
         return anp.sum(W1 * R) + anp.sum(W2 * t)
 
     if w is None:
@@ -210,6 +210,21 @@ def test_coincident_points_and_rank_one(rng):
     R, t = weighted_kabsch(line, line + 1.0, w)
     np.testing.assert_allclose(np.einsum("bij,bnj->bni", R, line) + t[:, None], line + 1.0, atol=1e-10)
     assert all(np.all(np.isfinite(a)) for a in _grads(line, line + 1.0, w))
+
+
+@pytest.mark.parametrize("case", ["weighted", "uniform", "reflection"])
+def test_fast_vjp_equals_autograd_through_the_svd(rng, case):
+    """The polar-factor VJP equals autograd's derivative of the plain SVD formulas
+    (`weighted_kabsch_reference`) where both are defined: distinct singular values."""
+    B, N = 3, 15
+    pc1 = rng.normal(size=(B, N, 3)) * np.array([3.0, 2.0, 1.0])
+    R0 = _rot(rng, B) @ (np.diag([1.0, 1.0, -1.0]) if case == "reflection" else np.eye(3))
+    pc2 = np.einsum("bij,bnj->bni", R0, pc1) + 0.3 * rng.normal(size=(B, N, 3))
+    w = None if case == "uniform" else rng.uniform(0.1, 1, size=(B, N))
+    for fast, plain in zip(weighted_kabsch(pc1, pc2, w), weighted_kabsch_reference(pc1, pc2, w)):
+        np.testing.assert_allclose(fast, plain, rtol=0, atol=1e-12)
+    for fast, plain in zip(_grads(pc1, pc2, w), _grads(pc1, pc2, w, fit=weighted_kabsch_reference)):
+        np.testing.assert_allclose(fast, plain, rtol=0, atol=1e-13)  # measured <= 6e-16
 
 
 def test_float32_grads_follow_dtype(rng):

@@ -13,9 +13,11 @@ so that ties and threshold decisions land exactly where the kernels put them.
 Search ops (`furthest_point_sample`, `knn`, `three_nn`, `ball_query`, `knn_within_radius`)
 return plain arrays: like the official ``backward`` methods, no gradient flows through them.
 `gather` and `three_interpolate` are autograd primitives whose VJPs scatter-add (repeated
-indices accumulate) through a sparse matrix, never ``np.add.at``. `query_and_group`,
-`group_all` and `interpolate_features` are compositions of those and differentiate through
-autograd.
+indices accumulate) through a sparse matrix, never ``np.add.at``; `gather_reference` and
+`three_interpolate_reference` are the same functions as plain autograd indexing (tests assert
+they agree). `query_and_group`, `group_all` and `interpolate_features` are compositions of those
+and differentiate through autograd. The search ops' plain forms, literal per-query
+transcriptions of the kernels, are the references of tests/test_ops.py.
 
 Paper: Appendix A.1 (the PointNet++ backbone: SA layers with FPS + grouping, FP layers with
 three-NN interpolation) and the smoothness loss of eq. 2 (kNN and ball-query neighbourhoods).
@@ -41,7 +43,9 @@ __all__ = [
     "ball_query",
     "knn_within_radius",
     "gather",
+    "gather_reference",
     "three_interpolate",
+    "three_interpolate_reference",
     "interpolate_features",
     "query_and_group",
     "group_all",
@@ -548,19 +552,10 @@ def _weighted_scatter(g, flat3, w3, n_rows: int):
     return onp.asarray(_scatter_matrix(flat3, w3, n_rows, g.dtype) @ g, dtype=g.dtype)
 
 
-defvjp(
-    _weighted_rows,
-    lambda ans, table, flat3, w3: lambda g: _weighted_scatter(g, flat3, w3, table.shape[0]),
-    None,
-    None,
-)
-defvjp(
-    _weighted_scatter,
-    lambda ans, g, flat3, w3, n_rows: lambda gg: _weighted_rows(gg, flat3, w3),
-    None,
-    None,
-    None,
-)
+defvjp(_weighted_rows,
+       lambda ans, table, flat3, w3: lambda g: _weighted_scatter(g, flat3, w3, table.shape[0]), None, None)
+defvjp(_weighted_scatter,
+       lambda ans, g, flat3, w3, n_rows: lambda gg: _weighted_rows(gg, flat3, w3), None, None, None)
 
 
 def _flat_index(idx, n: int):
@@ -585,7 +580,8 @@ def gather(features, idx):
     Returns (B, *S, C) in the dtype of features.
 
     Autograd primitive, differentiable wrt `features`: the VJP scatter-adds the output gradient
-    into the source rows (repeated indices accumulate) through a sparse matrix.
+    into the source rows (repeated indices accumulate) through a sparse matrix. Equals
+    `gather_reference` (values and gradients).
     """
     dims: dict = {}
     check_array("features", features, ("B", "N", "C"), dims)
@@ -599,6 +595,12 @@ def gather(features, idx):
     return np.reshape(rows, raw.shape + (c,))
 
 
+def gather_reference(features, idx):
+    """`gather` as autograd's fancy indexing features[b, idx[b]] (its VJP is an np.add.at)."""
+    b = onp.arange(np.shape(features)[0]).reshape((-1,) + (1,) * (onp.ndim(idx) - 1))
+    return features[b, idx]
+
+
 def three_interpolate(features, idx, weight):
     """Weighted three-point interpolation (official ``three_interpolate``, channels-last).
 
@@ -607,7 +609,7 @@ def three_interpolate(features, idx, weight):
 
     Autograd primitive, differentiable wrt `features` only (VJP: scatter-add of w_j * grad);
     as in the official kernel the weights get no gradient (they come from three_nn distances,
-    which have none).
+    which have none). Equals `three_interpolate_reference`.
     """
     dims: dict = {}
     check_array("features", features, ("B", "M", "C"), dims)
@@ -620,6 +622,12 @@ def three_interpolate(features, idx, weight):
     w3 = onp.asarray(getval(weight)).reshape(b * n, 3)
     rows = _weighted_rows(np.reshape(features, (b * m, c)), flat3, w3)
     return np.reshape(rows, (b, n, c))
+
+
+def three_interpolate_reference(features, idx, weight):
+    """`three_interpolate` as the formula (w0 f[i0] + w1 f[i1]) + w2 f[i2] with `gather_reference`."""
+    f = gather_reference(features, idx)  # (B, N, 3, C)
+    return (weight[..., 0:1] * f[:, :, 0] + weight[..., 1:2] * f[:, :, 1]) + weight[..., 2:3] * f[:, :, 2]
 
 
 def interpolate_features(unknown, known, known_feats):

@@ -265,6 +265,35 @@ def test_gather_values_and_accumulating_vjp():
     assert g.dtype == F32
 
 
+def _plain_indexing_cases(rng, dtype):
+    """name -> (fast, plain, output shape) of the gather primitives on a (2, 10, 4) table."""
+    idx = rng.integers(0, 10, (2, 6, 5))  # repeated indices: the gradients accumulate
+    idx2 = idx[:, 0]
+    idx3 = rng.integers(0, 10, (2, 9, 3))
+    w = rng.random((2, 9, 3)).astype(dtype)
+    return {
+        "gather_3d": (lambda x: ops.gather(x, idx), lambda x: ops.gather_reference(x, idx), (2, 6, 5, 4)),
+        "gather_2d": (lambda x: ops.gather(x, idx2), lambda x: ops.gather_reference(x, idx2), (2, 5, 4)),
+        "three_interpolate": (lambda x: ops.three_interpolate(x, idx3, w),
+                              lambda x: ops.three_interpolate_reference(x, idx3, w), (2, 9, 4)),
+    }
+
+
+@pytest.mark.parametrize("dtype", [F32, np.float64])
+@pytest.mark.parametrize("name", ["gather_3d", "gather_2d", "three_interpolate"])
+def test_gather_primitives_equal_plain_indexing(name, dtype):
+    """The sparse-matrix VJPs equal autograd's derivative of plain indexing (np.add.at)."""
+    rng = np.random.default_rng(13)
+    f = rng.standard_normal((2, 10, 4)).astype(dtype)
+    fast, plain, shape = _plain_indexing_cases(rng, dtype)[name]
+    np.testing.assert_array_equal(fast(f), plain(f))
+    G = rng.standard_normal(shape).astype(dtype)
+    g = grad(lambda x: anp.sum(G * fast(x)))(f)
+    g_ref = grad(lambda x: anp.sum(G * plain(x)))(f)
+    assert g.dtype == g_ref.dtype == dtype
+    np.testing.assert_allclose(g, g_ref, rtol=0, atol=1e-14 if dtype == np.float64 else 1e-6)
+
+
 @pytest.mark.parametrize("shape", [(2, 7), (2, 5, 3)])
 def test_gather_check_grads(shape):
     rng = np.random.default_rng(9)
@@ -279,10 +308,7 @@ def test_three_interpolate_formula_and_grads():
     idx = rng.integers(0, 15, (2, 9, 3))
     w = rng.random((2, 9, 3))
     out = ops.three_interpolate(f, idx, w)
-    bi = np.arange(2)[:, None]
-    fj = [f[bi, idx[..., j]] for j in range(3)]
-    ref = (w[..., 0:1] * fj[0] + w[..., 1:2] * fj[1]) + w[..., 2:3] * fj[2]
-    np.testing.assert_allclose(out, ref, rtol=1e-12)
+    np.testing.assert_allclose(out, ops.three_interpolate_reference(f, idx, w), rtol=1e-12)
     check_grads(lambda x: ops.three_interpolate(x, idx, w), modes=["rev"])(f)
     out32 = ops.three_interpolate(f.astype(F32), idx, w.astype(F32))
     assert out32.dtype == F32

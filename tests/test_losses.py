@@ -105,6 +105,40 @@ def test_nuclear_norm_repeated_singular_values_finite():
     np.testing.assert_allclose(autograd.grad(lambda m: anp.sum(_prims.nuclear_norm(m)))(x)[0, :3], np.eye(3))
 
 
+def _prim_cases(rng):
+    """name -> (fast, plain, args, argnums): each primitive of _prims and its `*_reference`."""
+    x = rng.normal(size=(3, 5, 4))
+    x2, nbr = rng.normal(size=(2, 6, 3)), rng.normal(size=(2, 6, 4, 3))
+    pred, target = rng.uniform(0.05, 0.95, size=(4, 5)), rng.uniform(size=(4, 5))
+    cases = {}
+    for p in (1, 2, 3):
+        cases[f"pnorm_{p}"] = (lambda a, p=p: _prims.pnorm(a, p), lambda a, p=p: _prims.pnorm_reference(a, p),
+                               (x,), (0,))
+    for p in (1, 2):
+        cases[f"neighbour_diff_norm_{p}"] = (lambda a, b, p=p: _prims.neighbour_diff_norm(a, b, p),
+                                             lambda a, b, p=p: _prims.neighbour_diff_norm_reference(a, b, p),
+                                             (x2, nbr), (0, 1))
+    cases["bce"] = (_prims.bce, _prims.bce_reference, (pred, target), (0,))
+    cases["nuclear_norm"] = (_prims.nuclear_norm, _prims.nuclear_norm_reference, (x,), (0,))
+    return cases
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+@pytest.mark.parametrize("name", list(_prim_cases(np.random.default_rng(0))))
+def test_prims_equal_plain_forms(rng, name, dtype):
+    """Each hand-written VJP equals autograd's derivative of the plain formula."""
+    fast, plain, args, argnums = _prim_cases(rng)[name]
+    args = tuple(a.astype(dtype) for a in args)
+    y, y_ref = fast(*args), plain(*args)
+    G = rng.normal(size=np.shape(y)).astype(dtype)
+    g = autograd.grad(lambda *a: anp.sum(G * fast(*a)), argnums)(*args)
+    g_ref = autograd.grad(lambda *a: anp.sum(G * plain(*a)), argnums)(*args)
+    tol = 1e-12 if dtype == np.float64 else 2e-6
+    for a, b in [(y, y_ref), *zip(g, g_ref)]:
+        assert a.dtype == b.dtype == dtype
+        np.testing.assert_allclose(a, b, rtol=tol, atol=tol)
+
+
 # ---------------------------------------------------------------------------------------------
 # gradient checks of every loss (float64)
 # ---------------------------------------------------------------------------------------------

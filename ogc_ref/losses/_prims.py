@@ -12,7 +12,9 @@
   the thin SVD (the gradient of Σσ needs no 1/(σi² − σj²) terms, so repeated singular values
   are harmless).
 
-All work in the input dtype (float32 by default), like the official float32 code.
+All work in the input dtype (float32 by default), like the official float32 code. Beside each
+primitive is `<name>_reference`, its formula in autograd.numpy (autograd derives the gradient);
+tests/test_losses.py asserts that each pair agrees in value and gradient.
 """
 
 from __future__ import annotations
@@ -32,7 +34,10 @@ def _sum_axis(x, axis):
 
 @primitive
 def pnorm(x, p):
-    """p-norm over the last axis.  x: (..., C) -> (...,).  p: 1, 2 or any float >= 1."""
+    """p-norm over the last axis.  x: (..., C) -> (...,).  p: 1, 2 or any float >= 1.
+
+    Equals `pnorm_reference` (values and, away from x = 0, gradients).
+    """
     if p == 1:
         return _sum_axis(onp.abs(x), -1)
     if p == 2:
@@ -64,13 +69,18 @@ def _pnorm_vjp(ans, x, p):
 defvjp(pnorm, _pnorm_vjp, None)
 
 
+def pnorm_reference(x, p):
+    """`pnorm` as the formula (sum |x|^p)^(1/p); autograd's gradient is NaN at x = 0 for p > 1."""
+    return anp.sum(anp.abs(x) ** p, axis=-1) ** (1.0 / p)
+
+
 @primitive
 def neighbour_diff_norm(x, nbr, p):
     """||x[b, n] - nbr[b, n, h]||_p over the last axis.  x: (B, N, C), nbr: (B, N, H, C) -> (B, N, H).
 
     Fused `pnorm(x[:, :, None] - nbr, p)` with one joint VJP (the centre gets the sum over H of
     the per-neighbour gradient, the neighbours its negative), avoiding autograd's broadcast and
-    negation passes over the (B, N, H, C) array.
+    negation passes over the (B, N, H, C) array. Equals `neighbour_diff_norm_reference`.
     """
     return pnorm(x[:, :, None, :] - nbr, p)
 
@@ -98,9 +108,17 @@ def _neighbour_diff_norm_vjp(argnums, ans, args, kwargs):
 defvjp_argnums(neighbour_diff_norm, _neighbour_diff_norm_vjp)
 
 
+def neighbour_diff_norm_reference(x, nbr, p):
+    """`neighbour_diff_norm` as its definition, `pnorm_reference` of the broadcast difference."""
+    return pnorm_reference(x[:, :, None, :] - nbr, p)
+
+
 @primitive
 def bce(pred, target):
-    """Elementwise binary cross-entropy, torch semantics.  pred, target: same shape, pred in [0, 1]."""
+    """Elementwise binary cross-entropy, torch semantics.  pred, target: same shape, pred in [0, 1].
+
+    Equals `bce_reference` wherever neither clamp is active.
+    """
     one = onp.ones((), pred.dtype)
     log_p = onp.maximum(_log(pred), BCE_LOG_CLAMP)
     log_q = onp.maximum(_log(one - pred), BCE_LOG_CLAMP)
@@ -122,9 +140,16 @@ def _bce_vjp(ans, pred, target):
 defvjp(bce, _bce_vjp, None)
 
 
+def bce_reference(pred, target):
+    """`bce` as the formula -(t log x + (1 - t) log(1 - x)) with the -100 clamps, autograd's gradient."""
+    log_p = anp.maximum(anp.log(pred), BCE_LOG_CLAMP)
+    log_q = anp.maximum(anp.log(1.0 - pred), BCE_LOG_CLAMP)
+    return -(target * log_p + (1.0 - target) * log_q)
+
+
 @primitive
 def nuclear_norm(x):
-    """Nuclear norm of each matrix of a batch.  x: (B, N, K) -> (B,)."""
+    """Nuclear norm of each matrix of a batch.  x: (B, N, K) -> (B,).  Equals `nuclear_norm_reference`."""
     return onp.linalg.svd(x, compute_uv=False).sum(-1).astype(x.dtype, copy=False)
 
 
@@ -135,6 +160,11 @@ def _nuclear_norm_vjp(ans, x):
 
 
 defvjp(nuclear_norm, _nuclear_norm_vjp)
+
+
+def nuclear_norm_reference(x):
+    """`nuclear_norm` as the sum of the singular values, through autograd's SVD derivative."""
+    return anp.sum(anp.linalg.svd(x, compute_uv=False), axis=-1)
 
 
 def check_norm(name: str, p):

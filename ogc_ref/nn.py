@@ -14,8 +14,8 @@ backward in a handful of passes and keeps one saved array.
 Fast and plain forms: beside each primitive is `<name>_reference`, the same function written as
 its formula in autograd.numpy (autograd derives its gradient). The references are slow and
 used by no model code; tests/test_nn.py asserts that each pair agrees in value and gradient
-(float64 to ~1e-12, float32 to rounding), so a reader can take the short form as the meaning
-of the long one. `relu` is its own formula and has none.
+(float64 within 1e-13, float32 within 2e-6 of the largest entry), so a reader can take the
+short form as the meaning of the long one. `relu` is its own formula and has none.
 
 Semantics follow torch: GroupNorm / LayerNorm use the biased variance and eps = 1e-5 inside
 the square root; `l2_normalize` is `F.normalize` (x / max(|x|, 1e-12)); max-pool sends the

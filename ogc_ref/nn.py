@@ -11,6 +11,12 @@ per op; on a SAPIEN set-abstraction branch (B=8, 256 centres x 64 neighbours) th
 network ~15x slower than torch. The fused GroupNorm(+ReLU) below does its statistics and its
 backward in a handful of passes and keeps one saved array.
 
+Fast and plain forms: beside each primitive is `<name>_reference`, the same function written as
+its formula in autograd.numpy (autograd derives its gradient). The references are slow and
+used by no model code; tests/test_nn.py asserts that each pair agrees in value and gradient
+(float64 within 1e-13, float32 within 2e-6 of the largest entry), so a reader can take the
+short form as the meaning of the long one. `relu` is its own formula and has none.
+
 Semantics follow torch: GroupNorm / LayerNorm use the biased variance and eps = 1e-5 inside
 the square root; `l2_normalize` is `F.normalize` (x / max(|x|, 1e-12)); max-pool sends the
 gradient to the first maximal neighbour (torch's CPU max_pool2d keeps the first maximum).
@@ -38,6 +44,13 @@ __all__ = [
     "softmax",
     "l2_normalize",
     "multi_head_attention",
+    "linear_reference",
+    "group_norm_reference",
+    "linear_group_norm_reference",
+    "max_pool_reference",
+    "layer_norm_reference",
+    "softmax_reference",
+    "l2_normalize_reference",
 ]
 
 GN_EPS = 1e-5  # torch.nn.GroupNorm default
@@ -88,6 +101,7 @@ def linear(x, W, b=None):
 
     x: (..., Cin); W: (Cout, Cin) (torch layout); b: (Cout,) or None -> (..., Cout).
     Done as one 2-D matmul over the flattened leading axes so BLAS sees a contiguous block.
+    Equals `linear_reference` (values and gradients).
     """
     x2 = x.reshape(-1, x.shape[-1])
     y = x2 @ W.T
@@ -116,6 +130,12 @@ def _linear_vjp(argnums, ans, args, kwargs):
 
 
 defvjp_argnums(linear, _linear_vjp)
+
+
+def linear_reference(x, W, b=None):
+    """`linear` as the formula x W^T + b, differentiated by autograd. Shapes as `linear`."""
+    y = anp.matmul(x, anp.transpose(W))
+    return y if b is None else y + b
 
 
 # --------------------------------------------------------------------------- accurate sums over P
@@ -154,15 +174,14 @@ def _psq(a, b=None):
 
 
 # --------------------------------------------------------------------------- GroupNorm (+ReLU)
-# The forward's centred input `d` and per-channel 1/std are needed by the backward. Recomputing
-# them would cost four extra passes, so the raw forward leaves them here and the VJP maker,
-# which autograd calls right after the forward inside the same primitive call, takes them
-# (checking the id of the output it belongs to; otherwise it recomputes). Untraced calls overwrite
-# the slot, so it holds at most one array.
-_GN_SAVED: list = [None]
+# The backward needs the forward's centred input `d` and per-channel 1/std. Recomputing them
+# there would cost four more passes, so the public function computes them once and hands them
+# to the primitive as constant arguments; the primitive's VJP is the derivative of the whole
+# GroupNorm wrt x (statistics included) and reads them from its arguments.
 
 
 def _gn_stats(x, groups, eps):
+    """Raw x (B, P, C) -> d = x - group mean (B, P, C) and 1/std per channel (B, C), dtype of x."""
     B, P, C = x.shape
     cg = C // groups
     n = P * cg
@@ -170,41 +189,39 @@ def _gn_stats(x, groups, eps):
     d = x - onp.repeat(mu, cg, axis=1).astype(x.dtype)[:, None, :]
     var = _psq(d).reshape(B, groups, cg).sum(axis=2) / n
     rstd = 1.0 / onp.sqrt(var + eps)  # (B, G)
-    return d, rstd.astype(x.dtype)
+    return d, onp.repeat(rstd.astype(x.dtype), cg, axis=1)
 
 
-@primitive
+def _check_groups(name, C, groups):
+    if C % groups:
+        raise ValueError(f"{name}: {C} channels are not divisible by {groups} groups")
+
+
 def group_norm(x, gamma, beta, groups=4, eps=GN_EPS, relu=False):
     """torch.nn.GroupNorm(groups, C) on channels-last data, optionally followed by ReLU.
 
     x: (B, P, C), statistics per sample b and channel group over all P positions;
     gamma, beta: (C,). Channel c is in group c // (C / groups), as in torch.
-    Returns (B, P, C) with the dtype of x.
+    Returns (B, P, C) with the dtype of x. Equals `group_norm_reference` (values and
+    gradients, to rounding).
     """
-    B, P, C = x.shape
-    if C % groups:
-        raise ValueError(f"group_norm: {C} channels are not divisible by {groups} groups")
-    d, rstd = _gn_stats(x, groups, eps)
-    rstd_c = onp.repeat(rstd, C // groups, axis=1)  # (B, C)
+    _check_groups("group_norm", anp.shape(x)[2], groups)
+    d, rstd_c = _gn_stats(getval(x), groups, eps)
+    return _group_norm_p(x, gamma, beta, d, rstd_c, groups, relu)
+
+
+@primitive
+def _group_norm_p(x, gamma, beta, d, rstd_c, groups, relu):
+    """GroupNorm(+ReLU) of x from its statistics d = x - mean (B, P, C), rstd_c (B, C)."""
     y = onp.multiply(d, (gamma * rstd_c)[:, None, :])
     y += beta
     if relu:
         onp.maximum(y, 0, out=y)
-    _GN_SAVED[0] = (id(y), d, rstd_c)
     return y
 
 
 def _group_norm_vjp(argnums, ans, args, kwargs):
-    x, gamma = args[0], args[1]
-    groups = kwargs.get("groups", args[3] if len(args) > 3 else 4)
-    eps = kwargs.get("eps", args[4] if len(args) > 4 else GN_EPS)
-    do_relu = kwargs.get("relu", args[5] if len(args) > 5 else False)
-    saved, _GN_SAVED[0] = _GN_SAVED[0], None
-    if saved is not None and saved[0] == id(ans):
-        d, rstd_c = saved[1], saved[2]
-    else:  # not produced by the call just made (should not happen): recompute
-        d, rstd = _gn_stats(x, groups, eps)
-        rstd_c = onp.repeat(rstd, x.shape[2] // groups, axis=1)
+    x, gamma, _, d, rstd_c, groups, do_relu = args
     B, P, C = x.shape
     cg = C // groups
     n = P * cg
@@ -232,13 +249,28 @@ def _group_norm_vjp(argnums, ans, args, kwargs):
             elif a == 2:
                 out.append(s_g.sum(axis=0))
             else:
-                raise NotImplementedError("group_norm has no gradient wrt groups/eps/relu")
+                raise NotImplementedError("group_norm has no gradient wrt its statistics or options")
         return tuple(out)
 
     return vjp
 
 
-defvjp_argnums(group_norm, _group_norm_vjp)
+defvjp_argnums(_group_norm_p, _group_norm_vjp)
+
+
+def group_norm_reference(x, gamma, beta, groups=4, eps=GN_EPS, relu=False):
+    """`group_norm` as the formula (x - mean) / sqrt(var + eps) * gamma + beta, then ReLU.
+
+    x: (B, P, C); gamma, beta: (C,) -> (B, P, C). Mean and biased variance per sample over
+    the P positions and C / groups channels of each group; autograd differentiates it.
+    """
+    B, P, C = anp.shape(x)
+    _check_groups("group_norm_reference", C, groups)
+    xg = anp.reshape(x, (B, P, groups, C // groups))
+    mu = anp.mean(xg, axis=(1, 3), keepdims=True)
+    var = anp.mean((xg - mu) ** 2, axis=(1, 3), keepdims=True)
+    y = anp.reshape((xg - mu) / anp.sqrt(var + eps), (B, P, C)) * gamma + beta
+    return anp.where(y > 0, y, 0.0) if relu else y
 
 
 # --------------------------------------------------------------------------- conv + GroupNorm fused
@@ -249,10 +281,11 @@ defvjp_argnums(group_norm, _group_norm_vjp)
 # (multi-threaded BLAS) plus ~4 elementwise passes, instead of ~15 passes of the plain form.
 # Numerics: var = E[z^2] - mean^2 is formed in float64 from the float32 Gram; its relative
 # error is ~eps32 * (1 + mean^2 / var), negligible for the GroupNorm inputs met here.
-_LGN_SAVED: list = [None]
+# As for `group_norm`, the statistics are computed once and passed to the primitive.
 
 
 def _lgn_stats(x, W, groups, eps):
+    """Raw x (B, P, Cin), W (Cout, Cin) -> float64 (sx (B, Cin), G (B, Cin, Cin), mu_c, rstd_c (B, Cout))."""
     B, P, _ = x.shape
     C = W.shape[0]
     cg = C // groups
@@ -265,22 +298,27 @@ def _lgn_stats(x, W, groups, eps):
     mu = s1.reshape(B, groups, cg).sum(axis=2) / n
     var = onp.maximum(s2.reshape(B, groups, cg).sum(axis=2) / n - mu * mu, 0.0)
     rstd = 1.0 / onp.sqrt(var + eps)
-    return sx, G, onp.repeat(mu, cg, axis=1), onp.repeat(rstd, cg, axis=1)  # float64, (B, C) stats
+    return sx, G, onp.repeat(mu, cg, axis=1), onp.repeat(rstd, cg, axis=1)
 
 
-@primitive
 def linear_group_norm(x, W, gamma, beta, groups=4, eps=GN_EPS, relu=False):
     """1x1 conv without bias, then torch.nn.GroupNorm(groups, Cout), then optional ReLU.
 
     x: (B, P, Cin); W: (Cout, Cin); gamma, beta: (Cout,) -> (B, P, Cout), dtype of x.
     The same function as `group_norm(linear(x, W), ...)`, computed through the Gram matrix
     (see above); statistics per sample b over all P positions of each channel group.
+    Equals `linear_group_norm_reference` (values and gradients, to rounding).
     """
-    C = W.shape[0]
-    if C % groups:
-        raise ValueError(f"linear_group_norm: {C} channels are not divisible by {groups} groups")
+    _check_groups("linear_group_norm", anp.shape(W)[0], groups)
+    stats = _lgn_stats(getval(x), getval(W), groups, eps)
+    return _linear_group_norm_p(x, W, gamma, beta, stats, groups, relu)
+
+
+@primitive
+def _linear_group_norm_p(x, W, gamma, beta, stats, groups, relu):
+    """linear_group_norm from the statistics `stats` = _lgn_stats(x, W, groups, eps)."""
     dt = onp.result_type(x, W)
-    sx, G, mu_c, rstd_c = _lgn_stats(x, W, groups, eps)
+    _, _, mu_c, rstd_c = stats
     scale = onp.asarray(gamma, onp.float64) * rstd_c  # (B, C)
     shift = onp.asarray(beta, onp.float64) - mu_c * scale
     Ws = (onp.asarray(W, onp.float64).T[None, :, :] * scale[:, None, :]).astype(dt)  # (B, Cin, C)
@@ -288,20 +326,11 @@ def linear_group_norm(x, W, gamma, beta, groups=4, eps=GN_EPS, relu=False):
     y += shift.astype(dt)[:, None, :]
     if relu:
         onp.maximum(y, 0, out=y)
-    _LGN_SAVED[0] = (id(y), sx, G, mu_c, rstd_c)
     return y
 
 
 def _linear_group_norm_vjp(argnums, ans, args, kwargs):
-    x, W, gamma = args[0], args[1], args[2]
-    groups = kwargs.get("groups", args[4] if len(args) > 4 else 4)
-    eps = kwargs.get("eps", args[5] if len(args) > 5 else GN_EPS)
-    do_relu = kwargs.get("relu", args[6] if len(args) > 6 else False)
-    saved, _LGN_SAVED[0] = _LGN_SAVED[0], None
-    if saved is not None and saved[0] == id(ans):
-        sx, G, mu_c, rstd_c = saved[1:]
-    else:  # not produced by the call just made (should not happen): recompute
-        sx, G, mu_c, rstd_c = _lgn_stats(x, W, groups, eps)
+    x, W, gamma, _, (sx, G, mu_c, rstd_c), groups, do_relu = args
     B, P, _ = x.shape
     C = W.shape[0]
     cg = C // groups
@@ -337,13 +366,18 @@ def _linear_group_norm_vjp(argnums, ans, args, kwargs):
             elif a == 3:
                 out.append(s_g.sum(axis=0).astype(dt))
             else:
-                raise NotImplementedError("linear_group_norm has no gradient wrt groups/eps/relu")
+                raise NotImplementedError("linear_group_norm has no gradient wrt its statistics or options")
         return tuple(out)
 
     return vjp
 
 
-defvjp_argnums(linear_group_norm, _linear_group_norm_vjp)
+defvjp_argnums(_linear_group_norm_p, _linear_group_norm_vjp)
+
+
+def linear_group_norm_reference(x, W, gamma, beta, groups=4, eps=GN_EPS, relu=False):
+    """`linear_group_norm` as its definition: the conv, then the GroupNorm formula. Shapes as there."""
+    return group_norm_reference(linear_reference(x, W), gamma, beta, groups, eps, relu)
 
 
 def conv_gn(x, W, gamma, beta, groups=4, relu=True):
@@ -361,6 +395,7 @@ def max_pool(x):
 
     The gradient goes to one neighbour per (r, c), the first maximal one, as in torch.
     Keep S in the middle so each row block (S, C) stays contiguous.
+    Equals `max_pool_reference` (values and gradients, ties included).
     """
     return x.max(axis=1)
 
@@ -384,10 +419,23 @@ def _max_pool_vjp(ans, x):
 defvjp(max_pool, _max_pool_vjp)
 
 
+def max_pool_reference(x):
+    """`max_pool` as "the value of the first maximal neighbour": x (R, S, C) -> (R, C).
+
+    out[r, c] = x[r, s*, c] with s* the first argmax over s, so autograd sends the gradient
+    to s* alone (`anp.max` would share it among tied maxima).
+    """
+    first = onp.argmax(getval(x), axis=1)  # (R, C)
+    return anp.sum(x * (onp.arange(anp.shape(x)[1])[None, :, None] == first[:, None, :]), axis=1)
+
+
 # --------------------------------------------------------------------------- LayerNorm
 @primitive
 def layer_norm(x, gamma, beta, eps=LN_EPS):
-    """torch.nn.LayerNorm over the last axis. x: (..., E); gamma, beta: (E,)."""
+    """torch.nn.LayerNorm over the last axis. x: (..., E); gamma, beta: (E,).
+
+    Equals `layer_norm_reference` (values and gradients, to rounding).
+    """
     mu = x.mean(axis=-1, keepdims=True)
     d = x - mu
     rstd = 1.0 / onp.sqrt((d * d).mean(axis=-1, keepdims=True) + eps)
@@ -426,10 +474,17 @@ def _layer_norm_vjp(argnums, ans, args, kwargs):
 defvjp_argnums(layer_norm, _layer_norm_vjp)
 
 
+def layer_norm_reference(x, gamma, beta, eps=LN_EPS):
+    """`layer_norm` as the formula (x - mean) / sqrt(var + eps) * gamma + beta over the last axis."""
+    mu = anp.mean(x, axis=-1, keepdims=True)
+    var = anp.mean((x - mu) ** 2, axis=-1, keepdims=True)
+    return (x - mu) / anp.sqrt(var + eps) * gamma + beta
+
+
 # --------------------------------------------------------------------------- softmax
 @primitive
 def softmax(x, axis=-1):
-    """exp(x - max) / sum over `axis` (torch.softmax)."""
+    """exp(x - max) / sum over `axis` (torch.softmax). Equals `softmax_reference`."""
     e = onp.exp(x - x.max(axis=axis, keepdims=True))
     e /= e.sum(axis=axis, keepdims=True)
     return e
@@ -438,10 +493,17 @@ def softmax(x, axis=-1):
 defvjp(softmax, lambda ans, x, axis=-1: lambda g: ans * (g - (g * ans).sum(axis=axis, keepdims=True)))
 
 
+def softmax_reference(x, axis=-1):
+    """`softmax` as exp(x) / sum exp(x), differentiated by autograd (the max shift cancels)."""
+    e = anp.exp(x - anp.max(x, axis=axis, keepdims=True))
+    return e / anp.sum(e, axis=axis, keepdims=True)
+
+
 # --------------------------------------------------------------------------- L2 normalise
 @primitive
 def l2_normalize(x, axis=-1, eps=NORMALIZE_EPS):
-    """F.normalize: x / max(||x||_2, eps) along `axis`."""
+    """F.normalize: x / max(||x||_2, eps) along `axis`. Equals `l2_normalize_reference`
+    (and, unlike it, has a finite gradient at x = 0)."""
     n = onp.sqrt((x * x).sum(axis=axis, keepdims=True))
     return x / onp.maximum(n, eps)
 
@@ -458,6 +520,11 @@ def _l2_normalize_vjp(ans, x, axis=-1, eps=NORMALIZE_EPS):
 
 
 defvjp(l2_normalize, _l2_normalize_vjp)
+
+
+def l2_normalize_reference(x, axis=-1, eps=NORMALIZE_EPS):
+    """`l2_normalize` as the formula x / max(sqrt(sum x^2), eps), differentiated by autograd."""
+    return x / anp.maximum(anp.sqrt(anp.sum(x * x, axis=axis, keepdims=True)), eps)
 
 
 # --------------------------------------------------------------------------- attention

@@ -1,6 +1,7 @@
 """The validation family's generators (synth_mobility, synth_free), their settings, the scan
 sampling, synth_sapien's settings, and family.ensure."""
 
+import dataclasses
 import hashlib
 import json
 
@@ -245,6 +246,19 @@ def test_family_ensure_regenerates_only_on_a_spec_change(tmp_path, monkeypatch):
     assert json.loads((tmp_path / "tiny-member.spec.json").read_text())["spec"]["seed"] == 1
     with pytest.raises(ValueError, match="name"):
         family.ensure("no-such-set", tmp_path)
+
+
+def test_family_scale_multiplies_every_length(tmp_path, monkeypatch):
+    """A member in other units: the points and the ground-truth flow scale exactly, labels stay."""
+    base = family.SetSpec("unit", "synth_sapien", 3, (), 1, 0, 0, 64)
+    monkeypatch.setitem(family.FAMILY, "unit", base)
+    monkeypatch.setitem(family.FAMILY, "big", dataclasses.replace(base, description="x2", scale=2.0))
+    a = open_dataset(family.ensure("unit", tmp_path), allow_pickle=True).pairs("train", flow="gt")[0]
+    b = open_dataset(family.ensure("big", tmp_path), allow_pickle=True).pairs("train", flow="gt")[0]
+    np.testing.assert_array_equal(2 * a["pc1"], b["pc1"])
+    np.testing.assert_allclose(2 * a["flow1"], b["flow1"], atol=1e-6)
+    np.testing.assert_array_equal(a["segm1"], b["segm1"])
+    assert "scale" not in family.stamp("unit")["spec"] and family.stamp("big")["spec"]["scale"] == 2.0
 
 
 def test_family_members_are_well_formed():

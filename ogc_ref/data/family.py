@@ -43,6 +43,7 @@ class SetSpec:
     n_val: int = 30
     n_test: int = 30
     n_points: int = 512
+    scale: float = 1.0  # every length times this after generation (objects in other units)
 
     def kwargs(self) -> dict:
         kw = dict(self.settings)
@@ -86,12 +87,24 @@ FAMILY = {
         3,
         (("sampling", "scan"), ("motion_scale", 0.7), ("part_scale", 1.3)),
     ),
+    "mobility-s4-large": SetSpec(
+        "synth_mobility, seed 4, every length x2 (objects of about 2 units, as in metres)",
+        "synth_mobility",
+        4,
+        scale=2.0,
+    ),
+    "sapien-s4-small": SetSpec(
+        "synth_sapien, seed 4, every length x0.6", "synth_sapien", 4, scale=0.6
+    ),
     "free-s0": SetSpec("synth_free, seed 0, 2-5 parts, default settings", "synth_free", 0),
     "free-s1": SetSpec(
         "synth_free, seed 1, 3-5 parts, steps x0.7, camera jitter x1.5, scan sampling",
         "synth_free",
         1,
         (("n_parts", (3, 5)), ("motion_scale", 0.7), ("camera_scale", 1.5), ("sampling", "scan")),
+    ),
+    "free-s2-large": SetSpec(
+        "synth_free, seed 2, 2-5 parts, every length x1.6", "synth_free", 2, scale=1.6
     ),
 }
 
@@ -110,7 +123,30 @@ def stamp(name) -> dict:
         h.update(Path(importlib.import_module(f"ogc_ref.data.{mod}").__file__).read_bytes())
     d = dataclasses.asdict(s)
     d["settings"] = [[k, list(v) if isinstance(v, tuple) else v] for k, v in s.settings]
+    if s.scale == 1.0:  # the spec of a set in the generator's own units, as before the field existed
+        del d["scale"]
     return {"name": name, "spec": d, "code_sha256": h.hexdigest()}
+
+
+def rescale(folder, scale) -> None:
+    """Multiply every length of a SAPIEN-layout set in `folder` by `scale`: the points and the
+    translations of the camera and part poses (so the ground-truth flow scales with them)."""
+    import numpy as np
+
+    from . import fileio
+
+    for f in sorted(Path(folder, "data").glob("*.npz")):
+        with np.load(f, allow_pickle=True) as z:
+            pc, segm, trans = z["pc"], z["segm"], z["trans"].item()
+        moved = {}
+        for k, v in trans.items():
+            v = np.array(v, np.float64)
+            v[..., :3, 3] *= scale
+            moved[k] = v
+        obj = np.empty((), dtype=object)
+        obj[()] = moved
+        fileio.write_npz(f, {"pc": (pc * np.float32(scale)).astype(np.float32), "segm": segm, "trans": obj},
+                         allow_pickle=True)
 
 
 def ensure(name, root) -> Path:
@@ -122,14 +158,17 @@ def ensure(name, root) -> Path:
     want = stamp(name)
     if out.is_dir() and stamp_path.is_file():
         try:
-            if json.loads(stamp_path.read_text()) == want:
-                return out
-        except json.JSONDecodeError:
-            pass
+            have = json.loads(stamp_path.read_text())
+        except json.JSONDecodeError:  # a torn stamp (a write interrupted): the set is made again
+            have = None
+        if have == want:
+            return out
     tmp = root / f".{name}.partial"
     shutil.rmtree(tmp, ignore_errors=True)
     gen = importlib.import_module(f"ogc_ref.data.{s.generator}")
     gen.generate(tmp, **s.kwargs())
+    if s.scale != 1.0:
+        rescale(tmp, s.scale)
     # the README's command names the final folder
     readme = tmp / "README.md"
     readme.write_text(readme.read_text().replace(str(tmp), str(out)))

@@ -3,9 +3,10 @@
 Song & Yang, "OGC: Unsupervised 3D Object Segmentation from Rigid Dynamics of Point Clouds",
 NeurIPS 2022. Submodules are imported on first use (`from ogc_ref import kabsch, losses`).
 
-Floors (each imports only from below):
-1. ops, kabsch, posegraph, matching, metrics, data, viz
-2. nn, losses, icp
+Floors (each imports only from below; within floor 1, surface builds on ops and registration on
+surface and kabsch):
+1. ops, surface, kabsch, registration, posegraph, matching, metrics, data, viz
+2. nn, losses, icp, multimotion
 3. segnet, flow
 4. train, optim, baselines, golden
 5. cli
@@ -16,8 +17,9 @@ import importlib
 __version__ = "0.1.0"
 
 _SUBMODULES = {
-    "ops", "kabsch", "posegraph", "matching", "metrics", "data", "viz", "nn", "losses", "icp",
-    "segnet", "flow", "train", "optim", "progress", "baselines", "golden", "paths", "threads",
+    "ops", "surface", "kabsch", "registration", "posegraph", "matching", "metrics", "data", "viz", "nn",
+    "losses", "icp", "multimotion", "segnet", "flow", "train", "optim", "progress", "baselines", "golden",
+    "paths", "threads",
 }
 
 

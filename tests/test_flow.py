@@ -5,24 +5,13 @@ import numpy as np
 import pytest
 
 from ogc_ref import flow
+from ogc_ref import multimotion as mm
+from ogc_ref.kabsch import invert_motions
 from ogc_ref.metrics import eval_flow
+from ogc_ref.surface import nearest
 
-
-def _box(rng, n, size, center=(0.0, 0.0, 0.0)):
-    size = np.asarray(size, float)
-    areas = np.array([size[1] * size[2]] * 2 + [size[0] * size[2]] * 2 + [size[0] * size[1]] * 2)
-    f = rng.choice(6, n, p=areas / areas.sum())
-    u = rng.uniform(-0.5, 0.5, (n, 3)) * size
-    ax = f // 2
-    u[np.arange(n), ax] = np.where(f % 2, 0.5, -0.5) * size[ax]
-    return u + np.asarray(center)
-
-
-def _rot(axis, deg):
-    axis = np.asarray(axis, float) / np.linalg.norm(axis)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    a = np.deg2rad(deg)
-    return np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K
+from .shapes import box as _box
+from .shapes import rotation as _rot
 
 
 def test_recovers_rigid_motion_of_one_part():
@@ -123,7 +112,7 @@ def _two_box_draws(**cfg):
     return found, float(np.mean(epe))
 
 
-@pytest.mark.xfail(strict=True, reason="known limitation (docs/flow.md, sixth session): the hypothesis "
+@pytest.mark.xfail(strict=True, reason="known limitation (docs/flow.md, 'Where it fails'): the hypothesis "
                    "ICP creeps short of a part's motion (trimming and the Huber weights keep the faces that "
                    "slide along it), so the second box is often not found")
 def test_two_boxes_apart_are_separated_in_most_draws():
@@ -244,21 +233,22 @@ def test_restricted_costs_only_see_points_of_the_same_label():
     nb = np.tile([1.0, 0.0, 0.0], (40, 1))
     c = flow._config({})
     R, t = np.tile(np.eye(3), (2, 1, 1)), np.zeros((2, 3))
-    same = flow._restricted_costs(pa, pb, nb, np.zeros(40, int), R, t, c)
+    same = mm.restricted_costs(pa, pb, nb, np.zeros(40, int), R, t, c)
     # every target labelled 0: label 0 sees the whole frame (plane + alpha point residual),
     # label 1 sees no point and pays the truncation
     expect = np.minimum(np.sqrt(0.005**2 * (1 + c.alpha)), c.tau) ** 2
     np.testing.assert_allclose(same[0], expect, rtol=0.2)
     np.testing.assert_allclose(same[1], c.tau**2)
     half = np.r_[np.zeros(20, int), np.ones(20, int)]
-    split = flow._restricted_costs(pa, pb, nb, half, R, t, c)
+    split = mm.restricted_costs(pa, pb, nb, half, R, t, c)
     # a point of the first half, measured against label 1, cannot use its own shifted copy
     assert (split[1, :20] > same[0, :20]).mean() > 0.9
     np.testing.assert_allclose(split[0, :20], same[0, :20], rtol=0.2)
 
 
 def test_default_preset_is_cosegmentation():
-    assert flow.PRESETS["default"].cosegment > 0 and flow.PRESETS["regions"].cosegment == 0
+    assert set(flow.PRESETS) == {"default", "fast"}
+    assert flow.PRESETS["default"].cosegment > 0 and flow.PRESETS["fast"].cosegment == 0
     d = flow.PRESETS["default"]
     assert d.multiview and d.joint_rows and 0 < d.base_huber < d.huber
 
@@ -327,18 +317,18 @@ def test_estimate_pair_gives_both_directions_of_one_solution():
 def test_both_ways_keeps_the_solve_of_lower_two_frame_energy():
     pc1, pc2, gt = _articulated(5)
     assert flow._config({}).both_ways  # the default solves from both frames
-    kw = dict(preset="both_ways")  # ... and then re-fits the base: this preset does not
+    kw = dict(base_huber=0.0)  # ... and then re-fits the base: not here
     c = flow._config(dict(kw))
     p1, p2 = pc1.astype(np.float64), pc2.astype(np.float64)
-    f1, f2 = flow._frame(p1, c), flow._frame(p2, c)
-    fwd = flow._solve(p1, p2, f1, f2, c)
-    Rb, tb, lb2, lb1 = flow._solve(p2, p1, f2, f1, c)
-    back = (*flow._inverse(Rb, tb), lb1, lb2)
-    e = [flow._energy(p1, p2, f1[0], f2[0], f1[1], f2[1], *s, c) for s in (fwd, back)]
+    f1, f2 = mm.frame(p1, c), mm.frame(p2, c)
+    fwd = mm.solve(f1, f2, c)
+    Rb, tb, lb2, lb1 = mm.solve(f2, f1, c)
+    back = (*invert_motions(Rb, tb), lb1, lb2)
+    e = [mm.energy(f1, f2, *s, c) for s in (fwd, back)]
     best = (fwd, back)[int(np.argmin(e))]
     f12, f21 = flow.estimate_pair(pc1, pc2, **kw)
     np.testing.assert_allclose(f12, flow._apply(best[0], best[1], best[2], p1), atol=1e-6)
-    Ri, ti = flow._inverse(best[0], best[1])
+    Ri, ti = invert_motions(best[0], best[1])
     np.testing.assert_allclose(f21, flow._apply(Ri, ti, best[3], p2), atol=1e-6)
     # one way only: the solve from frame 1
     one = flow.estimate(pc1, pc2, both_ways=False, **kw)
@@ -351,7 +341,7 @@ def test_energy_prefers_the_true_solution(degrees):
     pc1, pc2, gt = _articulated(6, degrees)
     p1, p2 = pc1.astype(np.float64), pc2.astype(np.float64)
     c = flow._config({})
-    f1, f2 = flow._frame(p1, c), flow._frame(p2, c)
+    f1, f2 = mm.frame(p1, c), mm.frame(p2, c)
     # the true two-motion solution (labels of frame 2 by the nearest true-labelled point) ...
     lab1 = (np.linalg.norm(gt - gt[0], axis=1) > 1e-6).astype(int)
     R, t = [], []
@@ -361,15 +351,16 @@ def test_energy_prefers_the_true_solution(degrees):
         R.append(M[:3].T)
         t.append(M[3])
     R, t = np.stack(R), np.stack(t)
-    Ri, ti = flow._inverse(R, t)
+    Ri, ti = invert_motions(R, t)
     back = np.einsum("kij,nj->kni", Ri, p2) + ti[:, None]
-    lab2 = np.argmin(np.stack([flow._nn(back[k], p1[lab1 == k])[0] for k in (0, 1)]), 0)
-    # ... vs the best single rigid motion of the whole object
-    rig = flow._solve(p1, p2, f1, f2, flow._config({"preset": "rigid"}))
+    lab2 = np.argmin(np.stack([nearest(back[k], p1[lab1 == k])[0] for k in (0, 1)]), 0)
+    # ... vs the best single rigid motion of the whole object (trimmed ICP of the whole cloud)
+    rigid = flow._config({"n_seeds": 0, "max_motions": 1, "beta": 0.0, "n_em": 3, "huber": 0.01})
+    rig = mm.solve(f1, f2, rigid)
 
     def energy(sol, **kw):
         ck = flow._config(kw)
-        return flow._energy(p1, p2, f1[0], f2[0], f1[1], f2[1], *sol, ck)
+        return mm.energy(f1, f2, *sol, ck)
 
     # the data term always prefers the truth; with the model-selection terms (a penalty per
     # motion, a margin per moving point) a small articulation may not pay for its motion
@@ -397,8 +388,8 @@ def test_base_refit_with_a_small_huber_scale_stays_near_the_truth_on_thin_plates
         every = np.ones(512, bool)
         for h in drift:
             c = flow._config({"base_huber": h})
-            nx, ny = flow._frame(a, c)[0], flow._frame(y, c)[0]
-            Re, te = flow._refit_base(a, y, nx, ny, every, every, R, t, c)  # starts at the truth
+            fa, fy = mm.frame(a, c), mm.frame(y, c)
+            Re, te = mm.refit_base(fa, fy, every, every, R, t, c)  # starts at the truth
             drift[h].append(np.linalg.norm(a @ (Re - R).T + te - t, axis=1).mean())
     # opposite faces pull a large-scale fit off the truth (measured 0.0015-0.0064); 0.001 stays
     assert np.mean(drift[0.001]) < 0.5 * np.mean(drift[0.01]), drift
@@ -407,7 +398,7 @@ def test_base_refit_with_a_small_huber_scale_stays_near_the_truth_on_thin_plates
     c = flow._config({})
     few = np.zeros(512, bool)
     few[:5] = True
-    Re, te = flow._refit_base(a, y, nx, ny, few, every, R, t, c)
+    Re, te = mm.refit_base(fa, fy, few, every, R, t, c)
     assert Re is R and te is t
 
 

@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 
 from ogc_ref import posegraph as pg
-from ogc_ref.flow import _rotvec_to_matrix
+from ogc_ref.kabsch import rotvec_to_matrix
 
 
 def _pose(rng, deg=10.0, shift=0.05):
     w = rng.normal(size=3)
     w *= np.deg2rad(deg) * rng.uniform(0.2, 1.0) / np.linalg.norm(w)
-    return pg.make_pose(_rotvec_to_matrix(w[None])[0], rng.uniform(-shift, shift, 3))
+    return pg.make_pose(rotvec_to_matrix(w[None])[0], rng.uniform(-shift, shift, 3))
 
 
 def _err(M, T, x):

@@ -103,7 +103,8 @@ class FlowConfig:
     # 6. both ways, 7. base re-fit, 8. multi-view
     both_ways: bool = True  # solve from both frames, keep the lower two-frame energy
     base_huber: float = 0.001  # > 0: re-fit the base motion last with this Huber scale (thin plates)
-    multiview: bool = True  # estimate_views / estimate_dataset: average the base over the views
+    multiview: bool = True  # estimate_views (estimate_dataset with joint_rows): average the base
+    # motions over all the views (changes something with more than 2 views)
     multiview_gate: float = 0.01  # keep a pair's own base when the average moves its base points more
     # (mean) than this: that pair's label 0 is probably another part
     joint_rows: bool = True  # estimate_dataset: the rows of an object from one `estimate_views`
@@ -114,7 +115,7 @@ PRESETS = {
     # every step of the module docstring: the estimator `ogc-ref flow` and training use
     "default": FlowConfig(),
     # steps 1-4 and 9 with 4 seed regions, one-sided EM re-fits, each direction of a view pair
-    # solved on its own: ~6x faster (the demo's; OGC trained on it does not do worse, docs/flow.md)
+    # solved on its own: ~6x faster (the demo's; OGC trained on it does not do worse, docs/train.md)
     "fast": FlowConfig(
         n_seeds=4, symmetric=False, huber=0.01, margin=0.3, cosegment=0, both_ways=False, base_huber=0.0,
         multiview=False, joint_rows=False,
@@ -135,6 +136,7 @@ def _config(cfg) -> FlowConfig:
 
 
 def _check_pair(pc1, pc2, cfg):
+    """Checked (pc1, pc2) as float64, the FlowConfig of cfg, and the output dtype."""
     dims: dict = {}
     check_array("pc1", pc1, ("N", 3), dims)
     check_array("pc2", pc2, ("M", 3), dims)

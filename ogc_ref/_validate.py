@@ -91,11 +91,13 @@ def check_positive(name: str, value, *, integer: bool = False, allow_zero: bool 
     return value
 
 
-def as_float(x, dtype=None):
-    """NumPy array of a float dtype: float32 by default, float64 kept when given."""
-    a = onp.asarray(x)
-    if dtype is not None:
-        return a.astype(dtype, copy=False)
-    if a.dtype in FLOAT_DTYPES:
-        return a
-    return a.astype(onp.float32)
+# Names listed per kind in a mismatch message: a whole other network differs in dozens of keys,
+# and the first few say which part differs.
+_LISTED = 6
+
+
+def first_few(items: list) -> str:
+    """`items` as a list literal, cut to the first few with the total count."""
+    if len(items) <= _LISTED:
+        return str(items)
+    return f"{items[:_LISTED]} (and {len(items) - _LISTED} more, {len(items)} in all)"

@@ -3,10 +3,11 @@
 Song & Yang, "OGC: Unsupervised 3D Object Segmentation from Rigid Dynamics of Point Clouds",
 NeurIPS 2022. Submodules are imported on first use (`from ogc_ref import kabsch, losses`).
 
-Floors (each imports only from below):
-1. ops, kabsch, matching, metrics, data, nn, viz; plumbing: _validate, atomic, paths, progress,
-   threads, optim, posegraph, environment
-2. losses, icp
+Floors (each imports only from below; within floor 1, surface builds on ops and registration on
+surface and kabsch):
+1. ops, surface, kabsch, registration, matching, metrics, data, nn, viz; plumbing: _validate,
+   atomic, paths, progress, threads, optim, posegraph, environment
+2. losses, icp, multimotion
 3. segnet, flow
 4. config, checkpoint, inference, loop, probe, train, iterative (Algorithm 1), baselines, golden
 5. cli
@@ -17,9 +18,10 @@ import importlib
 __version__ = "0.1.0"
 
 _SUBMODULES = {
-    "ops", "kabsch", "posegraph", "matching", "metrics", "data", "viz", "nn", "losses", "icp",
-    "segnet", "flow", "config", "checkpoint", "inference", "loop", "probe", "train", "iterative",
-    "optim", "progress", "baselines", "golden", "paths", "threads", "atomic", "environment",
+    "ops", "surface", "kabsch", "registration", "posegraph", "matching", "metrics", "data", "viz", "nn",
+    "losses", "icp", "multimotion", "segnet", "flow", "config", "checkpoint", "inference", "loop", "probe",
+    "train", "iterative", "optim", "progress", "baselines", "golden", "paths", "threads", "atomic",
+    "environment",
 }
 
 

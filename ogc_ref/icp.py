@@ -17,12 +17,11 @@ import numpy as onp
 from autograd.tracer import getval
 
 from ._validate import check_array, check_positive
-from .kabsch import kabsch_forward, rotation_from_covariance
+from .kabsch import blend_fast, slot_motions_fast
 from .matching import match_mask_by_iou
 from .ops import gather, knn
 
-__all__ = ["interpolate_mask_by_flow", "weighted_kabsch_flow", "object_aware_icp", "fit_slot_motions",
-           "fit_slot_motions_reference"]
+__all__ = ["interpolate_mask_by_flow", "weighted_kabsch_flow", "object_aware_icp"]
 
 
 def interpolate_mask_by_flow(pc1, pc2, mask1, flow1, k: int = 1):
@@ -50,61 +49,6 @@ def interpolate_mask_by_flow(pc1, pc2, mask1, flow1, k: int = 1):
     return np.sum(w[..., None] * nbr, axis=2)
 
 
-def fit_slot_motions(pc, target, mask):
-    """Per-slot weighted Kabsch sharing one cloud (no gradient).
-
-    pc, target: (B, N, 3); mask: (B, N, K) weights of each point for each slot.
-    Returns R (B, K, 3, 3), t (B, K, 3) float64 fitting target ~ R pc + t per slot, official
-    ``fit_motion_svd_batch`` semantics (slots with zero total weight: R = I, t = 0).
-    All slots in one pass through the uncentred second moment; equals `fit_slot_motions_reference`.
-    """
-    p = onp.asarray(pc, onp.float64)
-    q = onp.asarray(target, onp.float64)
-    m = onp.swapaxes(onp.asarray(mask, onp.float64), 1, 2)  # (B, K, N)
-    B, K, _ = m.shape
-    w = m.sum(-1)  # (B, K)
-    valid = w != 0
-    ws = onp.where(valid, w, 1.0)[..., None]
-    mu1 = (m @ p) / ws
-    mu2 = (m @ q) / ws
-    # Uncentred second moment in float64 (one matmul for all slots); the cancellation
-    # against w mu1 mu2^T costs ~1e-16 * (extent / size)^2, far below float32 resolution.
-    pq = (p[:, :, :, None] * q[:, :, None, :]).reshape(B, -1, 9)
-    S = (m @ pq).reshape(B, K, 3, 3) - w[..., None, None] * mu1[..., :, None] * mu2[..., None, :]
-    R = rotation_from_covariance(S.reshape(-1, 3, 3)).reshape(B, K, 3, 3)
-    R[~valid] = onp.eye(3)
-    t = mu2 - onp.einsum("bkij,bkj->bki", R, mu1)
-    t[~valid] = 0.0
-    return R, t
-
-
-def fit_slot_motions_reference(pc, target, mask):
-    """`fit_slot_motions` as one centred weighted Kabsch fit per slot (`kabsch_forward`)."""
-    p, q, m = (onp.asarray(a, onp.float64) for a in (pc, target, mask))
-    fits = [kabsch_forward(p, q, m[..., k])[:2] for k in range(m.shape[2])]
-    return onp.stack([R for R, _ in fits], axis=1), onp.stack([t for _, t in fits], axis=1)
-
-
-def _blend_motions(pc, mask, R, t):
-    """sum_k mask[n, k] (R_k p_n + t_k) - p_n  (B, N, 3) float64.
-
-    Blends the matrices per point first (one 3x3 per point, not K moved copies of the cloud);
-    equals `_blend_motions_reference`.
-    """
-    p = onp.asarray(pc, onp.float64)
-    m = onp.asarray(mask, onp.float64)
-    B, K = t.shape[:2]
-    Rn = (m @ R.reshape(B, K, 9)).reshape(B, -1, 3, 3)  # mask-blended matrix per point
-    return (Rn @ p[..., None])[..., 0] + m @ t - p
-
-
-def _blend_motions_reference(pc, mask, R, t):
-    """`_blend_motions` as the formula: every slot's motion applied to the cloud, mask-weighted."""
-    p, m = onp.asarray(pc, onp.float64), onp.asarray(mask, onp.float64)
-    moved = onp.einsum("bkij,bnj->bnki", R, p) + t[:, None, :, :]  # (B, N, K, 3)
-    return (m[..., None] * moved).sum(axis=2) - p
-
-
 def _check_pc_flow_mask(pc, flow, mask, dims):
     check_array("pc", pc, ("B", "N", 3), dims)
     check_array("flow", flow, ("B", "N", 3), dims)
@@ -120,8 +64,8 @@ def weighted_kabsch_flow(pc, flow, mask):
     """
     _check_pc_flow_mask(pc, flow, mask, {})
     pc, flow, mask = (onp.asarray(getval(a)) for a in (pc, flow, mask))
-    R, t = fit_slot_motions(pc, pc + flow, mask)
-    return _blend_motions(pc, mask, R, t).astype(onp.result_type(pc, flow, mask))
+    R, t = slot_motions_fast(pc, pc + flow, mask)
+    return (blend_fast(pc, mask, R, t) - onp.asarray(pc, onp.float64)).astype(onp.result_type(pc, flow, mask))
 
 
 def _soft_correspondence_flow(x, y_aug_t, C, inv_tau, buf):
@@ -237,8 +181,8 @@ def object_aware_icp(pc1, pc2, flow, mask1, mask2, n_iter: int = 10, temperature
         for b in range(B):
             target[b] = _soft_correspondence_flow(pc1[b] + flow[b], y_aug_t[b], C[b], inv_tau, buf)
         # target = pc1 + correspondence flow; refit one rigid motion per object
-        R, t = fit_slot_motions(pc1, target, mask1)
-        flow = _blend_motions(pc1, mask1, R, t).astype(dt)
+        R, t = slot_motions_fast(pc1, target, mask1)
+        flow = (blend_fast(pc1, mask1, R, t) - pc1.astype(onp.float64)).astype(dt)
     if return_intermediates:
         return flow, {"mask2_interpolated": mask2_interp, "perm": perm}
     return flow

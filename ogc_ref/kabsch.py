@@ -10,6 +10,12 @@ Kabsch/SVD. Semantics follow the official ``fit_motion_svd_batch``:
 A row whose weights sum to exactly 0 gets R = I, t = 0 (the official code does the same, via a
 NaN test on S) and, unlike the official code, a finite (zero) gradient.
 
+Per-slot fits and the mask blend (the losses, OA-ICP and the flow all fit one motion per object):
+`slot_motions(pc, target, mask)` fits every slot k of a soft mask (B, N, K) by weighted Kabsch
+(differentiable, the official layout b*K + k), `slot_motions_fast` does the same in one pass for
+arrays (no gradient; object-aware ICP), and `blend(pc, mask, R, t)` / `blend_fast` move every
+point by the mask-weighted blend of the slots' motions, sum_k m_nk (R_k p_n + t_k).
+
 The same fit with point-to-plane residuals has no closed form; `point_to_plane_system` and
 `gauss_newton_update` (end of this file) are one Gauss-Newton step of it, what the scene-flow
 estimator's ICP iterates (`ogc_ref.registration`).
@@ -43,6 +49,10 @@ from ._validate import check_array
 __all__ = [
     "weighted_kabsch",
     "weighted_kabsch_reference",
+    "slot_motions",
+    "slot_motions_fast",
+    "blend",
+    "blend_fast",
     "apply_transform",
     "kabsch_forward",
     "rotation_from_covariance",
@@ -252,6 +262,80 @@ def apply_transform(R, t, pc):
 # belongs to the fixed target. When it belongs to the moving point (it turns with q), then
 # d r / d omega = q x n + n x (q - y) = y x n. Each pair has the IRLS weight w min(1, huber / |r|)
 # (Huber), and the step solves (A + damping I) x = -b with A = sum w a a^T, b = sum w a r.
+
+
+def _slot_layout(pc, target, mask):
+    """The official layout of per-slot fits: rows b*K + k -> (pc_rep, target_rep (B*K, N, 3), w (B*K, N))."""
+    B, N, K = np.shape(mask)
+    # reshape, not x[:, None]: autograd's getitem VJP is a slow np.add.at
+    pc_rep = np.reshape(np.repeat(np.reshape(pc, (B, 1, N, 3)), K, axis=1), (B * K, N, 3))
+    target_rep = np.reshape(np.repeat(np.reshape(target, (B, 1, N, 3)), K, axis=1), (B * K, N, 3))
+    w = np.reshape(np.transpose(mask, (0, 2, 1)), (B * K, N))
+    return pc_rep, target_rep, w
+
+
+def slot_motions(pc, target, mask):
+    """The rigid motion of every slot: a weighted Kabsch fit of pc -> target with the slot's mask.
+
+    pc, target: (B, N, 3); mask: (B, N, K) weights of each point for each slot.
+    Returns R (B, K, 3, 3), t (B, K, 3) with R_k p + t_k ~ target on slot k; a slot whose
+    weights sum to 0 gets R = I, t = 0 (official). Differentiable (`weighted_kabsch`'s VJP).
+    """
+    dims: dict = {}
+    check_array("pc", pc, ("B", "N", 3), dims)
+    check_array("target", target, ("B", "N", 3), dims)
+    check_array("mask", mask, ("B", "N", "K"), dims)
+    B, N, K = np.shape(mask)
+    R, t = weighted_kabsch(*_slot_layout(pc, target, mask))
+    return np.reshape(R, (B, K, 3, 3)), np.reshape(t, (B, K, 3))
+
+
+def slot_motions_fast(pc, target, mask):
+    """`slot_motions` for arrays, all slots in one pass (no gradient): float64 R (B, K, 3, 3), t (B, K, 3).
+
+    The uncentred second moment of all slots in one matmul instead of K centred fits; equals
+    `slot_motions` to rounding (tests/test_kabsch.py).
+    """
+    p = onp.asarray(pc, onp.float64)
+    q = onp.asarray(target, onp.float64)
+    m = onp.swapaxes(onp.asarray(mask, onp.float64), 1, 2)  # (B, K, N)
+    B, K, _ = m.shape
+    w = m.sum(-1)  # (B, K)
+    valid = w != 0
+    ws = onp.where(valid, w, 1.0)[..., None]
+    mu1 = (m @ p) / ws
+    mu2 = (m @ q) / ws
+    # Uncentred second moment in float64 (one matmul for all slots); the cancellation
+    # against w mu1 mu2^T costs ~1e-16 * (extent / size)^2, far below float32 resolution.
+    pq = (p[:, :, :, None] * q[:, :, None, :]).reshape(B, -1, 9)
+    S = (m @ pq).reshape(B, K, 3, 3) - w[..., None, None] * mu1[..., :, None] * mu2[..., None, :]
+    R = rotation_from_covariance(S.reshape(-1, 3, 3)).reshape(B, K, 3, 3)
+    R[~valid] = onp.eye(3)
+    t = mu2 - onp.einsum("bkij,bkj->bki", R, mu1)
+    t[~valid] = 0.0
+    return R, t
+
+
+def blend(pc, mask, R, t):
+    """Every point moved by the mask-weighted blend of the slots' motions (the formula):
+    sum_k mask[b, n, k] (R_k p_n + t_k), (B, N, 3). pc (B, N, 3), mask (B, N, K), R (B, K, 3, 3),
+    t (B, K, 3). Differentiable in all four."""
+    B, N, K = np.shape(mask)
+    pc_rep = np.reshape(np.repeat(np.reshape(pc, (B, 1, N, 3)), K, axis=1), (B * K, N, 3))
+    moved = np.reshape(apply_transform(np.reshape(R, (B * K, 3, 3)), np.reshape(t, (B * K, 3)), pc_rep),
+                       (B, K, N, 3))
+    # blend over slots: (B, N, K, 1) * (B, N, K, 3) summed over K
+    return np.sum(np.reshape(mask, (B, N, K, 1)) * np.transpose(moved, (0, 2, 1, 3)), axis=2)
+
+
+def blend_fast(pc, mask, R, t):
+    """`blend` for arrays (float64, no gradient): the matrices blended per point first (one 3x3
+    per point, not K moved copies of the cloud); equals `blend` to rounding."""
+    p = onp.asarray(pc, onp.float64)
+    m = onp.asarray(mask, onp.float64)
+    B, K = t.shape[:2]
+    Rn = (m @ onp.asarray(R, onp.float64).reshape(B, K, 9)).reshape(B, -1, 3, 3)  # blended matrix per point
+    return (Rn @ p[..., None])[..., 0] + m @ onp.asarray(t, onp.float64)
 
 
 def rotvec_to_matrix(w):

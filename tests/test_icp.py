@@ -205,14 +205,17 @@ def test_soft_correspondence_flow_equals_formula(rng, dtype, tau):
 def test_slot_motions_and_blend_equal_per_slot_formulas(rng):
     """One-pass per-slot Kabsch and the matrix blend equal a Kabsch fit per slot and the
     mask-weighted sum of the moved clouds; empty slots (all weights 0) give R = I, t = 0."""
-    from ogc_ref import icp
+    from ogc_ref import kabsch
 
     pc1, _, gt, mask1, _, _ = _two_part_pair(rng, n=128)
     noisy = pc1 + gt + 0.01 * rng.normal(size=gt.shape)
     for mask in (mask1, (mask1 > 0.5).astype(np.float32)):  # soft, and hard with two empty slots
-        R, t = icp.fit_slot_motions(pc1, noisy, mask)
-        R_ref, t_ref = icp.fit_slot_motions_reference(pc1, noisy, mask)
+        R, t = kabsch.slot_motions_fast(pc1, noisy, mask)
+        p, q, m = (np.asarray(a, np.float64) for a in (pc1, noisy, mask))
+        R_ref, t_ref = kabsch.slot_motions(p, q, m)
         np.testing.assert_allclose(R, R_ref, rtol=0, atol=1e-12)
         np.testing.assert_allclose(t, t_ref, rtol=0, atol=1e-12)
-        blend, blend_ref = icp._blend_motions(pc1, mask, R, t), icp._blend_motions_reference(pc1, mask, R, t)
-        np.testing.assert_allclose(blend, blend_ref, rtol=0, atol=1e-14)
+        empty = m.sum(1) == 0
+        assert empty.any() == (mask is not mask1) and np.allclose(R[empty], np.eye(3)) and not t[empty].any()
+        fast_blend, plain_blend = kabsch.blend_fast(pc1, mask, R, t), kabsch.blend(p, m, R, t)
+        np.testing.assert_allclose(fast_blend, plain_blend, rtol=0, atol=1e-14)

@@ -11,7 +11,7 @@ import autograd.numpy as np
 from autograd.tracer import getval
 
 from .._validate import check_array
-from ..kabsch import apply_transform, weighted_kabsch
+from ..kabsch import blend, slot_motions
 from ._prims import check_norm, pnorm
 
 
@@ -22,29 +22,16 @@ def _check(pc, mask, flow):
     check_array("flow", flow, ("B", "N", 3), dims)
 
 
-def _fit_flat(pc, mask, flow):
-    """Per-(batch, slot) Kabsch in the official layout: rows b*K + k.  -> R (B*K,3,3), t (B*K,3), pc_rep."""
-    B, N, K = mask.shape
-    # reshape, not x[:, None]: autograd's getitem VJP is a slow np.add.at
-    pc_rep = np.reshape(np.repeat(np.reshape(pc, (B, 1, N, 3)), K, axis=1), (B * K, N, 3))
-    pc2_rep = np.reshape(np.repeat(np.reshape(pc + flow, (B, 1, N, 3)), K, axis=1), (B * K, N, 3))
-    w = np.reshape(np.transpose(mask, (0, 2, 1)), (B * K, N))
-    R, t = weighted_kabsch(pc_rep, pc2_rep, w)
-    return R, t, pc_rep
-
-
 def fit_object_motions(pc, mask, flow):
     """Rigid motion of every slot: a weighted Kabsch fit of pc -> pc + flow with the slot's mask.
 
     pc: (B, N, 3), mask: (B, N, K), flow: (B, N, 3) float32/float64.
     Returns R: (B, K, 3, 3), t: (B, K, 3) (so that R p + t ~ p + flow on the slot).
     A slot whose mask sums to 0 gets R = I, t = 0 (official: NaN S -> identity).
-    Differentiable (through `weighted_kabsch`'s analytic VJP) when given autograd boxes.
+    Differentiable (`kabsch.slot_motions`) when given autograd boxes.
     """
     _check(pc, mask, flow)
-    B, N, K = np.shape(mask)
-    R, t, _ = _fit_flat(pc, mask, flow)
-    return np.reshape(R, (B, K, 3, 3)), np.reshape(t, (B, K, 3))
+    return slot_motions(pc, pc + flow, mask)
 
 
 def dynamic_loss(pc, mask, flow, *, loss_norm=2, detach=True):
@@ -63,12 +50,12 @@ def dynamic_loss(pc, mask, flow, *, loss_norm=2, detach=True):
     """
     _check(pc, mask, flow)
     loss_norm = check_norm("loss_norm", loss_norm)
-    B, N, K = np.shape(mask)
     if detach:
-        R, t, pc_rep = _fit_flat(getval(pc), getval(mask), getval(flow))
+        # the moved copies R_k p + t_k are constants: only the blend weights (mask) carry gradient
+        p = getval(pc)
+        R, t = slot_motions(p, p + getval(flow), getval(mask))
+        moved = blend(p, mask, R, t)
     else:
-        R, t, pc_rep = _fit_flat(pc, mask, flow)
-    moved = np.reshape(apply_transform(R, t, pc_rep), (B, K, N, 3))
-    # blend over slots: (B, N, K, 1) * (B, N, K, 3) summed over K
-    blend = np.sum(np.reshape(mask, (B, N, K, 1)) * np.transpose(moved, (0, 2, 1, 3)), axis=2)
-    return np.mean(pnorm(blend - (pc + flow), loss_norm))
+        R, t = slot_motions(pc, pc + flow, mask)
+        moved = blend(pc, mask, R, t)
+    return np.mean(pnorm(moved - (pc + flow), loss_norm))

@@ -107,6 +107,9 @@ class ExperimentConfig:
     rounds: int = 2  # R, iterative optimisation rounds; rounds before the last skip the invariance loss
     icp_iters: list = field(default_factory=lambda: [20, 10, 5, 3])  # OA-ICP iterations after round r
     icp_temperature: float = 0.01  # OA-ICP soft-correspondence temperature (Appendix A.2)
+    # "all" (official): every object takes its OA-ICP flow; "closer" (not in the paper): an object
+    # takes it only where its points land closer to frame 2's surface than before (icp.keep_closer)
+    icp_accept: str = "all"
     flow: str = "estimated"  # training flow: "estimated" | "gt" | "gt+noise:STD" | "zero" | flow_preds name
     flow_preset: str = "default"  # ogc_ref.flow preset of the scene-flow estimator ("default", "fast")
     flow_name: str = "flowstep3d"  # name of the estimated flow predictions; refinements add "_R{r}"

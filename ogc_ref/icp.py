@@ -6,6 +6,8 @@
   fits (official ``weighted_kabsch`` in ``oa_icp.py``).
 * `object_aware_icp`: soft ICP whose correspondences are restricted to points of the same
   object (official ``object_aware_icp``).
+* `keep_closer`: not in the paper; per object, the refined flow only where it brings the
+  object's points closer to frame 2's surface than the flow it started from.
 
 The ICP functions are not differentiated: plain NumPy, float32 by default (float64 kept).
 """
@@ -21,7 +23,7 @@ from .kabsch import blend_fast, slot_motions_fast
 from .matching import match_mask_by_iou
 from .ops import gather, knn
 
-__all__ = ["interpolate_mask_by_flow", "weighted_kabsch_flow", "object_aware_icp"]
+__all__ = ["interpolate_mask_by_flow", "weighted_kabsch_flow", "object_aware_icp", "keep_closer"]
 
 
 def interpolate_mask_by_flow(pc1, pc2, mask1, flow1, k: int = 1):
@@ -186,3 +188,37 @@ def object_aware_icp(pc1, pc2, flow, mask1, mask2, n_iter: int = 10, temperature
     if return_intermediates:
         return flow, {"mask2_interpolated": mask2_interp, "perm": perm}
     return flow
+
+
+def keep_closer(pc1, pc2, flow_old, flow_new, mask1, *, normal_k=12):
+    """Per object, the refined flow only where it fits frame 2 better (label-free; not in the paper).
+
+    pc1: (B, N, 3), pc2: (B, M, 3), flow_old / flow_new: (B, N, 3) (before / after OA-ICP),
+    mask1: (B, N, K). For every object (argmax segment of mask1) the mean point-to-plane distance
+    of its warped points pc1 + flow to frame 2's surface (`surface.surface_distance`, normals of
+    pc2 from `surface.surface_normals(normal_k)`) is compared under both flows; the object keeps
+    flow_new where that is lower, flow_old otherwise. Why: OA-ICP's soft point-to-point
+    correspondences between independently sampled frames re-fit every object, also those the
+    input flow already had right (e.g. a base aligned by a point-to-plane ICP), and can move them
+    off frame 2's surface. Returns (B, N, 3) in flow_new's dtype. Not differentiated.
+    """
+    from .surface import surface_distance, surface_normals
+
+    dims: dict = {}
+    check_array("pc1", pc1, ("B", "N", 3), dims)
+    check_array("pc2", pc2, ("B", "M", 3), dims)
+    check_array("flow_old", flow_old, ("B", "N", 3), dims)
+    check_array("flow_new", flow_new, ("B", "N", 3), dims)
+    check_array("mask1", mask1, ("B", "N", "K"), dims)
+    p1, p2, old, new = (onp.asarray(a, onp.float64) for a in (pc1, pc2, flow_old, flow_new))
+    out = onp.array(flow_new, copy=True)
+    labels = onp.argmax(onp.asarray(mask1), axis=-1)
+    for b in range(len(p1)):
+        normals = surface_normals(p2[b], normal_k)
+        d_old = surface_distance(p1[b] + old[b], p2[b], normals)
+        d_new = surface_distance(p1[b] + new[b], p2[b], normals)
+        for k in onp.unique(labels[b]):
+            sel = labels[b] == k
+            if d_new[sel].mean() > d_old[sel].mean():
+                out[b, sel] = onp.asarray(flow_old)[b, sel]
+    return out

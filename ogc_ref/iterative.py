@@ -58,23 +58,24 @@ def flow_pairs(ds, split, flow, flow_root, sel, view_sel=None):
 
 def _refine_chunk(task):
     """OA-ICP of one chunk of pairs (a worker task): segment both frames, then object_aware_icp."""
-    from .icp import object_aware_icp
+    from .icp import keep_closer, object_aware_icp
 
-    params, net_cfg, pc1, pc2, fl, n_iter, temperature, n_points, scale = task
+    params, net_cfg, pc1, pc2, fl, n_iter, temperature, n_points, scale, accept = task
     m1 = segment(params, net_cfg, pc1, len(pc1), n_points, scale)
     m2 = segment(params, net_cfg, pc2, len(pc2), n_points, scale)
-    if scale == 1.0:
-        return numpy.asarray(object_aware_icp(pc1, pc2, fl, m1, m2, n_iter=n_iter, temperature=temperature),
-                             numpy.float32)
-    # the temperature is a length: OA-ICP runs in the unit the network was trained in
+    # the temperature (and the surface test) are lengths: OA-ICP runs in the network's unit
     s = numpy.float32(scale)
-    out = object_aware_icp(pc1 / s, pc2 / s, fl / s, m1, m2, n_iter=n_iter, temperature=temperature)
-    return (numpy.asarray(out, numpy.float32) * s).astype(numpy.float32)
+    x1, x2, f = (pc1, pc2, fl) if scale == 1.0 else (pc1 / s, pc2 / s, fl / s)
+    out = numpy.asarray(object_aware_icp(x1, x2, f, m1, m2, n_iter=n_iter, temperature=temperature),
+                        numpy.float32)
+    if accept == "closer":
+        out = numpy.asarray(keep_closer(x1, x2, f, out, m1), numpy.float32)
+    return out if scale == 1.0 else (out * s).astype(numpy.float32)
 
 
 def refine_flows(params, net_cfg, ds, split, flow_in, flow_out, *, n_iter, temperature=0.01, flow_root=None,
                  view_sel=None, sel=None, batch_size=16, show_progress=True, n_points=0, input_scale=1.0,
-                 jobs=1):
+                 accept="all", jobs=1):
     """Object-aware ICP (Appendix A.2, official oa_icp.py) on every pair of a split; writes `flow_out`.
 
     For each object and each of its flow rows (i, j) (official 6 rows), the masks of views i and j
@@ -82,6 +83,8 @@ def refine_flows(params, net_cfg, ds, split, flow_in, flow_out, *, n_iter, tempe
     flows go to FLOW_ROOT/<flow_out> in the official flow_preds layout. Returns
     {"before": eval_flow, "after": eval_flow} against the ground truth (EPE3D etc.). input_scale:
     the length unit the network was trained in (`TrainResult.input_scale`); OA-ICP runs in it.
+    accept: "all" (official) or "closer" (`icp.keep_closer`: an object keeps its refined flow only
+    where it lands closer to frame 2's surface).
     jobs > 1: the chunks of `batch_size` pairs are refined in that many worker processes; the
     chunks are the same as with jobs=1, and so are the flows, bit for bit (at the workers' BLAS
     thread limit in this process too: `threads.limit_threads`).
@@ -97,7 +100,9 @@ def refine_flows(params, net_cfg, ds, split, flow_in, flow_out, *, n_iter, tempe
     pc1, pc2, fl, gt = (numpy.asarray([p[k] for p in pairs], numpy.float32)
                         for k in ("pc1", "pc2", "flow1", "gt_flow1"))
     chunks = [slice(i, i + batch_size) for i in range(0, len(pairs), batch_size)]
-    tasks = ((params, net_cfg, pc1[j], pc2[j], fl[j], n_iter, temperature, n_points, input_scale)
+    if accept not in ("all", "closer"):
+        raise ValueError(f"accept must be 'all' or 'closer', got {accept!r}")
+    tasks = ((params, net_cfg, pc1[j], pc2[j], fl[j], n_iter, temperature, n_points, input_scale, accept)
              for j in chunks)
     new = numpy.empty_like(fl)
     bar = Progress(len(pairs), f"OA-ICP {split} ({n_iter} it)", enabled=show_progress)
@@ -149,7 +154,7 @@ def _refine_all(res, ds, cfg, r, spec, new, flow_root, max_objects, ids, icp_spl
         q = refine_flows(res.params, res.net_cfg, ds, split, spec, new, n_iter=n_iter,
                          temperature=cfg.icp_temperature, flow_root=flow_root, view_sel=cfg.icp_view_sels,
                          sel=sel, batch_size=cfg.train.val_batch_size, show_progress=show_progress,
-                         n_points=0, input_scale=res.input_scale, jobs=jobs)
+                         n_points=0, input_scale=res.input_scale, accept=cfg.icp_accept, jobs=jobs)
         out[split] = q
         log(f"OA-ICP {split}: EPE3D {q['before']['EPE3D']:.4f} -> {q['after']['EPE3D']:.4f}, "
             f"AccS {100 * q['before']['AccS']:.1f} -> {100 * q['after']['AccS']:.1f}")

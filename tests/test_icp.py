@@ -219,3 +219,22 @@ def test_slot_motions_and_blend_equal_per_slot_formulas(rng):
         assert empty.any() == (mask is not mask1) and np.allclose(R[empty], np.eye(3)) and not t[empty].any()
         fast_blend, plain_blend = kabsch.blend_fast(pc1, mask, R, t), kabsch.blend(p, m, R, t)
         np.testing.assert_allclose(fast_blend, plain_blend, rtol=0, atol=1e-14)
+
+
+def test_keep_closer_takes_the_refined_flow_only_where_it_fits_frame_2(rng):
+    """Object 0's input flow is exact and its refined flow is off; object 1 the other way round:
+    each object keeps the flow that lands its points on frame 2's surface."""
+    from ogc_ref import icp
+
+    pc1, pc2, gt, mask1, _, _ = _two_part_pair(rng, n=256)
+    lab = mask1.argmax(-1)
+    off = np.array([0.0, 0.03, 0.02], np.float32)
+    old = np.where((lab == 0)[..., None], gt, gt + off).astype(np.float32)
+    new = np.where((lab == 1)[..., None], gt, gt - off).astype(np.float32)
+    out = icp.keep_closer(pc1, pc2, old, new, mask1)
+    np.testing.assert_array_equal(out, gt)
+    assert out.dtype == new.dtype
+    same = icp.keep_closer(pc1, pc2, gt, gt, mask1)  # ties keep the refined flow
+    np.testing.assert_array_equal(same, gt)
+    with pytest.raises(ValueError, match="flow_new"):
+        icp.keep_closer(pc1, pc2, old, new[:, :10], mask1)

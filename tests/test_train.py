@@ -525,6 +525,6 @@ def test_input_scale_makes_the_method_independent_of_the_data_scale(ds, data, tm
     params = segnet.init(np.random.default_rng(3), config.net_config(_cfg()))
     p = ds.pairs("val", flow="gt+noise:0.02", max_objects=1)[0]
     task = lambda k, s: (params, config.net_config(_cfg()), k * p["pc1"][None], k * p["pc2"][None],  # noqa: E731
-                         k * p["flow1"][None], 2, 0.01, 64, s)
+                         k * p["flow1"][None], 2, 0.01, 64, s, "all")
     one, double = iterative._refine_chunk(task(1, 1.0)), iterative._refine_chunk(task(2, 2.0))
     np.testing.assert_array_equal(2 * one, double)

@@ -40,6 +40,13 @@ def add_parser(sub):
         choices=["all", "train", "val", "test"],
         help="split(s) to refine (default: all)",
     )
+    p.add_argument(
+        "--accept",
+        default="all",
+        choices=["all", "closer"],
+        help="all (official): every object takes its refined flow; closer: an object takes it only where "
+        "its points land closer to frame 2's surface than with the input flow",
+    )
     p.add_argument("--json", default=None, metavar="OUT", help="write the before/after flow metrics here")
     add_jobs_arg(
         p, "worker processes (default: one per core, at most 4); the refined flows do not depend on it"
@@ -84,6 +91,7 @@ def run(args) -> int:
             sel=sel,
             n_points=0,  # whole clouds, as the rounds of `ogc-ref train` do (iterative.run_ogc says why)
             input_scale=ck.input_scale,
+            accept=args.accept,
             jobs=jobs,
         )
         res[split] = q

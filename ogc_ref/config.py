@@ -61,6 +61,10 @@ class TrainConfig:
     # Losses (paper eqs. 1-3; official UnsupervisedOGCLoss): [dynamic, smooth, invariance]
     weights: list = field(default_factory=lambda: [10.0, 0.1, 0.1])  # sup: [ce, dice] = [2.0, 0.0]
     start_steps: list = field(default_factory=lambda: [0, 1000, 0])  # samples before each loss switches on
+    # Not in the official code: samples over which the smoothness weight grows linearly from its
+    # start step to its value (0 = at once, official). A term that starts at once gives Adam a
+    # burst of large normalised steps (its second moments do not know the term yet).
+    smooth_ramp: int = 0
     aug_transform_epoch: int = 20  # invariance views + loss from epoch aug_transform_epoch + 1 on
     aug_scale_low: float = 0.95  # augmentation: per-axis scale range
     aug_scale_high: float = 1.05

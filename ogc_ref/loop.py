@@ -84,6 +84,7 @@ def _unsup_kwargs(cfg: TrainConfig) -> dict:
     return dict(
         weights=tuple(cfg.weights),
         start_steps=tuple(cfg.start_steps),
+        ramps=(0, cfg.smooth_ramp, 0),
         dynamic=dict(loss_norm=cfg.dynamic_loss_norm),
         smooth=dict(
             w_knn=cfg.smooth_w_knn,

@@ -435,3 +435,14 @@ def test_bad_input_raises(rng):
         L.ogc_unsup_loss([pc] * 3, [mask] * 3, [flow] * 3, 0)
     with pytest.raises(ValueError, match="same number"):
         L.ogc_unsup_loss([pc] * 2, [mask] * 4, [flow] * 2, 0)
+
+
+def test_ogc_loss_ramp_grows_a_weight_linearly_from_its_start():
+    from ogc_ref.losses.ogc import _step_weight
+
+    assert _step_weight(None, 0.1, 100, 50) == 0.1  # validation: every weight on
+    assert _step_weight(99, 0.1, 100, 50) == 0 and isinstance(_step_weight(99, 0.1, 100, 50), int)
+    assert _step_weight(100, 0.1, 100, 50) == pytest.approx(0.1 / 50)
+    assert _step_weight(124, 0.1, 100, 50) == pytest.approx(0.1 * 25 / 50)
+    assert _step_weight(149, 0.1, 100, 50) == pytest.approx(0.1) and _step_weight(10**6, 0.1, 100, 50) == 0.1
+    assert _step_weight(100, 0.1, 100) == 0.1  # no ramp: at once (official)

@@ -18,10 +18,13 @@ OGC_WEIGHTS = (10.0, 0.1, 0.1)  # (dynamic, smooth, invariance), paper A.4 and e
 OGC_START_STEPS = (0, 1000, 0)
 
 
-def _step_weight(it, weight, start_step):
-    # official step_lossw: an int 0 before the start step (so the term adds an exact 0)
+def _step_weight(it, weight, start_step, ramp=0):
+    # official step_lossw: an int 0 before the start step (so the term adds an exact 0); with a
+    # ramp (not official) the weight then grows linearly over `ramp` samples
     if it is not None and it < start_step:
         return 0
+    if it is not None and ramp > 0 and it < start_step + ramp:
+        return weight * (it - start_step + 1) / ramp
     return weight
 
 
@@ -33,6 +36,7 @@ def ogc_unsup_loss(
     *,
     weights=OGC_WEIGHTS,
     start_steps=OGC_START_STEPS,
+    ramps=(0, 0, 0),
     dynamic=None,
     smooth=None,
     invariance=None,
@@ -45,6 +49,8 @@ def ogc_unsup_loss(
     it: the training step in samples (official `it * batch_size`); a weight is 0 while
     it < its start step. it=None applies every weight (official step_w=False, validation).
     weights / start_steps: (dynamic, smooth, invariance).
+    ramps: samples over which each weight grows linearly from its start step to its full value
+    (not in the official code, which switches a term on at once; 0 = at once).
     dynamic / smooth / invariance: kwargs of `dynamic_loss`, `smooth_loss`, `invariance_loss`
     (defaults: SAPIEN config).
     With 4 frames the dynamic and smooth terms are averaged over the two views (x 0.5) and the
@@ -63,6 +69,7 @@ def ogc_unsup_loss(
     pcs, masks, flows = unstack(pcs), unstack(masks), unstack(flows)
     w_dyn, w_smooth, w_inv = weights
     s_dyn, s_smooth, s_inv = start_steps
+    r_dyn, r_smooth, r_inv = ramps
     aug = n == 4
 
     def over_frames(fn):
@@ -76,13 +83,14 @@ def ogc_unsup_loss(
     l_smooth = over_frames(lambda i: smooth_loss(pcs[i], masks[i], **smooth))
     terms["dynamic"] = float(getval(l_dyn))
     terms["smooth"] = float(getval(l_smooth))
-    loss = _step_weight(it, w_dyn, s_dyn) * l_dyn + _step_weight(it, w_smooth, s_smooth) * l_smooth
+    w_now = (_step_weight(it, w_dyn, s_dyn, r_dyn), _step_weight(it, w_smooth, s_smooth, r_smooth))
+    loss = w_now[0] * l_dyn + w_now[1] * l_smooth
     if aug:
         l_inv = invariance_loss(masks[0], masks[2], **invariance) + invariance_loss(
             masks[1], masks[3], **invariance
         )
         terms["invariance"] = float(getval(l_inv))
-        loss = loss + _step_weight(it, w_inv, s_inv) * l_inv
+        loss = loss + _step_weight(it, w_inv, s_inv, r_inv) * l_inv
     else:
         terms["invariance"] = 0.0
     terms["entropy"] = float(getval(over_frames(lambda i: entropy_loss(getval(masks[i])))))

@@ -10,7 +10,15 @@ import pytest
 from scipy.spatial import cKDTree
 
 from ogc_ref.cli import main as cli_main
-from ogc_ref.data import family, open_dataset, raycast, synth_free, synth_mobility, synth_sapien
+from ogc_ref.data import (
+    family,
+    mobility_parts,
+    open_dataset,
+    raycast,
+    synth_free,
+    synth_mobility,
+    synth_sapien,
+)
 from ogc_ref.data import geometry as G
 from ogc_ref.paths import tiny_data
 
@@ -118,13 +126,13 @@ def test_mobility_joint_sweeps_are_monotonic_within_limits():
             dq = np.diff(q)
             assert (dq > 0).all() or (dq < 0).all()
     rng = np.random.default_rng(0)
-    joint = synth_mobility._rev((0, 1, 0), (0, 0, 0), 0, 30)
+    joint = mobility_parts._rev((0, 1, 0), (0, 0, 0), 0, 30)
     for _ in range(200):  # steps that overflow the range are shrunk to fit it
         q = synth_mobility.sweep(rng, joint, 4, motion_scale=rng.uniform(0.5, 3))
         assert joint["lo"] - 1e-12 <= q.min() and q.max() <= joint["hi"] + 1e-12
         assert (np.diff(q) > 0).all() or (np.diff(q) < 0).all()
     assert np.ptp(synth_mobility.sweep(rng, joint, 4, motion_scale=0.0)) == 0
-    wide = synth_mobility._rev((0, 1, 0), (0, 0, 0), -180, 180)  # no shrinking: steps scale exactly
+    wide = mobility_parts._rev((0, 1, 0), (0, 0, 0), -180, 180)  # no shrinking: steps scale exactly
     q1, q2 = (synth_mobility.sweep(np.random.default_rng(3), wide, 4, m) for m in (1.0, 1.7))
     assert np.allclose(np.abs(np.diff(q2)), 1.7 * np.abs(np.diff(q1)))
 

@@ -28,7 +28,7 @@ import shutil
 from pathlib import Path
 
 # Modules whose code determines the bytes of a set, besides the generator itself.
-_SHARED = ("geometry", "views", "raycast", "synthset", "fileio")
+_SHARED = ("geometry", "views", "raycast", "synthset", "fileio", "mobility_parts")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -60,8 +60,10 @@ def add_parser(sub):
     r = dsub.add_parser(
         "synth-room",
         help="OGC-DR-like dynamic rooms in the official OGC-DR layout",
-        description="4-8 solids on a floor, rigid motions over 4 frames (rotation +-10 deg about y/x/z "
-        "w.p. 0.6/0.2/0.2, x-z shifts 0.02-0.04), FPS-subsampled surface points. Deterministic.",
+        description="4-8 pieces of furniture of the seven ShapeNet categories of OGC-DR on a floor, "
+        "sized, placed and moved rigidly over 4 frames as the official build_ogcdr.py does (rotation "
+        "+-10 deg about y/x/z w.p. 0.6/0.2/0.2, x-z shifts 0.02-0.04), FPS-subsampled surface points. "
+        "Deterministic.",
     )
     r.add_argument("out", help="output folder (created)")
     r.add_argument("--seed", type=int, default=0)
@@ -70,6 +72,11 @@ def add_parser(sub):
     r.add_argument("--n-test", type=int, default=8)
     r.add_argument(
         "--n-points", type=int, default=2048, help="points per frame (OGC-DR: 2048; CPU preset: 1024)"
+    )
+    r.add_argument(
+        "--keep-background",
+        action="store_true",
+        help="also sample the floor and the walls, label 0 (official --keep_background; off by default)",
     )
     r.set_defaults(func=_synth_room)
 
@@ -96,7 +103,7 @@ def _scale_flags(p):
 
 
 # generate() keywords taken from the parsed arguments when a command has them
-_SETTINGS = ("motion_scale", "camera_scale", "part_scale", "sampling", "n_parts")
+_SETTINGS = ("motion_scale", "camera_scale", "part_scale", "sampling", "n_parts", "keep_background")
 
 
 def _synth(module_name, args) -> int:

@@ -1,18 +1,28 @@
-"""OGC-DR-like dynamic rooms written in the official OGC-DR layout.
+"""OGC-DR-like dynamic rooms written in the official OGC-DR layout, following the official
+`data_prepare/ogcdr/build_ogcdr.py`.
 
-A room is a floor (y = -0.5, thickness 0.01, not kept in the points) of size 1 x U(0.6, 1)
-(axis chosen at random) with walls; 4-8 solid objects (boxes, cylinders, tables, chairs,
-lamps, sofas built from boxes and cylinders) of longest side in the official per-count
-scale intervals (8 objects: 0.2-0.3 ... 4 objects: 0.25-0.45), standing on the floor, initial
-yaw U(0, 360), non-overlapping xz bounding boxes. In each of the next 3 frames every object
-turns by U(-10, 10) deg about y (p = 0.6) or about x or z (p = 0.2 each), is put back onto
-the floor, and shifts in x and z by +-U(0.02, 0.04) each (the official lower bound that
-enforces motion); placements that overlap another object or leave the room are redrawn
-(as in the official `build_ogcdr.py`). Points: 8 x n_points area-weighted surface samples,
-furthest-point subsampled to n_points (official: 100k then FPS to 2048).
+A room is a floor (top at y = -0.49, 0.01 thick) of size 1 x U(0.6, 1) (axis chosen at random)
+inside four walls 0.01 thick and U(0.2, 0.4) high. K objects (K = 4..8; the official set has as
+many rooms of each K) are drawn uniformly from the seven ShapeNet categories of OGC-DR (bench,
+cabinet, chair, display, lamp, sofa, table: `furniture`), each scaled to a longest side drawn
+from the official interval of its K (8: 0.2-0.3, 7: 0.2-0.35, 6: 0.25-0.35, 5: 0.25-0.4,
+4: 0.25-0.45), turned by U(0, 360) deg about y, stood on the floor and placed uniformly in the
+room with xz bounding boxes apart (1000 tries per object, else the room is drawn again).
 
-Layout written (official): ROOT/data/{train,val,test}.lst, ROOT/data/<NN_XXXXXX>/pc_XX.npy
-(N, 3) float32 (world frame), segm_XX.npy (N,) int16 ids 1..K, pose_XX.npy (K, 4, 4) float64.
+Frames 1-3: every object turns by U(-10, 10) deg about y (p 0.6) or about x or z (p 0.2 each),
+its rotation composed with the previous one about its bounding-box centre, is stood on the
+floor again and shifted by +-U(0.02, 0.04) in x and in z (the official lower bound that enforces
+motion); a shift that leaves the room or meets an object placed before it in this frame is
+drawn again (1000 tries, else the frame is drawn again; after 20 failed frames the room is).
+
+Points (official `sample_pointcloud`): area-weighted samples on the objects' outer surfaces,
+and, with keep_background, on the floor's top and the walls' inner faces (label 0, zero flow;
+the official default, kept here, removes them), furthest-point subsampled to n_points
+(official: 100k samples, FPS to 2048). Labels 1..K in object order.
+
+Layout written (official): ROOT/data/{train,val,test}.lst, ROOT/data/<KK_XXXXXX>/pc_XX.npy
+(N, 3) float32 (world frame), segm_XX.npy (N,) int16 ids 1..K, pose_XX.npy (K, 4, 4) float64
+object-to-world poses (the object frame: its canonical bounding box centred at the origin).
 Deterministic: scene k of a split comes from default_rng([seed, split offset + k]).
 """
 
@@ -22,86 +32,27 @@ from pathlib import Path
 
 import numpy as np
 
-from . import fileio
+from . import fileio, synthset
+from . import furniture as F
 from . import geometry as G
 
 DEG = np.pi / 180
-GROUND_LEVEL = -0.5 + 0.01
+GROUND_HEIGHT, GROUND_THICKNESS = -0.5, 0.01
+GROUND_LEVEL = GROUND_HEIGHT + GROUND_THICKNESS
 WALL = 0.01
-SPLIT_OFFSET = {"train": 0, "val": 100000, "test": 200000}
+WALL_HEIGHT = (0.2, 0.4)
+XZ_GROUND_RANGE = (0.6, 1.0)
 SCALE_INTERVALS = {8: (0.2, 0.3), 7: (0.2, 0.35), 6: (0.25, 0.35), 5: (0.25, 0.4), 4: (0.25, 0.45)}
-
-
-def _solid(rng):
-    """Canonical object: primitives centred at the bbox centre, longest side 1 (scaled later)."""
-    kind = rng.choice(["box", "cylinder", "table", "chair", "lamp", "sofa"])
-    if kind == "box":
-        prims = [G.box((0, 0, 0), rng.uniform(0.4, 1.0, 3))]
-    elif kind == "cylinder":
-        prims = [G.cyl((0, 0, 0), rng.uniform(0.2, 0.5), rng.uniform(0.4, 1.0))]
-    elif kind == "table":
-        w, d, h, t, leg = rng.uniform(0.7, 1.0), rng.uniform(0.5, 1.0), rng.uniform(0.5, 0.8), 0.06, 0.07
-        prims = [G.box((0, h - t / 2, 0), (w, t, d))]
-        prims += [
-            G.box((sx * (w / 2 - leg), (h - t) / 2, sz * (d / 2 - leg)), (leg, h - t, leg))
-            for sx in (-1, 1)
-            for sz in (-1, 1)
-        ]
-    elif kind == "chair":
-        w, hs, hb, t, leg = rng.uniform(0.5, 0.7), rng.uniform(0.4, 0.5), rng.uniform(0.4, 0.5), 0.06, 0.06
-        prims = [G.box((0, hs - t / 2, 0), (w, t, w)), G.box((0, hs + hb / 2, -w / 2 + t / 2), (w, hb, t))]
-        prims += [
-            G.box((sx * (w / 2 - leg), (hs - t) / 2, sz * (w / 2 - leg)), (leg, hs - t, leg))
-            for sx in (-1, 1)
-            for sz in (-1, 1)
-        ]
-    elif kind == "lamp":
-        r, hp, rs = rng.uniform(0.15, 0.25), rng.uniform(0.6, 0.9), rng.uniform(0.2, 0.3)
-        prims = [
-            G.cyl((0, 0.02, 0), r, 0.04),
-            G.cyl((0, 0.04 + hp / 2, 0), 0.03, hp),
-            G.cyl((0, 0.04 + hp, 0), rs, 0.25),
-        ]
-    else:  # sofa: seat, back, two arms
-        w, d, hs, hb = (
-            rng.uniform(0.8, 1.0),
-            rng.uniform(0.35, 0.5),
-            rng.uniform(0.2, 0.3),
-            rng.uniform(0.2, 0.3),
-        )
-        a = 0.1
-        prims = [
-            G.box((0, hs / 2, 0), (w, hs, d)),
-            G.box((0, hs + hb / 2, -d / 2 + a / 2), (w, hb, a)),
-            G.box((-w / 2 + a / 2, hs + a / 2, 0), (a, a, d)),
-            G.box((w / 2 - a / 2, hs + a / 2, 0), (a, a, d)),
-        ]
-    v = np.concatenate([G.vertices(p) for p in prims])
-    c, ext = 0.5 * (v.min(0) + v.max(0)), (v.max(0) - v.min(0)).max()
-    out = []
-    for p in prims:
-        q = dict(p)
-        T = p["T"].copy()
-        T[:3, 3] = (T[:3, 3] - c) / ext
-        q["T"], q["size"] = T, p["size"] / ext
-        out.append(q)
-    return out, str(kind)
-
-
-def _scaled(prims, s):
-    out = []
-    for p in prims:
-        T = p["T"].copy()
-        T[:3, 3] *= s
-        out.append({"kind": p["kind"], "T": T, "size": p["size"] * s})
-    return out
-
-
-def _xz_box(verts):
-    return np.array([verts[:, [0, 2]].min(0), verts[:, [0, 2]].max(0)])
+PROB_ROTATION_Y = 0.6
+MOTION_ANGLE = (-10.0, 10.0)  # degrees, about y and about x / z alike
+MOTION_SHIFT = (0.02, 0.04)  # per axis (x and z), random sign
+MAX_TRIES = 1000  # placements per object before the frame (or, for frame 0, the room) fails
+MAX_FAILED_FRAMES = 20
+SPLIT_OFFSET = synthset.SPLIT_OFFSET
 
 
 def _overlap(a, b):
+    """Whether xz boxes a, b (2, 2) = [lo, hi] overlap (official check_intersection_interval)."""
     return bool(np.all(np.abs(a.sum(0) - b.sum(0)) / 2 < ((a[1] - a[0]) + (b[1] - b[0])) / 2))
 
 
@@ -110,20 +61,15 @@ def _inside(box, xz_range):
     return bool(np.all(box[0] >= lo) and np.all(box[1] <= hi))
 
 
-def _grounded(R, t_xz, verts_local):
-    """Pose with rotation R, xz translation t_xz, lifted so the lowest vertex is on the floor."""
-    w = verts_local @ R.T
-    T = G.make_T(R, [t_xz[0], GROUND_LEVEL - w[:, 1].min(), t_xz[1]])
-    return T
-
-
-def _first_frame(rng, verts, xz_range, max_iter=1000):
+def _first_frame(rng, objs, xz_range):
+    """Poses (K, 4, 4) of frame 0, or None when an object finds no free place."""
+    yaws = rng.uniform(0, 360, len(objs)) * DEG
     poses, boxes = [], []
-    for v in verts:
-        R = G.rot((0, 1, 0), rng.uniform(0, 360) * DEG)
-        w = v @ R.T
-        ext = w[:, [0, 2]].max(0) - w[:, [0, 2]].min(0)
-        for _ in range(max_iter):
+    for prims, yaw in zip(objs, yaws):
+        R = G.rot((0, 1, 0), yaw)
+        lo, hi = F.aabb(prims, G.make_T(R))
+        ext = (hi - lo)[[0, 2]]
+        for _ in range(MAX_TRIES):
             loc0 = -xz_range / 2 + WALL + rng.uniform(0, 1, 2) * (xz_range - ext - 2 * WALL)
             box = np.array([loc0, loc0 + ext])
             if not any(_overlap(box, b) for b in boxes):
@@ -131,97 +77,177 @@ def _first_frame(rng, verts, xz_range, max_iter=1000):
         else:
             return None
         boxes.append(box)
-        poses.append(_grounded(R, loc0 - w[:, [0, 2]].min(0), v))
-    return poses
+        poses.append(G.make_T(R, [loc0[0] - lo[0], GROUND_LEVEL - lo[1], loc0[1] - lo[2]]))
+    return np.array(poses)
 
 
-def _next_frame(rng, verts, poses, xz_range, max_iter=1000):
+def _turn(rng):
+    """The rotation (3, 3) of one object between two frames."""
+    if rng.uniform() < PROB_ROTATION_Y:
+        axis = (0, 1, 0)
+        angle = rng.uniform(*MOTION_ANGLE)
+    else:
+        angle = rng.uniform(*MOTION_ANGLE)
+        axis = (1, 0, 0) if rng.uniform() < 0.5 else (0, 0, 1)
+    return G.rot(axis, angle * DEG)
+
+
+def _next_frame(rng, objs, poses, xz_range):
+    """Poses (K, 4, 4) of the next frame, or None when an object finds no free place."""
+    turned = []
+    for prims, T in zip(objs, poses):
+        R = _turn(rng) @ T[:3, :3]
+        lo, hi = F.aabb(prims, G.make_T(R))
+        turned.append((R, lo, hi, np.array([T[0, 3], GROUND_LEVEL - lo[1], T[2, 3]])))
     new, boxes = [], []
-    for v, T in zip(verts, poses):
-        if rng.uniform() < 0.6:
-            axis = (0, 1, 0)
-        else:
-            axis = (1, 0, 0) if rng.uniform() < 0.5 else (0, 0, 1)
-        R = G.rot(axis, rng.uniform(-10, 10) * DEG) @ T[:3, :3]
-        base = _grounded(R, T[[0, 2], 3], v)
-        for _ in range(max_iter):
-            d = rng.uniform(0.02, 0.04, 2) * rng.choice([-1.0, 1.0], 2)
-            cand = base.copy()
-            cand[[0, 2], 3] += d
-            box = _xz_box(G.transform(cand, v))
+    for R, lo, hi, t in turned:
+        last = np.array([lo + t, hi + t])[:, [0, 2]]
+        for _ in range(MAX_TRIES):
+            d = rng.uniform(*MOTION_SHIFT, 2) * rng.choice([-1.0, 1.0], 2)
+            box = last + d
             if _inside(box, xz_range) and not any(_overlap(box, b) for b in boxes):
                 break
         else:
             return None
         boxes.append(box)
-        new.append(cand)
-    return new
+        new.append(G.make_T(R, t + [d[0], 0.0, d[1]]))
+    return np.array(new)
 
 
-def _sample_frame(rng, objs, poses, n_points, xz_range, oversample=8):
-    from ogc_ref.ops import furthest_point_sample
+def draw_room(rng, *, n_frames=4, n_objects=None):
+    """Objects and their motion, before any point is sampled: dict objs (K lists of primitives in
+    the object frame), categories, variants (K,), scales (K,), xz_range (2,), wall_height,
+    pose (F, K, 4, 4) float64 and failed_frames (frame draws redrawn, over all rooms drawn)."""
+    K = int(rng.integers(4, 9)) if n_objects is None else int(n_objects)
+    if K not in SCALE_INTERVALS:
+        raise ValueError(f"n_objects must be one of {sorted(SCALE_INTERVALS)} (official), got {n_objects!r}")
+    failed = 0
+    while True:
+        built = [F.build(rng) for _ in range(K)]
+        scales = rng.uniform(*SCALE_INTERVALS[K], K)
+        objs = [F.scaled(prims, s) for (prims, _, _), s in zip(built, scales)]
+        r = rng.uniform(*XZ_GROUND_RANGE)
+        xz_range = np.array([1.0, r]) if rng.uniform() < 0.5 else np.array([r, 1.0])
+        wall_height = rng.uniform(*WALL_HEIGHT)
+        poses = _first_frame(rng, objs, xz_range)
+        if poses is None:
+            continue
+        seq, fails = [poses], 0
+        while len(seq) < n_frames and fails <= MAX_FAILED_FRAMES:
+            nxt = _next_frame(rng, objs, seq[-1], xz_range)
+            if nxt is None:
+                fails += 1
+            else:
+                seq.append(nxt)
+        failed += fails
+        if len(seq) == n_frames:
+            return {
+                "objs": objs,
+                "categories": [c for _, c, _ in built],
+                "variants": [v for _, _, v in built],
+                "scales": scales,
+                "xz_range": xz_range,
+                "wall_height": float(wall_height),
+                "pose": np.array(seq),
+                "failed_frames": failed,
+            }
 
+
+def background(xz_range, wall_height):
+    """The floor and the four walls as boxes (official get_ground, get_walls)."""
+    X, Z = xz_range
+    y0, y1 = GROUND_LEVEL, GROUND_LEVEL + wall_height
+    return [
+        G.box((0, GROUND_HEIGHT + GROUND_THICKNESS / 2, 0), (X, GROUND_THICKNESS, Z)),
+        G.box((0, (y0 + y1) / 2, -Z / 2 + WALL / 2), (X, wall_height, WALL)),
+        G.box((-X / 2 + WALL / 2, (y0 + y1) / 2, 0), (WALL, wall_height, Z)),
+        G.box((0, (y0 + y1) / 2, Z / 2 - WALL / 2), (X, wall_height, WALL)),
+        G.box((X / 2 - WALL / 2, (y0 + y1) / 2, 0), (WALL, wall_height, Z)),
+    ]
+
+
+def _surface_samples(rng, objs, poses, n, bg):
+    """n area-weighted samples on the posed objects (hidden faces dropped) and the background
+    prims bg: points (n', 3) float64, labels (n',) int (0 background, k + 1 object k)."""
     prims, owner = [], []
     for k, (o, T) in enumerate(zip(objs, poses)):
-        for p in o:
-            q = dict(p)
-            q["T"] = T @ p["T"]
-            prims.append(q)
-            owner.append(k)
-    x, which = G.sample(prims, oversample * n_points, rng)
-    segm = np.asarray(owner)[which] + 1
-    keep = x[:, 1] > GROUND_LEVEL - 1e-4
-    keep &= np.all(np.abs(x[:, [0, 2]]) < xz_range / 2 - WALL + 1e-4, axis=1)
-    x, segm = x[keep].astype(np.float32), segm[keep]
+        prims += F.posed(o, T)
+        owner += [k + 1] * len(o)
+    prims += bg
+    owner += [0] * len(bg)
+    owner = np.asarray(owner)
+    x, which = G.sample(prims, n, rng)
+    keep = np.ones(len(x), bool)
+    for k in range(1, len(objs) + 1):
+        ids = np.flatnonzero(owner == k)
+        sel = np.flatnonzero((which >= ids[0]) & (which <= ids[-1]))
+        keep[sel] = F.visible(prims[ids[0] : ids[-1] + 1], x[sel], which[sel] - ids[0])
+    return x[keep], owner[which[keep]]
+
+
+def sample_frame(rng, objs, poses, n_points, xz_range, bg=(), oversample=8):
+    """Points (n_points, 3) float32 and labels (n_points,) int16 of one frame: at least
+    oversample x n_points surface samples inside the room above the floor, FPS to n_points."""
+    from ogc_ref.ops import furthest_point_sample
+
+    xs, ls, n = [], [], 0
+    while n < oversample * n_points:
+        x, lab = _surface_samples(rng, objs, poses, oversample * n_points, list(bg))
+        # the official mask: drop the floor's and the walls' thickness
+        keep = x[:, 1] > GROUND_LEVEL - 1e-4
+        keep &= np.all(np.abs(x[:, [0, 2]]) < xz_range / 2 - WALL + 1e-4, axis=1)
+        xs.append(x[keep])
+        ls.append(lab[keep])
+        n += int(keep.sum())
+    x, segm = np.concatenate(xs).astype(np.float32), np.concatenate(ls)
     perm = rng.permutation(x.shape[0])  # FPS starts at index 0: make that a random point
     x, segm = x[perm], segm[perm]
     idx = np.asarray(furthest_point_sample(x[None], n_points)[0])
     return x[idx], segm[idx].astype(np.int16)
 
 
-def make_room(rng, *, n_points=2048, n_frames=4, n_objects=None):
-    """One scene: dict pc (F, N, 3) float32, segm (F, N) int16, pose (F, K, 4, 4) float64, kinds."""
-    while True:
-        K = int(n_objects or rng.integers(4, 9))
-        lo, hi = SCALE_INTERVALS.get(K, (0.2, 0.45))
-        objs, kinds = [], []
-        for _ in range(K):
-            prims, kind = _solid(rng)
-            objs.append(_scaled(prims, rng.uniform(lo, hi)))
-            kinds.append(kind)
-        r = rng.uniform(0.6, 1.0)
-        xz_range = np.array([1.0, r]) if rng.uniform() < 0.5 else np.array([r, 1.0])
-        verts = [np.concatenate([G.vertices(p) for p in o]) for o in objs]
-        poses = _first_frame(rng, verts, xz_range)
-        if poses is None:
-            continue
-        seq = [poses]
-        for _ in range(20 * n_frames):
-            if len(seq) == n_frames:
-                break
-            nxt = _next_frame(rng, verts, seq[-1], xz_range)
-            if nxt is not None:
-                seq.append(nxt)
-        if len(seq) < n_frames:
-            continue
-        pcs, segms = zip(*(_sample_frame(rng, objs, P, n_points, xz_range) for P in seq))
-        return {"pc": np.stack(pcs), "segm": np.stack(segms), "pose": np.array(seq), "kinds": kinds}
+def make_room(rng, *, n_points=2048, n_frames=4, n_objects=None, keep_background=False):
+    """One scene: dict pc (F, N, 3) float32, segm (F, N) int16, pose (F, K, 4, 4) float64, and
+    the `draw_room` entries (categories, variants, scales, xz_range, wall_height, ...)."""
+    room = draw_room(rng, n_frames=n_frames, n_objects=n_objects)
+    bg = background(room["xz_range"], room["wall_height"]) if keep_background else []
+    frames = [sample_frame(rng, room["objs"], P, n_points, room["xz_range"], bg) for P in room["pose"]]
+    pcs, segms = zip(*frames)
+    return {**room, "pc": np.stack(pcs), "segm": np.stack(segms)}
 
 
-def generate(out_dir, *, seed=0, n_train=20, n_val=4, n_test=8, n_points=2048, n_frames=4, readme=True):
+def generate(
+    out_dir,
+    *,
+    seed=0,
+    n_train=20,
+    n_val=4,
+    n_test=8,
+    n_points=2048,
+    n_frames=4,
+    keep_background=False,
+    readme=True,
+):
     """Write an OGC-DR-layout set of synthetic rooms to out_dir; returns {split: [scene names]}.
 
     n_points: 2048 like OGC-DR; 512 or 1024 is the CPU preset (the bundled ogcdr_tiny uses 1024).
+    keep_background: also sample the floor and the walls (label 0), as the official
+        `--keep_background`; off by default, as there.
     """
+    counts = synthset.check_counts(n_train, n_val, n_test)
+    n_points = synthset.check_n_points(n_points)
     out = Path(out_dir)
     lists = {}
-    for split, n in (("train", n_train), ("val", n_val), ("test", n_test)):
-        if int(n) < 0:
-            raise ValueError(f"n_{split} must be >= 0, got {n}")
+    for split, n in counts.items():
         names = []
-        for k in range(int(n)):
+        for k in range(n):
             rid = SPLIT_OFFSET[split] + k
-            room = make_room(np.random.default_rng([int(seed), rid]), n_points=n_points, n_frames=n_frames)
+            room = make_room(
+                np.random.default_rng([int(seed), rid]),
+                n_points=n_points,
+                n_frames=n_frames,
+                keep_background=bool(keep_background),
+            )
             name = f"{room['pose'].shape[1]:02d}_{rid:06d}"
             for f in range(n_frames):
                 d = out / "data" / name
@@ -234,12 +260,20 @@ def generate(out_dir, *, seed=0, n_train=20, n_val=4, n_test=8, n_points=2048, n
         lists[split] = names
     if readme:
         args = f"--seed {seed} --n-train {n_train} --n-val {n_val} --n-test {n_test} --n-points {n_points}"
+        args += " --keep-background" if keep_background else ""
         (out / "README.md").write_text(
             "# Synthetic OGC-DR-like dynamic rooms (official OGC-DR layout)\n\n"
             "Generated by ogc-ref, deterministically (same command -> same bytes):\n\n"
             f"    ogc-ref data synth-room {out_dir} {args}\n\n"
-            "Not real OGC-DR data: 4-8 solids (boxes, cylinders, tables, chairs, lamps, sofas) on a floor,\n"
-            "moving rigidly over 4 frames (rotation +-10 deg about y/x/z w.p. 0.6/0.2/0.2, x-z shifts of\n"
-            "0.02-0.04). See docs/data.md.\n"
+            "Not real OGC-DR data: rooms of 4-8 pieces of furniture of the seven ShapeNet categories of\n"
+            "OGC-DR (bench, cabinet, chair, display, lamp, sofa, table), built from boxes, cylinders and\n"
+            "spheres, sized, placed and moved rigidly over 4 frames as the official build_ogcdr.py does\n"
+            "(rotation +-10 deg about y/x/z w.p. 0.6/0.2/0.2, x-z shifts of 0.02-0.04).\n"
+            + (
+                "Floor and walls kept (label 0)"
+                if keep_background
+                else "Floor and walls not kept (official default)"
+            )
+            + ". See docs/data.md.\n"
         )
     return lists

@@ -156,30 +156,73 @@ def principal_plane(pc):
     return xy
 
 
-def plot_segmentation_grid(rows, out, *, dpi=120, point_size=6):
+VIEWS = ("principal", "top")
+
+
+def flat_view(pc, view="principal"):
+    """2-D coordinates (N, 2) of pc (N, 3) and the order (N,) to draw the points in.
+
+    view: "principal" (`principal_plane`, points in their given order) or "top", seen from above
+    (y up is the floor normal): x to the right, z down the page, points drawn from the lowest to
+    the highest so that a table top hides its legs as it does from above.
+    """
+    pc = np.asarray(pc, np.float64)
+    if view == "principal":
+        return principal_plane(pc), np.arange(len(pc))
+    if view == "top":
+        return np.stack([pc[:, 0], -pc[:, 2]], 1), np.argsort(pc[:, 1], kind="stable")
+    raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
+
+
+def _height_shade(colors, pc, labels, view):
+    """In the top view, darken the lower points of each segment (factor 0.45 at its lowest point,
+    1 at its highest), so that a seat reads below its back and a table top keeps its colour;
+    other views keep the colours."""
+    if view != "top" or len(pc) == 0:
+        return colors
+    y = np.asarray(pc, np.float64)[:, 1]
+    t = np.ones_like(y)
+    for lab in np.unique(labels):
+        sel = labels == lab
+        lo, span = y[sel].min(), np.ptp(y[sel])
+        if span > 0:
+            t[sel] = (y[sel] - lo) / span
+    return colors * (0.45 + 0.55 * t)[:, None]
+
+
+def _flat_scatter(ax, pc, labels, view, point_size):
+    xy, order = flat_view(pc, view)
+    c = _height_shade(label_colors(labels), pc, np.asarray(labels), view)
+    ax.scatter(xy[order, 0], xy[order, 1], c=c[order], s=point_size, linewidths=0)
+    return xy
+
+
+def plot_segmentation_grid(rows, out, *, dpi=120, point_size=6, view="principal"):
     """A grid of 2-D views: one row per frame, one column per segmentation, colours matched to the
     ground truth of the row (the first labelling), so a part found by a method has the colour of
     its ground-truth part.
 
     rows: list of (name, pc (N, 3), {column title: labels (N,) int}); the first entry of each dict
     is the reference (the ground truth); every row has the same column titles.
-    out: PNG path. Each point cloud is drawn in its plane of largest spread (`principal_plane`).
+    out: PNG path. view: "principal" draws each cloud in its plane of largest spread
+    (`principal_plane`), "top" seen from above (`flat_view`: rooms, y up), lower points darker.
     """
     plt = _plt()
     if not rows:
         raise ValueError("rows must not be empty")
+    if view not in VIEWS:
+        raise ValueError(f"view must be one of {VIEWS}, got {view!r}")
     cols = list(rows[0][2])
     if any(list(r[2]) != cols for r in rows):
         raise ValueError("every row needs the same columns, in the same order")
     fig, axes = plt.subplots(len(rows), len(cols), figsize=(2.6 * len(cols), 2.6 * len(rows)), squeeze=False)
     for i, (name, pc, labs) in enumerate(rows):
-        xy = principal_plane(pc)
         ref = np.asarray(labs[cols[0]], np.int64)
         for j, title in enumerate(cols):
             lab = np.asarray(labs[title], np.int64)
             lab = lab if j == 0 else match_labels(ref, lab)
             ax = axes[i, j]
-            ax.scatter(xy[:, 0], xy[:, 1], c=label_colors(lab), s=point_size, linewidths=0)
+            _flat_scatter(ax, pc, lab, view, point_size)
             ax.set_aspect("equal")
             ax.set_xticks([])
             ax.set_yticks([])
@@ -188,6 +231,76 @@ def plot_segmentation_grid(rows, out, *, dpi=120, point_size=6):
             if j == 0:
                 ax.set_ylabel(name, fontsize=8)
     fig.tight_layout()
+    fig.savefig(out, dpi=dpi)
+    plt.close(fig)
+    return out
+
+
+def _side_azimuth(pts):
+    """The azimuth (degrees, matplotlib's, about the vertical) of a view across the longest
+    horizontal extent of pts (N, 3), turned by 25 deg: a sofa or a bench is seen from its front
+    or back, not end-on."""
+    xz = np.asarray(pts, np.float64)[:, [0, 2]]
+    if len(xz) < 3:
+        return -60.0
+    _, _, vt = np.linalg.svd(xz - xz.mean(0), full_matrices=False)
+    minor = vt[1]
+    return float(np.degrees(np.arctan2(minor[1], minor[0]))) + 25.0
+
+
+def plot_room_pair(pair, out, *, max_arrows=256, title=None, seed=0, dpi=110, point_size=7):
+    """A pair of room frames: frame 1 and frame 2 seen from above (x right, z down the page;
+    `flat_view` "top"), coloured by object with the lower points of an object darker; frame 1's
+    flow arrows (their x-z part, to scale) over frame 2 in grey, from above; below, each object
+    of frame 1 on its own in 3-D, where a piece of furniture shows its side. The top views share
+    their axes.
+
+    pair: dict with pc1, pc2 (N, 3), segm1, segm2 (N,), flow1 (N, 3) (see ogc_ref.data).
+    out: PNG path. Arrows: a seeded subsample of max_arrows points of frame 1, coloured by object.
+    """
+    plt = _plt()
+    pc1, pc2 = np.asarray(pair["pc1"], np.float64), np.asarray(pair["pc2"], np.float64)
+    s1, s2, f1 = np.asarray(pair["segm1"]), np.asarray(pair["segm2"]), np.asarray(pair["flow1"], np.float64)
+    views = pair.get("view_sel", (0, 1))
+    ids = [int(k) for k in np.unique(s1)]
+    n_thumb = max(len(ids), 4)
+    fig = plt.figure(figsize=(15, 5.2 + 15 / n_thumb))
+    grid = fig.add_gridspec(2, 1, height_ratios=(5.2, 15 / n_thumb))
+    top, bottom = grid[0].subgridspec(1, 3), grid[1].subgridspec(1, n_thumb)
+    axes = [fig.add_subplot(top[0])]
+    axes += [fig.add_subplot(top[k], sharex=axes[0], sharey=axes[0]) for k in (1, 2)]
+    for ax, pc, s, ttl in (
+        (axes[0], pc1, s1, f"frame 1 (view {views[0]}) by object, from above"),
+        (axes[1], pc2, s2, f"frame 2 (view {views[1]}) by object, from above"),
+    ):
+        _flat_scatter(ax, pc, s, "top", point_size)
+        ax.set_title(ttl, fontsize=9)
+    ax = axes[2]
+    xy2, _ = flat_view(pc2, "top")
+    ax.scatter(xy2[:, 0], xy2[:, 1], c=[[0.72, 0.72, 0.72]], s=point_size * 0.6, linewidths=0)
+    sel = np.random.default_rng(seed).permutation(pc1.shape[0])[:max_arrows]
+    xy1, _ = flat_view(pc1[sel], "top")
+    col = label_colors(s1[sel])
+    ax.quiver(xy1[:, 0], xy1[:, 1], f1[sel, 0], -f1[sel, 2], color=col, angles="xy", scale_units="xy",
+              scale=1, width=0.004, headwidth=3.5)  # fmt: skip
+    ax.scatter(xy1[:, 0], xy1[:, 1], c=col, s=point_size * 0.8, linewidths=0)
+    mags = np.linalg.norm(f1, axis=1)
+    ax.set_title(f"flow 1->2 from above, to scale (grey: frame 2)\n|flow| mean {mags.mean():.3f}, "
+                 f"max {mags.max():.3f}", fontsize=9)  # fmt: skip
+    for ax in axes:
+        ax.set_aspect("equal")
+        ax.set_xlabel("x", fontsize=8)
+        ax.set_ylabel("-z", fontsize=8)
+        ax.tick_params(labelsize=7)
+    for k, lab in enumerate(ids):  # each object of frame 1 on its own, in 3-D
+        ax = fig.add_subplot(bottom[k], projection="3d")
+        pts = pc1[s1 == lab]
+        ax.scatter(*_xyz(pts), c=label_colors(np.full(len(pts), lab)), s=point_size, depthshade=False)
+        _frame_axes(ax, [pts], elev=15, azim=_side_azimuth(pts))
+        ax.set_axis_off()
+        ax.set_title(f"object {lab} ({len(pts)} points)", fontsize=8)
+    fig.suptitle(title or f"{pair.get('name', '')} view_sel {tuple(views)}", fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
     fig.savefig(out, dpi=dpi)
     plt.close(fig)
     return out

@@ -9,7 +9,7 @@ def add_parser(sub):
         help="draw the two frames of a pair coloured by part, with flow arrows (PNG)",
         description="Pair I of a split (pairs are item-major over the view selections, as in the official "
         "loaders): frame 1 and frame 2 coloured by ground-truth part, and frame 1 with its flow arrows over "
-        "frame 2 in grey.",
+        "frame 2 in grey; for rooms (OGC-DR) seen from above, with each object of frame 1 in 3-D.",
     )
     p.add_argument("data", help="dataset folder or bundled set name (sapien_tiny, ogcdr_tiny)")
     p.add_argument("--split", default="test")
@@ -20,20 +20,28 @@ def add_parser(sub):
     p.add_argument(
         "--allow-pickle", action="store_true", help="allow the pickled SAPIEN 'trans' (trusted files only)"
     )
+    p.add_argument(
+        "--view",
+        choices=("auto", "3d", "room"),
+        default="auto",
+        help="3d: three 3-D panels; room: the frames and the flow seen from above, and each object in 3-D "
+        "(viz.plot_room_pair); auto: room for OGC-DR data, 3d otherwise",
+    )
     p.add_argument("--out", default="pair.png", help="output PNG")
     p.set_defaults(func=_run)
 
 
 def _run(args) -> int:
     from ogc_ref.data import open_dataset
-    from ogc_ref.viz import plot_pair
+    from ogc_ref.viz import plot_pair, plot_room_pair
 
     ds = open_dataset(args.data, allow_pickle=args.allow_pickle, flow_root=args.flow_root)
     pairs = ds.pairs(args.split, view_sel=[args.view_sel] if args.view_sel else None, flow=args.flow)
     if not -len(pairs) <= args.index < len(pairs):
         raise ValueError(f"--index {args.index} out of range: split {args.split!r} has {len(pairs)} pairs")
     pair = pairs[args.index]
-    plot_pair(
+    room = args.view == "room" or (args.view == "auto" and ds.kind == "ogcdr")
+    (plot_room_pair if room else plot_pair)(
         pair,
         args.out,
         title=f"{ds.kind} {args.split} #{args.index}: {pair['name']} view_sel {pair['view_sel']}",

@@ -4,9 +4,11 @@ import hashlib
 import json
 
 import numpy as np
+import pytest
 from scipy.spatial import cKDTree
 
-from ogc_ref.data import open_dataset, synth_room, synth_sapien
+from ogc_ref.data import furniture, open_dataset, synth_room, synth_sapien
+from ogc_ref.data import geometry as G
 
 
 def _hashes(root):
@@ -92,3 +94,126 @@ def test_room_generator_deterministic_and_layout(tmp_path):
     for p in ds.pairs("train"):
         m = np.linalg.norm(p["flow1"], axis=1)
         assert 0.005 < m.mean() < 0.2
+    synth_room.generate(tmp_path / "c", seed=4, n_train=1, n_val=0, n_test=0, n_points=256, readme=False)
+    assert _hashes(tmp_path / "c") != ha
+
+
+def _on_surface(prims, x, tol=2e-5):
+    """Whether points x (n, 3) lie on the outer surface of the solids (n,) bool: on or inside one
+    solid within tol, and not deeper than tol inside any closed one."""
+    near = np.zeros(len(x), bool)
+    deep = np.zeros(len(x), bool)
+    for p in prims:
+        near |= G.inside(p, x, margin=-tol)
+        if not p.get("open"):
+            deep |= G.inside(p, x, margin=tol)
+    return near & ~deep
+
+
+def test_furniture_categories_build_normalised_and_visible():
+    """Every official category builds, centred with longest side 1, and keeps most of its samples
+    on its outer surface (the caps of an open shade and contact faces are dropped)."""
+    assert furniture.CATEGORIES == ("bench", "cabinet", "chair", "display", "lamp", "sofa", "table")
+    for cat in furniture.CATEGORIES:
+        variants = set()
+        for k in range(10):
+            rng = np.random.default_rng([1, k])
+            prims, c, v = furniture.build(rng, cat)
+            variants.add(v)
+            lo, hi = furniture.aabb(prims)
+            assert c == cat and np.isclose((hi - lo).max(), 1.0) and np.allclose(lo + hi, 0, atol=1e-12)
+            x, which = G.sample(prims, 3000, rng)
+            keep = furniture.visible(prims, x, which)
+            assert 0.2 < keep.mean() <= 1.0, (cat, v)
+            assert _on_surface(prims, x[keep]).all(), (cat, v)
+        assert len(variants) >= 2, cat  # several kinds of each category
+    with pytest.raises(ValueError, match="category"):
+        furniture.build(np.random.default_rng(0), "bookshelf")
+
+
+def _rooms(n, seed=8):
+    return [synth_room.draw_room(np.random.default_rng([seed, k])) for k in range(n)]
+
+
+def test_room_categories_sizes_floor_and_no_overlap():
+    rooms = _rooms(12)
+    assert set().union(*(r["categories"] for r in rooms)) == set(furniture.CATEGORIES)
+    for r in rooms:
+        K = len(r["objs"])
+        lo_s, hi_s = synth_room.SCALE_INTERVALS[K]
+        assert r["pose"].shape == (4, K, 4, 4) and 0.6 <= r["xz_range"].min() and r["xz_range"].max() == 1.0
+        for k, prims in enumerate(r["objs"]):
+            lo, hi = furniture.aabb(prims)
+            assert lo_s <= (hi - lo).max() <= hi_s and np.isclose((hi - lo).max(), r["scales"][k])
+        for P in r["pose"]:
+            boxes = []
+            for prims, T in zip(r["objs"], P):
+                lo, hi = furniture.aabb(prims, T)
+                assert abs(lo[1] - synth_room.GROUND_LEVEL) < 1e-12  # standing on the floor
+                box = np.array([lo[[0, 2]], hi[[0, 2]]])
+                assert synth_room._inside(box, r["xz_range"])
+                assert not any(synth_room._overlap(box, b) for b in boxes)
+                boxes.append(box)
+
+
+def test_room_official_dynamics():
+    """Initial yaw about y only; then per frame one turn of at most 10 deg about y, x or z (about
+    y 60 % of the time), and x and z shifts of 0.02-0.04 each."""
+    axes, n = {"y": 0, "x": 0, "z": 0}, 0
+    for r in _rooms(10, seed=9):
+        for T in r["pose"][0]:
+            assert np.allclose(T[:3, 1], [0, 1, 0])  # frame 0: turned about y only
+        for a, b in zip(r["pose"][:-1], r["pose"][1:]):
+            for Ta, Tb in zip(a, b):
+                dR = Tb[:3, :3] @ Ta[:3, :3].T
+                angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
+                assert angle <= 10 + 1e-9
+                fixed = [ax for ax, i in (("x", 0), ("y", 1), ("z", 2)) if abs(dR[i, i] - 1) < 1e-12]
+                assert len(fixed) >= 1
+                axes[fixed[0]] += 1
+                n += 1
+                shift = np.abs(Tb[[0, 2], 3] - Ta[[0, 2], 3])
+                assert np.all(shift >= 0.02 - 1e-12) and np.all(shift <= 0.04 + 1e-12)
+    assert 0.45 < axes["y"] / n < 0.75 and axes["x"] > 0.1 * n and axes["z"] > 0.1 * n
+
+
+def test_room_points_move_with_their_object(tmp_path):
+    """Every point of object k lies on the surface of that object posed by pose[k] in its frame,
+    and the ground truth flow (from the poses) carries it onto the same surface in the other frame."""
+    synth_room.generate(tmp_path, seed=2, n_train=2, n_val=0, n_test=0, n_points=256, readme=False)
+    ds = open_dataset(tmp_path)
+    for k, name in enumerate(ds.items("train")):
+        objs = synth_room.draw_room(np.random.default_rng([2, k]))["objs"]
+        d = ds.load_item(name)
+        for i, j in ((0, 1), (2, 3), (3, 0)):
+            x, seg = d["pc"][i].astype(np.float64), d["segm"][i]
+            warped = x + ds.gt_flow(d, i, j)
+            for o, prims in enumerate(objs):
+                sel = seg == o + 1
+                for pts, v in ((x[sel], i), (warped[sel], j)):
+                    local = G.transform(np.linalg.inv(d["pose"][v, o]), pts)
+                    assert _on_surface(prims, local, tol=2e-5).all(), (name, o, v)
+
+
+def test_room_background_rule(tmp_path):
+    """Official default: floor and walls not sampled; with keep_background, label 0 on the floor's
+    top and the walls' inner faces, zero flow, and the same objects and poses."""
+    a = synth_room.make_room(np.random.default_rng([3, 0]), n_points=512)
+    b = synth_room.make_room(np.random.default_rng([3, 0]), n_points=512, keep_background=True)
+    assert a["segm"].min() >= 1 and a["pc"][..., 1].min() >= synth_room.GROUND_LEVEL - 1e-4
+    np.testing.assert_array_equal(a["pose"], b["pose"])
+    bg = b["pc"][b["segm"] == 0].astype(np.float64)
+    assert len(bg) > 50
+    half = b["xz_range"] / 2 - synth_room.WALL
+    on_floor = np.abs(bg[:, 1] - synth_room.GROUND_LEVEL) < 1e-6
+    on_wall = np.any(np.abs(np.abs(bg[:, [0, 2]]) - half) < 1e-4, axis=1)
+    assert np.all(on_floor | on_wall) and on_floor.any() and on_wall.any()
+    assert bg[:, 1].max() <= synth_room.GROUND_LEVEL + b["wall_height"] + 1e-6
+    synth_room.generate(tmp_path, seed=3, n_train=1, n_val=0, n_test=0, n_points=256, keep_background=True)
+    p = open_dataset(tmp_path).pairs("train")[0]
+    assert "Floor and walls kept" in (tmp_path / "README.md").read_text()
+    raw = np.load(tmp_path / "data" / open_dataset(tmp_path).items("train")[0] / "segm_00.npy")
+    assert (raw == 0).any()
+    np.testing.assert_array_equal(p["flow1"][p["segm1"] == 0], 0.0)  # compressed: background stays 0
+    with pytest.raises(ValueError, match="n_objects"):
+        synth_room.draw_room(np.random.default_rng(0), n_objects=9)

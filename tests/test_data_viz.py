@@ -1,6 +1,7 @@
 """`ogc-ref show`, viz helpers and `ogc-ref data` commands produce what they say."""
 
 import numpy as np
+import pytest
 
 from ogc_ref.cli import main
 from ogc_ref.viz import match_labels, plot_segmentations
@@ -16,6 +17,36 @@ def test_show_writes_png(tmp_path, capsys):
     # coloured (non-grey) pixels exist: parts are drawn in palette colours
     rgb = img[..., :3]
     assert (np.ptp(rgb, axis=2) > 0.3).mean() > 0.002
+
+
+def test_show_room_from_above(tmp_path, capsys):
+    """OGC-DR data: the top views and the flow from above, plus one 3-D thumbnail per object."""
+    out = tmp_path / "room.png"
+    assert main(["show", "ogcdr_tiny", "--split", "test", "--index", "0", "--out", str(out)]) == 0
+    import matplotlib.image as mpimg
+
+    img = mpimg.imread(out)
+    assert img.shape[0] > 600 and img.shape[1] > 1200
+    assert (np.ptp(img[..., :3], axis=2) > 0.3).mean() > 0.002
+
+
+def test_top_view_and_grid(tmp_path):
+    from ogc_ref.viz import flat_view, plot_segmentation_grid
+
+    pc = np.array([[0.1, 0.5, 0.2], [0.3, -0.2, -0.4], [0.0, 0.0, 0.0]])
+    xy, order = flat_view(pc, "top")
+    np.testing.assert_array_equal(xy, [[0.1, -0.2], [0.3, 0.4], [0.0, -0.0]])  # x right, z down the page
+    assert order.tolist() == [1, 2, 0]  # the highest point is drawn last
+    with pytest.raises(ValueError, match="view"):
+        flat_view(pc, "side")
+    rng = np.random.default_rng(0)
+    cloud = rng.uniform(-0.5, 0.5, (300, 3))
+    gt = (cloud[:, 0] > 0).astype(int) + 1
+    rows = [("room v0", cloud, {"ground truth": gt, "one segment": np.zeros(300, int)})]
+    out = plot_segmentation_grid(rows, tmp_path / "grid.png", view="top")
+    assert out.stat().st_size > 5000
+    with pytest.raises(ValueError, match="view"):
+        plot_segmentation_grid(rows, tmp_path / "x.png", view="side")
 
 
 def test_show_bad_index_is_clean_error(capsys):

@@ -151,30 +151,50 @@ def test_room_categories_sizes_floor_and_no_overlap():
                 lo, hi = furniture.aabb(prims, T)
                 assert abs(lo[1] - synth_room.GROUND_LEVEL) < 1e-12  # standing on the floor
                 box = np.array([lo[[0, 2]], hi[[0, 2]]])
-                assert synth_room._inside(box, r["xz_range"])
-                assert not any(synth_room._overlap(box, b) for b in boxes)
+                assert synth_room._free(box[0], box[1] - box[0], boxes, r["xz_range"])[0]
                 boxes.append(box)
 
 
 def test_room_official_dynamics():
-    """Initial yaw about y only; then per frame one turn of at most 10 deg about y, x or z (about
-    y 60 % of the time), and x and z shifts of 0.02-0.04 each."""
-    axes, n = {"y": 0, "x": 0, "z": 0}, 0
-    for r in _rooms(10, seed=9):
+    """Initial yaw about y only; then a try turns each object by at most 10 deg about y, x or z
+    (about y 60 % of the time) and shifts it by 0.02-0.04 in x and in z; a frame that took n tries
+    carries up to n turns and shifts."""
+    axes, n, retried = {"y": 0, "x": 0, "z": 0}, 0, 0
+    for r in _rooms(10, seed=10):
+        assert r["tries"].shape == (3,) and r["tries"].min() >= 1
         for T in r["pose"][0]:
             assert np.allclose(T[:3, 1], [0, 1, 0])  # frame 0: turned about y only
-        for a, b in zip(r["pose"][:-1], r["pose"][1:]):
+        for a, b, tries in zip(r["pose"][:-1], r["pose"][1:], r["tries"]):
+            retried += tries > 1
             for Ta, Tb in zip(a, b):
                 dR = Tb[:3, :3] @ Ta[:3, :3].T
                 angle = np.degrees(np.arccos(np.clip((np.trace(dR) - 1) / 2, -1, 1)))
-                assert angle <= 10 + 1e-9
+                shift = np.abs(Tb[[0, 2], 3] - Ta[[0, 2], 3])
+                assert angle <= 10 * tries + 1e-9 and np.all(shift <= 0.04 * tries + 1e-12)
+                if tries > 1:
+                    continue
                 fixed = [ax for ax, i in (("x", 0), ("y", 1), ("z", 2)) if abs(dR[i, i] - 1) < 1e-12]
                 assert len(fixed) >= 1
                 axes[fixed[0]] += 1
                 n += 1
-                shift = np.abs(Tb[[0, 2], 3] - Ta[[0, 2], 3])
-                assert np.all(shift >= 0.02 - 1e-12) and np.all(shift <= 0.04 + 1e-12)
+                assert np.all(shift >= 0.02 - 1e-12)
     assert 0.45 < axes["y"] / n < 0.75 and axes["x"] > 0.1 * n and axes["z"] > 0.1 * n
+    assert retried > 0
+
+
+def test_room_failed_try_keeps_what_it_did():
+    """As in the official code, a try that fails at object k returns every object turned and the
+    objects before k shifted; object k and those after it keep their x-z place."""
+    small, big = [G.box((0, 0, 0), (0.02, 0.02, 0.02))], [G.box((0, 0, 0), (0.279, 0.1, 0.279))]
+    poses = np.array([G.make_T(None, (0, synth_room.GROUND_LEVEL + 0.01, 0))] * 2)
+    poses[1, 1, 3] = synth_room.GROUND_LEVEL + 0.05
+    new, complete = synth_room._next_frame(
+        np.random.default_rng(0), [small, big], poses, np.array([0.3, 0.3])
+    )
+    assert not complete
+    shift = np.abs(new[:, [0, 2], 3] - poses[:, [0, 2], 3])
+    assert np.all((shift[0] >= 0.02) & (shift[0] <= 0.04)) and np.all(shift[1] == 0)
+    assert not np.allclose(new[:, :3, :3], poses[:, :3, :3])  # turned
 
 
 def test_room_points_move_with_their_object(tmp_path):

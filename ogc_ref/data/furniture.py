@@ -8,11 +8,11 @@ variants drawn within each (probability):
   trestles; a slatted back on posts w.p. 0.45, with armrests w.p. 0.5 of those.
 * cabinet (02933112): a body on a recessed plinth with door and drawer fronts as thin plates
   standing proud of the body, each with a bar handle: wardrobe (tall, 2-3 doors, w.p. 0.5 a
-  drawer row below) 0.3, sideboard (wide, doors beside or below a row of drawers) 0.35, chest
+  drawer row below) 0.3, sideboard (wide, 2-4 doors, w.p. 0.5 under a row of drawers) 0.35, chest
   of drawers (a column of 2-5 drawers) 0.35; a top slab overhanging it w.p. 0.5.
 * chair (03001627): seat, back (a panel or posts with rails, leaning back 0-12 deg) and four
   legs (square or round) 0.55; the same with armrests on posts 0.25; office chair (seat and
-  back on a gas column over a five-spoke base with casters) 0.2.
+  back on a gas column over a five-spoke base with casters, armrests w.p. 0.6) 0.2.
 * display (03211117): monitor (thin panel, rear housing, neck, flat base) 0.55, television
   (wide thin panel on two feet or a pedestal) 0.3, CRT monitor (deep body behind a bezel) 0.15.
 * lamp (03636649): floor lamp (disc base, tall pole, shade) 0.4, table lamp (round body on a

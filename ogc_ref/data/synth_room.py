@@ -13,7 +13,8 @@ Frames 1-3: every object turns by U(-10, 10) deg about y (p 0.6) or about x or z
 its rotation composed with the previous one about its bounding-box centre, is stood on the
 floor again and shifted by +-U(0.02, 0.04) in x and in z (the official lower bound that enforces
 motion); a shift that leaves the room or meets an object placed before it in this frame is
-drawn again (1000 tries, else the frame is drawn again; after 20 failed frames the room is).
+drawn again (1000 tries, else the frame is tried again from where the failed try left the
+objects, as the official code does; after 20 failed tries the room is drawn again).
 
 Points (official `sample_pointcloud`): area-weighted samples on the objects' outer surfaces,
 and, with keep_background, on the floor's top and the walls' inner faces (label 0, zero flow;
@@ -51,32 +52,36 @@ MAX_FAILED_FRAMES = 20
 SPLIT_OFFSET = synthset.SPLIT_OFFSET
 
 
-def _overlap(a, b):
-    """Whether xz boxes a, b (2, 2) = [lo, hi] overlap (official check_intersection_interval)."""
-    return bool(np.all(np.abs(a.sum(0) - b.sum(0)) / 2 < ((a[1] - a[0]) + (b[1] - b[0])) / 2))
-
-
-def _inside(box, xz_range):
-    lo, hi = -xz_range / 2 + WALL, xz_range / 2 - WALL
-    return bool(np.all(box[0] >= lo) and np.all(box[1] <= hi))
+def _free(lo, ext, boxes, xz_range=None):
+    """Which candidate xz boxes [lo, lo + ext] (lo (M, 2), ext (2,)) overlap none of `boxes`
+    ((2, 2) = [lo, hi] each; official check_intersection_interval) and, given xz_range, lie
+    inside the walls: (M,) bool."""
+    lo = np.atleast_2d(lo)
+    ok = np.ones(len(lo), bool)
+    if xz_range is not None:
+        ok &= np.all(lo >= -xz_range / 2 + WALL, 1) & np.all(lo + ext <= xz_range / 2 - WALL, 1)
+    c = lo + ext / 2
+    for b in boxes:
+        ok &= ~np.all(np.abs(c - b.sum(0) / 2) < (ext + (b[1] - b[0])) / 2, 1)
+    return ok
 
 
 def _first_frame(rng, objs, xz_range):
-    """Poses (K, 4, 4) of frame 0, or None when an object finds no free place."""
+    """Poses (K, 4, 4) of frame 0, or None when an object finds no free place. The MAX_TRIES
+    candidate places of an object are drawn at once and the first free one is kept: the same
+    law as drawing them one by one until one is free."""
     yaws = rng.uniform(0, 360, len(objs)) * DEG
     poses, boxes = [], []
     for prims, yaw in zip(objs, yaws):
         R = G.rot((0, 1, 0), yaw)
         lo, hi = F.aabb(prims, G.make_T(R))
         ext = (hi - lo)[[0, 2]]
-        for _ in range(MAX_TRIES):
-            loc0 = -xz_range / 2 + WALL + rng.uniform(0, 1, 2) * (xz_range - ext - 2 * WALL)
-            box = np.array([loc0, loc0 + ext])
-            if not any(_overlap(box, b) for b in boxes):
-                break
-        else:
+        loc0 = -xz_range / 2 + WALL + rng.uniform(0, 1, (MAX_TRIES, 2)) * (xz_range - ext - 2 * WALL)
+        ok = np.flatnonzero(_free(loc0, ext, boxes))
+        if not len(ok):
             return None
-        boxes.append(box)
+        loc0 = loc0[ok[0]]
+        boxes.append(np.array([loc0, loc0 + ext]))
         poses.append(G.make_T(R, [loc0[0] - lo[0], GROUND_LEVEL - lo[1], loc0[1] - lo[2]]))
     return np.array(poses)
 
@@ -93,36 +98,41 @@ def _turn(rng):
 
 
 def _next_frame(rng, objs, poses, xz_range):
-    """Poses (K, 4, 4) of the next frame, or None when an object finds no free place."""
-    turned = []
+    """One try at the next frame: (poses (K, 4, 4), complete). Every object is turned and stood
+    on the floor, then shifted in order (the first free one of MAX_TRIES shifts drawn at once);
+    when one finds no free place the try stops there and,
+    as in the official code, what it did stays: the poses it returns are turned, and shifted up
+    to the object that failed, and the next try starts from them."""
+    new, ext = [], []
     for prims, T in zip(objs, poses):
         R = _turn(rng) @ T[:3, :3]
         lo, hi = F.aabb(prims, G.make_T(R))
-        turned.append((R, lo, hi, np.array([T[0, 3], GROUND_LEVEL - lo[1], T[2, 3]])))
-    new, boxes = [], []
-    for R, lo, hi, t in turned:
-        last = np.array([lo + t, hi + t])[:, [0, 2]]
-        for _ in range(MAX_TRIES):
-            d = rng.uniform(*MOTION_SHIFT, 2) * rng.choice([-1.0, 1.0], 2)
-            box = last + d
-            if _inside(box, xz_range) and not any(_overlap(box, b) for b in boxes):
-                break
-        else:
-            return None
-        boxes.append(box)
-        new.append(G.make_T(R, t + [d[0], 0.0, d[1]]))
-    return np.array(new)
+        new.append(G.make_T(R, [T[0, 3], GROUND_LEVEL - lo[1], T[2, 3]]))
+        ext.append((lo, hi))
+    boxes = []
+    for T, (lo, hi) in zip(new, ext):
+        last, size = (lo + T[:3, 3])[[0, 2]], (hi - lo)[[0, 2]]
+        d = rng.uniform(*MOTION_SHIFT, (MAX_TRIES, 2)) * rng.choice([-1.0, 1.0], (MAX_TRIES, 2))
+        ok = np.flatnonzero(_free(last + d, size, boxes, xz_range))
+        if not len(ok):
+            return np.array(new), False
+        d = d[ok[0]]
+        boxes.append(np.array([last + d, last + d + size]))
+        T[[0, 2], 3] += d
+    return np.array(new), True
 
 
 def draw_room(rng, *, n_frames=4, n_objects=None):
     """Objects and their motion, before any point is sampled: dict objs (K lists of primitives in
     the object frame), categories, variants (K,), scales (K,), xz_range (2,), wall_height,
-    pose (F, K, 4, 4) float64 and failed_frames (frame draws redrawn, over all rooms drawn)."""
+    pose (F, K, 4, 4) float64, tries (F - 1,) (the tries each frame took: a frame of more than one
+    carries the turns and shifts of its failed tries) and redrawn (rooms drawn before this one)."""
     K = int(rng.integers(4, 9)) if n_objects is None else int(n_objects)
     if K not in SCALE_INTERVALS:
         raise ValueError(f"n_objects must be one of {sorted(SCALE_INTERVALS)} (official), got {n_objects!r}")
-    failed = 0
+    redrawn = -1
     while True:
+        redrawn += 1
         built = [F.build(rng) for _ in range(K)]
         scales = rng.uniform(*SCALE_INTERVALS[K], K)
         objs = [F.scaled(prims, s) for (prims, _, _), s in zip(built, scales)]
@@ -132,14 +142,16 @@ def draw_room(rng, *, n_frames=4, n_objects=None):
         poses = _first_frame(rng, objs, xz_range)
         if poses is None:
             continue
-        seq, fails = [poses], 0
+        seq, tries, fails, cur, n = [poses], [], 0, poses, 0
         while len(seq) < n_frames and fails <= MAX_FAILED_FRAMES:
-            nxt = _next_frame(rng, objs, seq[-1], xz_range)
-            if nxt is None:
-                fails += 1
+            cur, complete = _next_frame(rng, objs, cur, xz_range)
+            n += 1
+            if complete:
+                seq.append(cur)
+                tries.append(n)
+                n = 0
             else:
-                seq.append(nxt)
-        failed += fails
+                fails += 1
         if len(seq) == n_frames:
             return {
                 "objs": objs,
@@ -149,7 +161,8 @@ def draw_room(rng, *, n_frames=4, n_objects=None):
                 "xz_range": xz_range,
                 "wall_height": float(wall_height),
                 "pose": np.array(seq),
-                "failed_frames": failed,
+                "tries": np.array(tries, np.int64),
+                "redrawn": redrawn,
             }
 
 

@@ -106,7 +106,25 @@ def _front(x0, x1, y0, y1, zf, t, handle):
     return prims
 
 
+def _dims(rng, ranges):
+    """One uniform draw from each (lo, hi) of `ranges`, in order."""
+    return tuple(rng.uniform(lo, hi) for lo, hi in ranges)
+
+
 # ------------------------------------------------------------------------------------ categories
+# Width, depth, height of tables and width, height, depth of cabinets (metres) per variant.
+_TABLE_WDH = {
+    "coffee": ((0.9, 1.3), (0.5, 0.7), (0.38, 0.46)),
+    "desk": ((1.2, 1.6), (0.6, 0.75), (0.72, 0.76)),
+    "four-leg": ((1.2, 1.8), (0.75, 0.95), (0.72, 0.76)),
+}
+_CABINET_WHD = {
+    "wardrobe": ((0.8, 1.3), (1.7, 2.0), (0.5, 0.62)),
+    "sideboard": ((1.0, 1.6), (0.7, 0.95), (0.4, 0.5)),
+    "chest of drawers": ((0.45, 0.9), (0.55, 1.3), (0.4, 0.55)),
+}
+
+
 def _chair(rng):
     variant = str(rng.choice(["side", "arm", "office"], p=[0.55, 0.25, 0.2]))
     W, D = rng.uniform(0.42, 0.55), rng.uniform(0.42, 0.52)
@@ -170,12 +188,7 @@ def _table(rng):
                 R4 = G.rot((0, 1, 0), k * np.pi / 2 + np.pi / 4)
                 prims.append(G.box(R4 @ np.array([Lf / 2, 0.025, 0]), (Lf, 0.05, 0.05), R4))
         return prims, variant
-    if variant == "coffee":
-        W, D, H = rng.uniform(0.9, 1.3), rng.uniform(0.5, 0.7), rng.uniform(0.38, 0.46)
-    elif variant == "desk":
-        W, D, H = rng.uniform(1.2, 1.6), rng.uniform(0.6, 0.75), rng.uniform(0.72, 0.76)
-    else:
-        W, D, H = rng.uniform(1.2, 1.8), rng.uniform(0.75, 0.95), rng.uniform(0.72, 0.76)
+    W, D, H = _dims(rng, _TABLE_WDH[variant])
     prims = [_slab(-W / 2, W / 2, H - tt, H, -D / 2, D / 2)]
     if variant == "desk":
         tp = rng.uniform(0.025, 0.04)
@@ -245,12 +258,7 @@ def _sofa(rng):
 
 def _cabinet(rng):
     variant = str(rng.choice(["wardrobe", "sideboard", "chest of drawers"], p=[0.3, 0.35, 0.35]))
-    if variant == "wardrobe":
-        W, H, D = rng.uniform(0.8, 1.3), rng.uniform(1.7, 2.0), rng.uniform(0.5, 0.62)
-    elif variant == "sideboard":
-        W, H, D = rng.uniform(1.0, 1.6), rng.uniform(0.7, 0.95), rng.uniform(0.4, 0.5)
-    else:
-        W, H, D = rng.uniform(0.45, 0.9), rng.uniform(0.55, 1.3), rng.uniform(0.4, 0.55)
+    W, H, D = _dims(rng, _CABINET_WHD[variant])
     hp, tf, g = rng.uniform(0.05, 0.1), 0.018, 0.004
     zf = D / 2 - tf  # front plane of the body; the fronts stand in front of it
     prims = [

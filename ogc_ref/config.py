@@ -4,7 +4,8 @@
   `train_seg_sup.py` settings; defaults: `config/seg/sapien/sapien_unsup.yaml`).
 * `ExperimentConfig`: Algorithm 1 (R rounds, object-aware ICP between rounds), OGC_sup and the
   baselines' parameter search.
-* `PRESETS`: "paper-sapien" (the official SAPIEN settings) and "tiny" (the CPU preset).
+* `PRESETS`: "paper-sapien" and "paper-ogcdr" (the official SAPIEN and OGC-DR settings),
+  "tiny" (the CPU preset for SAPIEN-like objects).
 
 Configs are plain dataclasses; `to_dict` / `from_dict` / `save` / `load` move them through JSON,
 and `apply_overrides(cfg, ["train.epochs=3"])` changes fields by dotted name (`--set` on the
@@ -177,11 +178,30 @@ def _tiny() -> ExperimentConfig:
     return ExperimentConfig(train=tr, sup=sup, rounds=2, flow_preset="fast")
 
 
-PRESETS = {"paper-sapien": _paper_sapien, "tiny": _tiny}
+# The baselines' candidates for rooms of 4-8 objects (OGC-DR): more clusters, smaller DBSCAN radii.
+_ROOM_CANDIDATES = {
+    "ward_linkage": [3, 4, 5, 6, 7, 8, 9],
+    "dbscan": [0.02, 0.03, 0.04, 0.05, 0.06, 0.08, 0.1],
+    "traj_affinity": [3, 4, 5, 6, 7, 8, 9],
+    "ssc": [3, 4, 5, 6, 7, 8, 9],
+}
+
+
+def _paper_ogcdr() -> ExperimentConfig:
+    """The official OGC-DR settings (config/seg/ogcdr/ogcdr_unsup.yaml, ogcdr_sup.yaml): the
+    `ogcdr` network (2048 points), batch 8 (OGC_sup 32), 40 epochs, smoothness radii 0.02 / 0.04
+    (rooms hold several objects in the space of one SAPIEN object), invariance from epoch 21 with
+    rotations about y over 180 deg; everything else as SAPIEN."""
+    tr = TrainConfig(segnet="ogcdr", batch_size=8, knn_radius=0.02, ball_q_radius=0.04)
+    sup = TrainConfig(objective="sup", segnet="ogcdr", batch_size=32, weights=[2.0, 0.0])
+    return ExperimentConfig(train=tr, sup=sup, baseline_candidates=_ROOM_CANDIDATES)
+
+
+PRESETS = {"paper-sapien": _paper_sapien, "tiny": _tiny, "paper-ogcdr": _paper_ogcdr}
 
 
 def preset(name: str) -> ExperimentConfig:
-    """A fresh copy of a named preset ("paper-sapien" | "tiny")."""
+    """A fresh copy of a named preset (`PRESETS`: "paper-sapien", "paper-ogcdr", "tiny", ...)."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; choose from {sorted(PRESETS)}")
     return PRESETS[name]()

@@ -67,20 +67,26 @@ def add_checkpoint_args(p: argparse.ArgumentParser):
     )
 
 
+def config_presets():
+    from ogc_ref.config import PRESETS
+
+    return PRESETS
+
+
 def add_config_args(p: argparse.ArgumentParser, *, default_preset="tiny"):
     g = p.add_argument_group("configuration")
     g.add_argument(
         "--preset",
         default=default_preset,
-        choices=["tiny", "paper-sapien"],
-        help=f"starting configuration (default: {default_preset}; paper-sapien = official settings, "
-        "hours on a CPU)",
+        choices=sorted(config_presets()),
+        help=f"starting configuration (default: {default_preset}; paper-sapien / paper-ogcdr = the official "
+        "settings, hours on a CPU)",
     )
     g.add_argument(
         "--config",
         default=None,
         metavar="FILE",
-        help="a .json/.toml configuration (e.g. OUT/config.json of an earlier run); replaces --preset",
+        help="a .json configuration (e.g. OUT/config.json of an earlier run); replaces --preset",
     )
     g.add_argument(
         "--set",

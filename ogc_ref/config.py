@@ -5,7 +5,7 @@
 * `ExperimentConfig`: Algorithm 1 (R rounds, object-aware ICP between rounds), OGC_sup and the
   baselines' parameter search.
 * `PRESETS`: "paper-sapien" and "paper-ogcdr" (the official SAPIEN and OGC-DR settings),
-  "tiny" (the CPU preset for SAPIEN-like objects).
+  "tiny" and "tiny-ogcdr" (the CPU presets for SAPIEN-like objects and OGC-DR-like rooms).
 
 Configs are plain dataclasses; `to_dict` / `from_dict` / `save` / `load` move them through JSON,
 and `apply_overrides(cfg, ["train.epochs=3"])` changes fields by dotted name (`--set` on the
@@ -197,7 +197,21 @@ def _paper_ogcdr() -> ExperimentConfig:
     return ExperimentConfig(train=tr, sup=sup, baseline_candidates=_ROOM_CANDIDATES)
 
 
-PRESETS = {"paper-sapien": _paper_sapien, "tiny": _tiny, "paper-ogcdr": _paper_ogcdr}
+def _tiny_ogcdr() -> ExperimentConfig:
+    """The CPU preset for OGC-DR-like rooms (`ogc-ref demo --dataset ogcdr`; docs/experiments.md).
+
+    The `lite` network on 256-point subsamples of the rooms, smoothness radii of the official
+    OGC-DR ones scaled to that density (0.02 / 0.04 at 2048 points; surface spacing ~ 1/sqrt(N)),
+    the invariance loss in the last round, the rooms' baseline candidates; the rest as `tiny`.
+    """
+    cfg = _tiny()
+    tr = dataclasses.replace(cfg.train, n_points=256, knn_radius=0.06, ball_q_radius=0.12)
+    sup = dataclasses.replace(cfg.sup, n_points=256, knn_radius=0.06, ball_q_radius=0.12)
+    return dataclasses.replace(cfg, train=tr, sup=sup, baseline_candidates=_ROOM_CANDIDATES)
+
+
+PRESETS = {"paper-sapien": _paper_sapien, "tiny": _tiny, "paper-ogcdr": _paper_ogcdr,
+           "tiny-ogcdr": _tiny_ogcdr}
 
 
 def preset(name: str) -> ExperimentConfig:

@@ -5,6 +5,7 @@ import os
 
 import pytest
 
+from ogc_ref import config
 from ogc_ref.cli import main
 
 METHODS = ["OGC", "OGC_sup", "WardLinkage", "DBSCAN", "TrajAffn", "SSC", "OneSegment"]
@@ -35,7 +36,8 @@ MINI = [
 
 
 def _check_schema(r, n_rounds):
-    assert r["split"] == "test" and isinstance(r["dataset"], str) and r["seconds"] > 0
+    assert r["split"] == "test" and r["dataset"] in ("sapien", "ogcdr") and isinstance(r["data"], str)
+    assert r["seconds"] > 0
     assert set(r["methods"]) == set(METHODS)
     for m in METHODS:
         assert set(METRICS) <= set(r["methods"][m])
@@ -144,3 +146,15 @@ def test_full_demo_meets_the_bars(tmp_path):
     assert r["rounds"][1]["OGC"]["F1"] >= r["rounds"][0]["OGC"]["F1"]
     if os.environ.get("OGC_REF_TIME_BAR"):
         assert r["seconds"] <= 600
+
+
+def test_room_demo_miniature(tmp_path):
+    """--dataset ogcdr: the rooms of ogcdr_tiny with the tiny-ogcdr preset, laid out like Table 2."""
+    assert main(["demo", "--dataset", "ogcdr", "--out", str(tmp_path / "r"), *MINI]) == 0
+    r = json.loads((tmp_path / "r" / "results.json").read_text())
+    _check_schema(r, 2)
+    assert r["dataset"] == "ogcdr" and r["data"] == "ogcdr_tiny"
+    assert r["config"]["train"]["knn_radius"] == config.preset("tiny-ogcdr").train.knn_radius
+    md = (tmp_path / "r" / "results.md").read_text()
+    assert "Table 2 (OGC-DR)" in md and "| 89.4 |" in md  # the paper's OGC F1 on OGC-DR
+    assert (tmp_path / "r" / "segmentation.png").is_file()

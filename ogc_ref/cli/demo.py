@@ -1,8 +1,9 @@
-"""`ogc-ref demo`: the whole OGC pipeline on the bundled SAPIEN-like set, on a CPU, in minutes.
+"""`ogc-ref demo`: the whole OGC pipeline on a bundled set, on a CPU, in minutes.
 
 flow estimation (no labels) -> Algorithm 1 with R = 2 rounds (training, object-aware ICP, training)
--> OGC_sup on ground-truth masks -> the four classical baselines -> results.json, results.md
-(laid out like the paper's Table 1), segmentation.png, training.png and the checkpoints.
+-> OGC_sup on ground-truth masks -> the four classical baselines and the one-segment answer ->
+results.json, results.md (laid out like the paper's Table 1, or Table 2 with `--dataset ogcdr`),
+segmentation.png, training.png and the checkpoints.
 """
 
 from __future__ import annotations
@@ -39,6 +40,22 @@ PAPER_TABLE1 = {
     "OGC": [55.6, 50.6, 65.1, 65.0, 65.2, 60.9, 73.4],
     "OGC_sup": [66.1, 48.7, 62.0, 54.6, 71.7, 66.8, 77.1],
 }
+# Paper Table 2 (OGC-DR, the first of each pair of numbers): AP, PQ, F1, Pre, Rec, mIoU, RI.
+PAPER_TABLE2 = {
+    "WardLinkage": [72.3, 74.0, 82.5, 93.9, 73.6, 69.9, 94.3],
+    "DBSCAN": [73.9, 76.0, 81.6, 85.8, 77.8, 74.7, 91.5],
+    "SSC": [74.5, 79.2, 84.2, 92.5, 77.3, 74.6, 91.5],
+    "TrajAffn": [42.6, 46.7, 57.8, 69.6, 49.4, 46.8, 80.1],
+    "OGC": [92.3, 85.1, 89.4, 85.6, 93.6, 90.8, 97.8],
+    "OGC_sup": [90.7, 82.6, 87.6, 83.7, 92.0, 89.2, 97.7],
+}
+# Per --dataset: the bundled set, the preset, the paper's table and the view of the figure.
+DATASETS = {
+    "sapien": dict(data="sapien_tiny", preset="tiny", paper=PAPER_TABLE1, table="Table 1 (SAPIEN)",
+                   view="principal"),
+    "ogcdr": dict(data="ogcdr_tiny", preset="tiny-ogcdr", paper=PAPER_TABLE2, table="Table 2 (OGC-DR)",
+                  view="top"),
+}
 ORDER = ["OneSegment", "WardLinkage", "DBSCAN", "SSC", "TrajAffn", "OGC_sup", "OGC"]
 # Row labels of results.md where they differ from the key.
 LABELS = {"OneSegment": "one segment (trivial)"}
@@ -47,17 +64,25 @@ LABELS = {"OneSegment": "one segment (trivial)"}
 def add_parser(sub):
     p = sub.add_parser(
         "demo",
-        help="run the whole pipeline on the bundled SAPIEN-like set and write a Table-1-style report",
-        description="Reproduce the paper's SAPIEN comparison (Table 1) in minutes on a CPU: estimate "
-        "scene flow without labels, train OGC for 2 rounds with object-aware ICP in between, train "
-        "OGC_sup on the ground truth, run WardLinkage, DBSCAN, SSC and TrajAffn, and score everything "
-        "on the same test frames. Needs no argument besides --out. Writes OUT/results.json, "
-        "OUT/results.md, OUT/segmentation.png, OUT/training.png, OUT/ogc/R{r}/best.npz (checkpoints).",
-        epilog="example:\n  ogc-ref demo --out demo_out\n"
+        help="run the whole pipeline on a bundled set and write a report laid out like the paper's tables",
+        description="Reproduce the paper's SAPIEN comparison (Table 1), or with --dataset ogcdr its "
+        "OGC-DR one (Table 2), in minutes on a CPU: estimate scene flow without labels, train OGC for 2 "
+        "rounds with object-aware ICP in between, train OGC_sup on the ground truth, run WardLinkage, "
+        "DBSCAN, SSC, TrajAffn and the one-segment answer, and score everything on the same test "
+        "frames. Needs no argument besides --out. Writes OUT/results.json, OUT/results.md, "
+        "OUT/segmentation.png, OUT/training.png, OUT/ogc/R{r}/best.npz (checkpoints).",
+        epilog="examples:\n  ogc-ref demo --out demo_out\n  ogc-ref demo --dataset ogcdr --out rooms_out\n"
         "  ogc-ref demo --out quick --max-objects 4 --epochs 1      # a smoke test in seconds",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument(
+        "--dataset",
+        default="sapien",
+        choices=sorted(DATASETS),
+        help="sapien (default): sapien_tiny with the tiny preset, Table 1; ogcdr: the rooms of ogcdr_tiny "
+        "with the tiny-ogcdr preset, Table 2 (--data and --preset override either)",
+    )
     p.add_argument("--resume", action="store_true", help="continue an interrupted demo from its checkpoints")
     p.add_argument("--no-baselines", action="store_true", help="skip the classical baselines")
     p.add_argument("--no-sup", action="store_true", help="skip OGC_sup")
@@ -68,8 +93,8 @@ def add_parser(sub):
         "processes, and so do the flow estimates (default there: up to 4); the same results with any "
         "N, less wall time",
     )
-    add_data_args(p)
-    add_config_args(p)
+    add_data_args(p, default_data=None)
+    add_config_args(p, default_preset=None)
     p.set_defaults(func=run)
     return p
 
@@ -82,6 +107,9 @@ def run(args) -> int:
     from ogc_ref import iterative
 
     t_all = time.perf_counter()
+    spec_ds = DATASETS[args.dataset]
+    args.data = args.data or spec_ds["data"]
+    args.preset = args.preset or spec_ds["preset"]
     jobs = jobs_from(args)
     started = start_run(args)
     if started is None:
@@ -148,7 +176,8 @@ def run(args) -> int:
     _plot_training(out / "training.png", rounds, sup_hist)
     sel_test = iterative.subset(ds, "test", args.max_objects, ids)
     test_pairs = frames_with_flow(ds, "test", spec, flow_root, sel_test)
-    _plot_segmentation(out / "segmentation.png", test, test_pairs, res, sup, base)
+    _plot_segmentation(out / "segmentation.png", test, test_pairs, res, sup, base,
+                       view=DATASETS[args.dataset]["view"])
     stages["report"] = time.perf_counter() - t0
     results["stage_seconds"] = {k: round(v, 2) for k, v in stages.items()}
     results["seconds"] = round(time.perf_counter() - t_all, 2)
@@ -163,7 +192,8 @@ def _results(args, cfg, out, jobs, spec, test, methods, flow_metrics, rounds, ba
     from ogc_ref import config
 
     return {
-        "dataset": str(args.data),
+        "dataset": args.dataset,  # the benchmark: "sapien" (Table 1) or "ogcdr" (Table 2)
+        "data": str(args.data),
         "split": "test",
         "n_test_frames": len(test),
         "jobs": jobs,
@@ -279,7 +309,9 @@ def _pct_flow(m):
 
 
 def results_markdown(r) -> str:
-    """results.md: a Table-1-style comparison, flow metrics per round, stage timings."""
+    """results.md: a comparison laid out like the paper's table, flow metrics per round, stage timings."""
+    ds_spec = DATASETS[r["dataset"]]
+    paper_table = ds_spec["paper"]
     lines = []
     flow_note = r.get("train_flow", "estimated")
     if flow_note != "estimated":
@@ -287,10 +319,10 @@ def results_markdown(r) -> str:
             f"**Note: OGC here learned from the `{flow_note}` flow, not from the estimated flow.**\n"
         )
     lines += [
-        f"# OGC demo on `{r['dataset']}` ({r['n_test_frames']} test frames)",
+        f"# OGC demo on `{r['data']}` ({r['n_test_frames']} test frames)",
         "",
         "Segmentation on the test split (percent; IoU threshold 0.5 for F1/Pre/Rec, as the paper's "
-        "Table 1). Paper numbers (SAPIEN, full scale) in the last column for reference. The first "
+        f"{ds_spec['table']}). Paper numbers (full scale) in the last column for reference. The first "
         "row puts every point in one segment: what the metrics give for free when one part holds "
         "most of the points.",
         "",
@@ -302,7 +334,7 @@ def results_markdown(r) -> str:
             m = r["methods"][name]
             bold = name == "OGC"
             cells = [f"**{m[k]:.1f}**" if bold else f"{m[k]:.1f}" for k in METRICS]
-            paper = f"{PAPER_TABLE1[name][2]:.1f}" if name in PAPER_TABLE1 else "—"
+            paper = f"{paper_table[name][2]:.1f}" if name in paper_table else "—"
             lines.append(f"| {LABELS.get(name, name)} | " + " | ".join(cells) + f" | {paper} |")
     if r.get("baseline_params"):
         lines += [
@@ -414,7 +446,7 @@ def _plot_training(path, rounds, sup_hist):
     plt.close(fig)
 
 
-def _plot_segmentation(path, test, test_pairs, ogc, sup, base, n_objects=4):
+def _plot_segmentation(path, test, test_pairs, ogc, sup, base, n_objects=4, view="principal"):
     """Test frames of a few objects (one row each): ground truth, OGC, OGC_sup and the best
     classical baseline of the run, colours matched to the ground truth (`viz.plot_segmentation_grid`).
     test_pairs: the test pairs whose first frames are `test`, with the flow the baselines read."""
@@ -441,4 +473,4 @@ def _plot_segmentation(path, test, test_pairs, ogc, sup, base, n_objects=4):
         cols[name] = [B.run(METHOD_NAMES[name], f["pc"], f["flow"], **kw) for f in frames]
     rows = [(f"{f['name']} view {f['view']}", f["pc"], {c: cols[c][i] for c in cols})
             for i, f in enumerate(frames)]
-    plot_segmentation_grid(rows, path)
+    plot_segmentation_grid(rows, path, view=view)

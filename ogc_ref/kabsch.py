@@ -294,7 +294,7 @@ def slot_motions_fast(pc, target, mask):
     """`slot_motions` for arrays, all slots in one pass (no gradient): float64 R (B, K, 3, 3), t (B, K, 3).
 
     The uncentred second moment of all slots in one matmul instead of K centred fits; equals
-    `slot_motions` to rounding (tests/test_kabsch.py).
+    `slot_motions` to rounding (tests/test_icp.py).
     """
     p = onp.asarray(pc, onp.float64)
     q = onp.asarray(target, onp.float64)

@@ -15,7 +15,7 @@ its points, percentiles 5/50/95: moving parts relative to the base (part 1) for 
 sets, every part in the world frame (camera removed) for the free-part sets, and the camera
 motion (the flow of a static world point); the share of a frame's points in its largest part
 (median / 95th percentile); and the test F1 of the trivial answer "one segment per frame"
-(`ogc_ref.train.evaluate_segmentation`, every point in slot 0).
+(`ogc_ref.inference.evaluate_segmentation`, every point in slot 0).
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ import numpy as np
 
 from ogc_ref.data import family, open_dataset
 from ogc_ref.data.sapien import rigid_inv
-from ogc_ref.train import evaluate_segmentation
+from ogc_ref.inference import evaluate_segmentation
 
 
 def _apply(T, x):

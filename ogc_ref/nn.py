@@ -74,7 +74,7 @@ def unpack(params):
 
     Why: indexing a dict that autograd traces (`params["w"]` inside `grad(loss)(params)`) builds
     the vector space of the *whole* dict in every entry's VJP, ~1 us per array. With the ~70
-    arrays of the network, read once each per forward pass, that was ~10 % of a training step.
+    arrays of the network, read once each per forward pass, that is ~10 % of a training step.
     Untraced dicts come back as they are. The gradients are the same arrays as without it.
     """
     if not isinstance(params, Box):

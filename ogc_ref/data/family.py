@@ -123,7 +123,7 @@ def stamp(name) -> dict:
         h.update(Path(importlib.import_module(f"ogc_ref.data.{mod}").__file__).read_bytes())
     d = dataclasses.asdict(s)
     d["settings"] = [[k, list(v) if isinstance(v, tuple) else v] for k, v in s.settings]
-    if s.scale == 1.0:  # the spec of a set in the generator's own units, as before the field existed
+    if s.scale == 1.0:  # a set in the generator's own units: its stamp names no scale
         del d["scale"]
     return {"name": name, "spec": d, "code_sha256": h.hexdigest()}
 

@@ -76,7 +76,8 @@ def _commands(text):
     """`ogc-ref ...` lines of the code blocks (continuations joined) and of the inline code."""
     out = []
     for block in re.findall(r"^```[a-z]*\n(.*?)^```", text, re.S | re.M):
-        out += [ln.strip() for ln in block.replace("\\\n", " ").splitlines() if ln.strip().startswith("ogc-ref ")]
+        lines = block.replace("\\\n", " ").splitlines()
+        out += [ln.strip() for ln in lines if ln.strip().startswith("ogc-ref ")]
     prose = re.sub(r"^```.*?^```", "", text, flags=re.S | re.M)
     return out + re.findall(r"`(ogc-ref [^`]+)`", prose)
 
@@ -147,7 +148,7 @@ _FILE_SUFFIXES = (".py", ".md", ".npz", ".npy", ".json", ".yaml", ".pth", ".tar"
 
 def _resolves(name):
     parts = name.removeprefix("ogc_ref.").split(".")
-    if parts[0] in ("train", "sup") and len(parts) == 2:  # an ExperimentConfig path, as in --set train.epochs=3
+    if parts[0] in ("train", "sup") and len(parts) == 2:  # a config path, as in --set train.epochs=3
         from ogc_ref.config import TrainConfig
 
         if parts[1] in {f.name for f in dataclasses.fields(TrainConfig)}:

@@ -165,19 +165,19 @@ def _both_flows(R, t, l1, l2, p1, p2, dtype):
     return _apply(R, t, l1, p1).astype(dtype), _apply(Ri, ti, l2, p2).astype(dtype)
 
 
-def estimate(pc1, pc2, *, seed=0, **cfg):
+def estimate(pc1, pc2, **cfg):
     """Scene flow of one pair by piecewise-rigid multi-motion ICP (see the module docstring).
 
     pc1: (N, 3) float32/float64 frame 1.  pc2: (M, 3) frame 2 (sampled independently, M may differ).
-    seed: kept for the interface; the method is deterministic (FPS seeds start at point 0).
+    Deterministic: no random draws (FPS starts at point 0).
     cfg: `preset=` one of PRESETS and/or any FlowConfig field.
     Returns flow (N, 3) in the dtype of pc1 (float32 by default) so that pc1 + flow lies on frame 2.
     For both directions of a pair use `estimate_pair` (one solution, half the work).
     """
-    return estimate_segments(pc1, pc2, seed=seed, **cfg)[0]
+    return estimate_segments(pc1, pc2, **cfg)[0]
 
 
-def estimate_segments(pc1, pc2, *, seed=0, **cfg):
+def estimate_segments(pc1, pc2, **cfg):
     """The flow of frame 1 and the rigid segments it comes from (the estimator's own labels).
 
     pc1: (N, 3), pc2: (M, 3) float32/float64; cfg as for `estimate`.
@@ -186,12 +186,11 @@ def estimate_segments(pc1, pc2, *, seed=0, **cfg):
     What it is for: scoring how many parts the estimator separates (benchmarks/bench_flow.py).
     """
     p1, p2, c, out_dtype = _check_pair(pc1, pc2, cfg)
-    del seed  # deterministic
     R, t, l1, _ = _solve_pair(p1, p2, c)
     return _apply(R, t, l1, p1).astype(out_dtype), np.asarray(l1, np.int64)
 
 
-def estimate_pair(pc1, pc2, *, seed=0, **cfg):
+def estimate_pair(pc1, pc2, **cfg):
     """Both flows of a pair from one piecewise-rigid solution: frame 1's points follow their
     motion, frame 2's points the inverse of theirs (co-segmentation labels both frames).
 
@@ -200,7 +199,6 @@ def estimate_pair(pc1, pc2, *, seed=0, **cfg):
     pc2 + flow21 on frame 1. flow12 equals `estimate(pc1, pc2, **cfg)`.
     """
     p1, p2, c, out_dtype = _check_pair(pc1, pc2, cfg)
-    del seed  # deterministic
     return _both_flows(*_solve_pair(p1, p2, c), p1, p2, out_dtype)
 
 
@@ -222,7 +220,7 @@ def _check_views(pcs, view_pairs):
     return [np.asarray(pc, np.float64) for pc in pcs], pairs
 
 
-def estimate_views(pcs, view_pairs, *, seed=0, **cfg):
+def estimate_views(pcs, view_pairs, **cfg):
     """Flows of several view pairs of one object, both directions of each from one solution; with
     `multiview` the base motions are averaged over all the views (step 8).
 
@@ -239,7 +237,6 @@ def estimate_views(pcs, view_pairs, *, seed=0, **cfg):
     averaged base motion unless it moves the pair's base points by more than `multiview_gate`.
     The base points of a view are those labelled 0 by every solved pair it belongs to.
     """
-    del seed  # deterministic
     pts, pairs = _check_views(pcs, view_pairs)
     _, _, c, out_dtype = _check_pair(pcs[0], pcs[1], cfg)
     frames = [mm.frame(p, c) for p in pts]

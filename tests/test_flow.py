@@ -129,8 +129,8 @@ def test_untrimmed_hypotheses_find_the_second_box():
 
 def test_deterministic_and_dtype():
     pc1, pc2, _ = _articulated(2)
-    a = flow.estimate(pc1, pc2, seed=0, preset="fast")
-    b = flow.estimate(pc1, pc2, seed=0, preset="fast")
+    a = flow.estimate(pc1, pc2, preset="fast")
+    b = flow.estimate(pc1, pc2, preset="fast")
     np.testing.assert_array_equal(a, b)
     c = flow.estimate(pc1.astype(np.float64), pc2.astype(np.float64), preset="fast")
     assert c.dtype == np.float64

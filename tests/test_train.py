@@ -494,7 +494,7 @@ def test_dynamic_unit_measures_the_dynamic_loss_in_the_flows_one_motion_residual
     res = T.train_model(tr, va, cfg, show_progress=False)
     ref = T.train_model(tr, va, _cfg(epochs=1, seed=3, weights=w), show_progress=False)
     assert res.weights == w and all(np.array_equal(res.params[k], ref.params[k]) for k in ref.params)
-    # the flow's scale no longer matters: twice the flow (and twice r1), the same dynamic weight x r1
+    # the flow's scale does not matter: twice the flow (and twice r1), the same dynamic weight x r1
     tr2 = (tr[0], 2 * tr[1], tr[2])
     w2 = loop.effective_weights(cfg, tr2)
     assert w2[0] * loop.one_motion_residual(tr2[0], tr2[1]) == pytest.approx(w[0] * r1)

@@ -343,7 +343,36 @@ def results_markdown(r) -> str:
             + ", ".join(f"{k} {v}" for k, v in r["baseline_params"].items() if v)
             + ".",
         ]
+    lines += _rounds_markdown(r, flow_note)
     lines += [
+        "",
+        "## Time per stage (seconds, this machine)",
+        "",
+        *(
+            ["OGC_sup and the baselines ran in side processes beside the OGC rounds.", ""]
+            if r.get("jobs", 1) > 1 and ("ogc_sup" in r["stage_seconds"] or "baselines" in r["stage_seconds"])
+            else []
+        ),
+        "| " + " | ".join(r["stage_seconds"]) + " | total |",
+        "|---" * (len(r["stage_seconds"]) + 1) + "|",
+        "| " + " | ".join(f"{v:.1f}" for v in r["stage_seconds"].values()) + f" | {r['seconds']:.1f} |",
+        "",
+    ]
+    env = r.get("environment")
+    if env:
+        pk = ", ".join(f"{k} {env[k]}" for k in ("numpy", "scipy", "autograd", "scikit-learn") if env.get(k))
+        blas = ", ".join(f"{b['internal_api']} {b['version']}" for b in env.get("blas", []))
+        lines += [
+            f"Python {env['python']}, {pk}; {blas}. The same seed gives the same numbers with these "
+            "versions; other NumPy / OpenBLAS builds round differently, and training amplifies it.",
+            "",
+        ]
+    return "\n".join(lines)
+
+
+def _rounds_markdown(r, flow_note) -> list:
+    """results.md lines: the flow metrics per round, the epoch each round keeps, OA-ICP's effect."""
+    lines = [
         "",
         "## Scene flow and the iterative optimisation (Algorithm 1)",
         "",
@@ -385,30 +414,7 @@ def results_markdown(r) -> str:
                 f"{q['after']['EPE3D']:.4f}, AccS {q['before']['AccS']:.1f} -> {q['after']['AccS']:.1f}, "
                 f"Outlier {q['before']['Outlier']:.1f} -> {q['after']['Outlier']:.1f}"
             )
-    lines += [
-        "",
-        "## Time per stage (seconds, this machine)",
-        "",
-        *(
-            ["OGC_sup and the baselines ran in side processes beside the OGC rounds.", ""]
-            if r.get("jobs", 1) > 1 and ("ogc_sup" in r["stage_seconds"] or "baselines" in r["stage_seconds"])
-            else []
-        ),
-        "| " + " | ".join(r["stage_seconds"]) + " | total |",
-        "|---" * (len(r["stage_seconds"]) + 1) + "|",
-        "| " + " | ".join(f"{v:.1f}" for v in r["stage_seconds"].values()) + f" | {r['seconds']:.1f} |",
-        "",
-    ]
-    env = r.get("environment")
-    if env:
-        pk = ", ".join(f"{k} {env[k]}" for k in ("numpy", "scipy", "autograd", "scikit-learn") if env.get(k))
-        blas = ", ".join(f"{b['internal_api']} {b['version']}" for b in env.get("blas", []))
-        lines += [
-            f"Python {env['python']}, {pk}; {blas}. The same seed gives the same numbers with these "
-            "versions; other NumPy / OpenBLAS builds round differently, and training amplifies it.",
-            "",
-        ]
-    return "\n".join(lines)
+    return lines
 
 
 def _plot_training(path, rounds, sup_hist):

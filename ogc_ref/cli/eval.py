@@ -27,7 +27,7 @@ def add_parser(sub):
     p.add_argument(
         "--batch-size", type=int, default=32, help="frames per forward pass (no effect on results)"
     )
-    add_data_args(p)
+    add_data_args(p, flow_root_help=None)  # single frames: no flow
     p.set_defaults(func=run)
     return p
 

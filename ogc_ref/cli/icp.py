@@ -51,7 +51,7 @@ def add_parser(sub):
     add_jobs_arg(
         p, "worker processes (default: one per core, at most 4); the refined flows do not depend on it"
     )
-    add_data_args(p)
+    add_data_args(p, flow_root_help="where the input flow is read and the refined flows written (required)")
     p.set_defaults(func=run)
     return p
 
@@ -89,7 +89,7 @@ def run(args) -> int:
             temperature=args.temperature,
             flow_root=flow_root,
             sel=sel,
-            n_points=0,  # whole clouds, as the rounds of `ogc-ref train` do (iterative.run_ogc says why)
+            n_points=0,  # whole clouds, as the rounds of `ogc-ref train` do (iterative._refine_all says why)
             input_scale=ck.input_scale,
             accept=args.accept,
             jobs=jobs,

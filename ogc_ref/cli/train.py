@@ -15,7 +15,11 @@ DEFAULT_DATA = "sapien_tiny"
 
 
 # ------------------------------------------------------------------------------------ shared helpers
-def add_data_args(p: argparse.ArgumentParser, *, default_data=DEFAULT_DATA):
+_FLOW_ROOT_HELP = "where estimated/refined flows are written and read (default: OUT/flow_preds)"
+
+
+def add_data_args(p: argparse.ArgumentParser, *, default_data=DEFAULT_DATA, flow_root_help=_FLOW_ROOT_HELP):
+    """--data, --allow-pickle, --max-objects, --ids and (unless `flow_root_help` is None) --flow-root."""
     g = p.add_argument_group("data")
     g.add_argument(
         "--data",
@@ -41,12 +45,8 @@ def add_data_args(p: argparse.ArgumentParser, *, default_data=DEFAULT_DATA):
         metavar="FILE",
         help="text file with one object id per line: use only these objects (in every split)",
     )
-    g.add_argument(
-        "--flow-root",
-        default=None,
-        metavar="DIR",
-        help="where estimated/refined flows are written and read (default: OUT/flow_preds)",
-    )
+    if flow_root_help is not None:
+        g.add_argument("--flow-root", default=None, metavar="DIR", help=flow_root_help)
 
 
 def add_checkpoint_args(p: argparse.ArgumentParser):

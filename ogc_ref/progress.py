@@ -93,7 +93,7 @@ def progress(iterable, desc: str = "", total: int | None = None, *, enabled: boo
     if total is None:
         try:
             total = len(iterable)
-        except TypeError:
+        except TypeError:  # a generator: a bar that counts without a total
             total = None
     bar = Progress(total, desc, enabled=enabled)
     try:

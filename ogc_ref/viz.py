@@ -325,7 +325,7 @@ def notebook_setup(torch_threads=2, dpi=72):
             if torch_threads:
                 torch.set_num_threads(torch_threads)
             have_torch = True
-        except ImportError:
+        except ImportError:  # torch is an optional extra: the notebooks skip their PyTorch cells
             pass
     import matplotlib  # rcParams only: the notebook keeps its own (inline) backend
 

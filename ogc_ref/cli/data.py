@@ -159,7 +159,7 @@ def _info(args) -> int:
     for split in ("train", "val", "test"):
         try:
             items = ds.items(split)
-        except (FileNotFoundError, ValueError):
+        except FileNotFoundError:  # a set without this split (e.g. no val): list the others
             continue
         entry = {"items": len(items)}
         if items:

@@ -81,7 +81,7 @@ def _is_bundled(root: Path) -> bool:
 
     try:
         bundled = tiny_data().resolve()
-    except FileNotFoundError:
+    except FileNotFoundError:  # an install without tiny_data: nothing is bundled
         return False
     return root.resolve() == bundled or bundled in root.resolve().parents
 

@@ -61,7 +61,8 @@ class SapienDataset(Dataset):
 
     def split_items(self, split):
         if split not in self.meta:
-            raise ValueError(f"{self._meta_path}: no split {split!r} (has {sorted(self.meta)})")
+            # as OGC-DR's missing split file: a set may lack a split (`ogc-ref data info` lists the others)
+            raise FileNotFoundError(f"{self._meta_path}: no split {split!r} (has {sorted(self.meta)})")
         ids = self.meta[split]
         if not isinstance(ids, list) or not all(isinstance(x, int) for x in ids):
             raise fileio.DataError(f"{self._meta_path}: key {split!r} must be a list of int ids")

@@ -1,0 +1,107 @@
+"""Round 1 of OGC on one set, scored on its validation split after every few epochs: the
+measurement behind the `tiny` preset's values (docs/experiments.md, "Does the recipe transfer?").
+
+    python benchmarks/round1_val.py --data family/sapien-s1 --flow-root flows/sapien-s1 \
+        [--flow flowstep3d|gt] [--set train.FIELD=VALUE ...] [--seed 0] [--every 5] \
+        [--tag NAME] [--out results.jsonl]
+
+Trains one network (no seed probe: `train.restarts=1`; no invariance loss: round 1) on the
+train pairs with the `tiny` preset and the `--set` changes, keeps the epoch the label-free
+criterion selects (ogc_ref.loop), and scores it on the val frames: F1 / Pre / Rec / AP, segments
+per frame, the largest segment's share of the points. `--flow flowstep3d` reads (or first
+estimates, with the preset's flow estimator, no labels) the estimated flows under --flow-root.
+Appends one JSON line to --out; the test split is never read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from ogc_ref import config, flow, inference, iterative, loop, train
+from ogc_ref.data import open_dataset
+from ogc_ref.threads import limit_threads
+
+
+def segment_stats(masks, segms):
+    """Segments per frame, the largest segment's share of the points (argmax), true segments per frame."""
+    lab = masks.argmax(-1)
+    nseg = float(np.mean([len(np.unique(x)) for x in lab]))
+    share = float(np.mean([np.bincount(x).max() / len(x) for x in lab]))
+    ngt = float(np.mean([len(np.unique(s)) for s in segms]))
+    return nseg, share, ngt
+
+
+def scores(params, net_cfg, tc, scale, pcs, segms):
+    """Val scores of a network trained in length unit `scale` (the run's resolved input_scale)."""
+    m = inference.segment(params, net_cfg, pcs, tc.val_batch_size, tc.n_points, scale)
+    ev = inference.evaluate_segmentation(m, segms)
+    nseg, share, ngt = segment_stats(m, segms)
+    return {k: float(ev[k]) for k in ("F1", "Pre", "Rec", "AP")} | {"nseg": nseg, "share": share, "ngt": ngt}
+
+
+def run_unit(train_pairs, tc) -> float:
+    """The length unit train.train_model resolves for these pairs (input_scale 0: from the clouds)."""
+    if tc.input_scale:
+        return tc.input_scale
+    pcs = loop.stack_pairs(train_pairs, tc.n_points)[0]
+    return inference.cloud_scale(pcs.reshape((-1,) + pcs.shape[2:]))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--data", required=True)
+    ap.add_argument("--flow", default="flowstep3d", help="flowstep3d (estimated) | gt | any flow spec")
+    ap.add_argument("--flow-root", default=None, help="where the estimated flows are (written)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--every", type=int, default=5, help="score the val split every this many epochs")
+    ap.add_argument("--tag", default="")
+    ap.add_argument("--out", default="round1_val.jsonl")
+    a = ap.parse_args(argv)
+    cfg = config.apply_overrides(config.preset("tiny"), [*a.set, f"train.seed={a.seed}", "train.restarts=1"])
+    tc = cfg.train
+    ds = open_dataset(a.data, allow_pickle=True)
+    with limit_threads():
+        if a.flow == cfg.flow_name:
+            for split in ("train", "val"):
+                names = ds.names(split)
+                if not all(ds.flow_pred_path(a.flow, n, a.flow_root).is_file() for n in names):
+                    flow.estimate_dataset(ds, split, a.flow, flow_root=a.flow_root, progress=False,
+                                          preset=cfg.flow_preset)
+        tr = iterative.flow_pairs(ds, "train", a.flow, a.flow_root, {}, view_sel=tc.view_sels)
+        va = iterative.flow_pairs(ds, "val", a.flow, a.flow_root, {}, view_sel=tc.view_sels)
+        frames = ds.frames("val")
+        pcs = np.asarray([f["pc"] for f in frames], np.float32)
+        segms = np.asarray([f["segm"] for f in frames], np.int64)
+        unit = run_unit(tr, tc)
+        curve = []
+
+        def on_epoch(rec, params):
+            if rec["epoch"] % a.every == 0 or rec["epoch"] == tc.epochs:
+                s = scores(params, config.net_config(tc), tc, unit, pcs, segms)
+                curve.append({"epoch": rec["epoch"], "val_loss": rec.get("val_loss"), **s})
+                print(f"  epoch {rec['epoch']:2d}: val loss {rec.get('val_loss'):.4f}  F1 {s['F1']:.1f} "
+                      f"Pre {s['Pre']:.1f} Rec {s['Rec']:.1f}  segments {s['nseg']:.2f} / {s['ngt']:.2f}  "
+                      f"largest {s['share']:.2f}", flush=True)
+            return {}
+
+        t0 = time.perf_counter()
+        res = train.train_model(tr, va, tc, invariance=False, show_progress=False, on_epoch=on_epoch)
+        if res.input_scale != unit:
+            raise RuntimeError(f"training resolved the length unit {res.input_scale}, expected {unit}")
+        best = scores(res.params, res.net_cfg, tc, unit, pcs, segms)
+    out = {"tag": a.tag, "data": a.data, "flow": a.flow, "set": a.set, "seed": a.seed, "unit": unit,
+           "val": best, "curve": curve, "selected": res.selected, "seconds": time.perf_counter() - t0}
+    print(f"{a.tag or a.data} seed {a.seed}: val F1 {best['F1']:.1f} Pre {best['Pre']:.1f} "
+          f"Rec {best['Rec']:.1f} segments {best['nseg']:.2f} / {best['ngt']:.2f} "
+          f"largest {best['share']:.2f}")
+    with open(a.out, "a") as f:
+        f.write(json.dumps(out) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -153,7 +153,11 @@ def _tiny() -> ExperimentConfig:
     * The invariance loss in the last round from epoch 11 (the paper adds it after training
       without it).
     * Two seeds probed for 11 epochs (one past the invariance onset, which catches a seed it
-      breaks); the one the validation criterion prefers continues (`restarts`, ogc_ref.probe).
+      breaks); the one the validation criterion prefers continues (`restarts`, ogc_ref.probe),
+      never a collapsed one (`min_dynamic_gain`).
+    * The length unit derived from the training clouds (`input_scale` 0): every length above is
+      for objects of RMS radius `inference.REFERENCE_RADIUS`; an object set twice as large keeps
+      its neighbourhoods, its dynamic loss and its OA-ICP temperature instead of fragmenting.
     """
     tr = TrainConfig(
         segnet="lite",
@@ -173,6 +177,7 @@ def _tiny() -> ExperimentConfig:
         val_batch_size=32,
         restarts=2,
         restart_epochs=11,
+        input_scale=0.0,
     )
     sup = dataclasses.replace(tr, objective="sup", weights=[2.0, 0.0], lr=1e-3, restarts=1)
     return ExperimentConfig(train=tr, sup=sup, rounds=2, flow_preset="fast")
@@ -202,11 +207,14 @@ def _tiny_ogcdr() -> ExperimentConfig:
 
     The `lite` network on 256-point subsamples of the rooms, smoothness radii of the official
     OGC-DR ones scaled to that density (0.02 / 0.04 at 2048 points; surface spacing ~ 1/sqrt(N)),
-    the invariance loss in the last round, the rooms' baseline candidates; the rest as `tiny`.
+    the invariance loss in the last round, the rooms' baseline candidates; the rest as `tiny`,
+    except the length unit: the rooms' own (`input_scale` 1, the official OGC-DR scale, for which
+    the radii are made), not the SAPIEN objects' reference radius.
     """
     cfg = _tiny()
-    tr = dataclasses.replace(cfg.train, n_points=256, knn_radius=0.06, ball_q_radius=0.12)
-    sup = dataclasses.replace(cfg.sup, n_points=256, knn_radius=0.06, ball_q_radius=0.12)
+    room = dict(n_points=256, knn_radius=0.06, ball_q_radius=0.12, input_scale=1.0)
+    tr = dataclasses.replace(cfg.train, **room)
+    sup = dataclasses.replace(cfg.sup, **room)
     return dataclasses.replace(cfg, train=tr, sup=sup, baseline_candidates=_ROOM_CANDIDATES)
 
 

@@ -75,6 +75,11 @@ def test_presets_and_paper_values():
     assert cfg.rounds == 2 and cfg.icp_iters[:3] == [20, 10, 5]
     assert cfg.sup.objective == "sup" and cfg.sup.weights == [2.0, 0.0] and cfg.sup.batch_size == 128
     assert C.preset("tiny").train.segnet == "lite"
+    assert C.preset("paper-sapien").train.input_scale == 1.0  # the official code: the data as it is
+    # the CPU preset derives its length unit from the training clouds; the room preset keeps the
+    # OGC-DR scale its radii are made for
+    assert C.preset("tiny").train.input_scale == 0.0 and C.preset("tiny").sup.input_scale == 0.0
+    assert C.preset("tiny-ogcdr").train.input_scale == 1.0 and C.preset("tiny-ogcdr").sup.input_scale == 1.0
     with pytest.raises(ValueError, match="unknown preset"):
         C.preset("nope")
 

@@ -88,9 +88,9 @@ class TrainConfig:
     invariance_loss_norm: int = 2
     sup_ce: str = "bce"  # OGC_sup cross-entropy: "bce" | "focal" (use_focal: False)
     # Not in the official code: model selection (best epoch, probed seed) never prefers an epoch
-    # whose masks explain less than this fraction of what one rigid motion leaves of the
-    # validation flow (its "dynamic gain"; a collapsed network scores 0) over one that explains
-    # more (ogc_ref.loop.degenerate); among the others, the lowest validation loss, as official.
+    # whose segmentation (argmax masks) explains less than this fraction of what one rigid motion
+    # leaves of the validation flow (its "dynamic gain"; one segment per cloud scores 0) over one
+    # that explains more (ogc_ref.loop.degenerate); among the others, the lowest validation loss.
     min_dynamic_gain: float = 0.05
     # Not in the official code: seeds seed, seed+1, ... train for restart_epochs epochs each and
     # the one the validation criterion prefers (no labels) continues to `epochs` (ogc_ref.probe).

@@ -34,7 +34,7 @@ from .optim import adam_init, adam_update, lr_at, tree_all_finite
 from .progress import Progress
 
 __all__ = ["TrainState", "fresh_state", "train_epochs", "objective", "validation_loss", "degenerate",
-           "one_motion_residual", "effective_weights", "stack_pairs", "invariance_epoch"]
+           "one_motion_residual", "mean_dynamic", "effective_weights", "stack_pairs", "invariance_epoch"]
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -137,8 +137,11 @@ def validation_loss(params, net_cfg, cfg: TrainConfig, pcs, flows, segms):
     terms: the loss terms, and label-free statistics of the masks (`metrics.mask_statistics` of
     both frames of every pair: "segments", "largest"); for OGC also "dynamic_one" (the dynamic
     loss with every point in one slot: what a single rigid motion leaves of the flow) and
-    "dynamic_gain" = 1 - dynamic / dynamic_one (0 for a collapsed network, 1 for masks whose
-    rigid motions explain the flow exactly).
+    "dynamic_gain" = 1 - dynamic_hard / dynamic_one, where dynamic_hard is the dynamic loss of the
+    segmentation itself (each point wholly in its argmax slot): 0 when every cloud is one segment,
+    1 when the segments' rigid motions explain the flow exactly. Hard masks, because soft masks
+    can lower the dynamic loss a little while their argmax is one segment (a collapse scored on
+    soft masks is not 0).
     """
     from .metrics import mask_statistics
 
@@ -151,11 +154,14 @@ def validation_loss(params, net_cfg, cfg: TrainConfig, pcs, flows, segms):
             sums[k] = sums.get(k, 0.0) + v
         n += 1
     terms = {k: v / n for k, v in sums.items()}
-    terms.update(mask_statistics(numpy.concatenate(masks)))
+    masks = numpy.concatenate(masks)
+    terms.update(mask_statistics(masks))
     if cfg.objective == "unsup":
-        # summed over the two frames of a pair, as the dynamic term is
+        # both summed over the two frames of a pair, as the dynamic term is
         terms["dynamic_one"] = pcs.shape[1] * one_motion_residual(pcs, flows, cfg.dynamic_loss_norm)
-        terms["dynamic_gain"] = 1.0 - terms["dynamic"] / max(terms["dynamic_one"], 1e-12)
+        hard = numpy.eye(masks.shape[-1])[masks.argmax(-1)].reshape(pcs.shape[:3] + masks.shape[-1:])
+        terms["dynamic_hard"] = pcs.shape[1] * mean_dynamic(pcs, hard, flows, cfg.dynamic_loss_norm)
+        terms["dynamic_gain"] = 1.0 - terms["dynamic_hard"] / max(terms["dynamic_one"], 1e-12)
     return tot / n, terms
 
 
@@ -167,17 +173,22 @@ def degenerate(record, cfg: TrainConfig) -> bool:
     return gain is not None and gain < cfg.min_dynamic_gain
 
 
+def mean_dynamic(pcs, masks, flows, loss_norm=2) -> float:
+    """The dynamic loss (eq. 1) of masks (S, T, N, K), averaged over pairs and frames, in float64.
+    pcs, flows: (S, T, N, 3)."""
+    from . import losses
+
+    f64 = lambda a: numpy.asarray(a, numpy.float64)  # noqa: E731
+    return float(numpy.mean([
+        float(losses.dynamic_loss(f64(pcs[:, t]), f64(masks[:, t]), f64(flows[:, t]), loss_norm=loss_norm))
+        for t in range(pcs.shape[1])
+    ]))
+
+
 def one_motion_residual(pcs, flows, loss_norm=2) -> float:
     """The dynamic loss with every point in one slot, averaged over pairs and frames: what one rigid
     motion per frame leaves of the flow (label-free). pcs, flows: (S, T, N, 3)."""
-    from . import losses
-
-    one = numpy.ones(pcs.shape[:1] + pcs.shape[2:3] + (1,), numpy.float64)
-    return float(numpy.mean([
-        float(losses.dynamic_loss(pcs[:, t].astype(numpy.float64), one, flows[:, t].astype(numpy.float64),
-                                  loss_norm=loss_norm))
-        for t in range(pcs.shape[1])
-    ]))
+    return mean_dynamic(pcs, numpy.ones(pcs.shape[:3] + (1,)), flows, loss_norm)
 
 
 def effective_weights(cfg: TrainConfig, train) -> list:

@@ -404,6 +404,19 @@ def test_validation_gain_is_zero_for_one_slot_and_one_for_true_parts(data, monke
         for b in range(len(pcs)):
             truth[pcs[b, t].tobytes()] = batch_segm_to_mask(segms[b, t][None], 8)[0][0]
 
+    def soft_collapse(params, pc, net_cfg):
+        # every argmax in slot 0, yet the soft weights lean towards the true parts: the soft
+        # dynamic loss falls below one slot's, the segmentation is still one segment
+        m = 0.4 * np.stack([truth[c.tobytes()] for c in np.asarray(pc)]).astype(np.float32)
+        m[..., 0] += 0.6
+        return m / m.sum(-1, keepdims=True)
+
+    monkeypatch.setattr(segnet, "apply", soft_collapse)
+    _, terms = loop.validation_loss(None, config.net_config(cfg), cfg, pcs, flows, segms)
+    assert terms["segments"] == 1.0 and terms["dynamic"] < 0.9 * terms["dynamic_one"]
+    assert abs(terms["dynamic_gain"]) < 1e-6
+    assert loop.degenerate({"val_dynamic_gain": terms["dynamic_gain"]}, cfg)
+
     def true_parts(params, pc, net_cfg):
         return np.stack([truth[c.tobytes()] for c in np.asarray(pc)]).astype(np.float32)
 

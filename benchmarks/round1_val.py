@@ -71,7 +71,7 @@ def main(argv=None):
                 names = ds.names(split)
                 if not all(ds.flow_pred_path(a.flow, n, a.flow_root).is_file() for n in names):
                     flow.estimate_dataset(ds, split, a.flow, flow_root=a.flow_root, progress=False,
-                                          preset=cfg.flow_preset)
+                                          preset=cfg.flow_preset, unit=cfg.flow_unit)
         tr = iterative.flow_pairs(ds, "train", a.flow, a.flow_root, {}, view_sel=tc.view_sels)
         va = iterative.flow_pairs(ds, "val", a.flow, a.flow_root, {}, view_sel=tc.view_sels)
         frames = ds.frames("val")

@@ -56,7 +56,7 @@ class TrainConfig:
     # divided by it in training, inference and object-aware ICP, so that every length of the
     # method (network and smoothness radii, the dynamic loss, the OA-ICP temperature) applies at
     # the scale the preset was made for. 1 = the data as it is (official); 0 = derived from the
-    # training clouds, label-free: their median RMS radius over `inference.REFERENCE_RADIUS`.
+    # training clouds, label-free: their median RMS radius over `units.REFERENCE_RADIUS`.
     input_scale: float = 1.0
     view_sels: list = field(default_factory=lambda: [[0, 1], [1, 2], [2, 3]])  # frame pairs per object
     # Losses (paper eqs. 1-3; official UnsupervisedOGCLoss): [dynamic, smooth, invariance]
@@ -117,6 +117,9 @@ class ExperimentConfig:
     icp_accept: str = "all"
     flow: str = "estimated"  # training flow: "estimated" | "gt" | "gt+noise:STD" | "zero" | flow_preds name
     flow_preset: str = "default"  # ogc_ref.flow preset of the scene-flow estimator ("default", "fast")
+    # the estimator's length unit (FlowConfig.unit): 1 = the data as it is; 0 = each pair's own
+    # (its RMS radius over units.REFERENCE_RADIUS), for data at another scale than the presets'
+    flow_unit: float = 1.0
     flow_name: str = "flowstep3d"  # name of the estimated flow predictions; refinements add "_R{r}"
     baseline_candidates: dict = field(
         default_factory=lambda: {
@@ -155,9 +158,10 @@ def _tiny() -> ExperimentConfig:
     * Two seeds probed for 11 epochs (one past the invariance onset, which catches a seed it
       breaks); the one the validation criterion prefers continues (`restarts`, ogc_ref.probe),
       never a collapsed one (`min_dynamic_gain`).
-    * The length unit derived from the training clouds (`input_scale` 0): every length above is
-      for objects of RMS radius `inference.REFERENCE_RADIUS`; an object set twice as large keeps
-      its neighbourhoods, its dynamic loss and its OA-ICP temperature instead of fragmenting.
+    * The length unit derived from the clouds (`input_scale` 0, `flow_unit` 0): every length
+      above and every length of the flow estimator is for objects of RMS radius
+      `units.REFERENCE_RADIUS`; a set twice as large keeps its neighbourhoods, its dynamic loss,
+      its OA-ICP temperature and its estimated parts instead of fragmenting or collapsing.
     """
     tr = TrainConfig(
         segnet="lite",
@@ -180,7 +184,7 @@ def _tiny() -> ExperimentConfig:
         input_scale=0.0,
     )
     sup = dataclasses.replace(tr, objective="sup", weights=[2.0, 0.0], lr=1e-3, restarts=1)
-    return ExperimentConfig(train=tr, sup=sup, rounds=2, flow_preset="fast")
+    return ExperimentConfig(train=tr, sup=sup, rounds=2, flow_preset="fast", flow_unit=0.0)
 
 
 # The baselines' candidates for rooms of 4-8 objects (OGC-DR): more clusters, smaller DBSCAN radii.
@@ -215,6 +219,7 @@ def _tiny_ogcdr() -> ExperimentConfig:
     room = dict(n_points=256, knn_radius=0.06, ball_q_radius=0.12, input_scale=1.0)
     tr = dataclasses.replace(cfg.train, **room)
     sup = dataclasses.replace(cfg.sup, **room)
+    cfg = dataclasses.replace(cfg, flow_unit=1.0)
     return dataclasses.replace(cfg, train=tr, sup=sup, baseline_candidates=_ROOM_CANDIDATES)
 
 

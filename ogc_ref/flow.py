@@ -48,6 +48,7 @@ import numpy as np
 from ogc_ref import multimotion as mm
 from ogc_ref._validate import check_array, check_positive
 from ogc_ref.kabsch import invert_motions
+from ogc_ref.units import cloud_scale
 
 __all__ = [
     "ESTIMATED",
@@ -109,6 +110,10 @@ class FlowConfig:
     # (mean) than this: that pair's label 0 is probably another part
     joint_rows: bool = True  # estimate_dataset: the rows of an object from one `estimate_views`
     # (else each row by its own `estimate`, from its own first frame)
+    # Not in FlowStep3D: the length unit of every length above. The clouds are divided by it and
+    # the flows multiplied back; 0 = the clouds' own (`units.cloud_scale` of the pair, or of the
+    # views of `estimate_views`): the estimator then finds the same parts in any scaled copy.
+    unit: float = 1.0
 
 
 PRESETS = {
@@ -154,15 +159,22 @@ def _solve_pair(p1, p2, c):
     return mm.solve_pair(mm.frame(p1, c), mm.frame(p2, c), c)
 
 
+def _unit(c, clouds) -> float:
+    """The length unit of a solve: c.unit, or with 0 the clouds' own (`units.cloud_scale`)."""
+    check_positive("unit", c.unit, allow_zero=True)
+    return c.unit if c.unit > 0 else cloud_scale(clouds)
+
+
 def _apply(R, t, lab, p):
     """Step 9: flow (N, 3) of points p (N, 3) moved by the motion of their label lab (N,)."""
     return np.einsum("nij,nj->ni", R[lab], p) + t[lab] - p
 
 
-def _both_flows(R, t, l1, l2, p1, p2, dtype):
-    """Flows of a solution: frame 1's points by their motion, frame 2's by its inverse."""
+def _both_flows(R, t, l1, l2, p1, p2, dtype, unit=1.0):
+    """Flows of a solution: frame 1's points by their motion, frame 2's by its inverse; p1, p2 and
+    t in the solve's unit, the flows in scene units."""
     Ri, ti = invert_motions(R, t)
-    return _apply(R, t, l1, p1).astype(dtype), _apply(Ri, ti, l2, p2).astype(dtype)
+    return (unit * _apply(R, t, l1, p1)).astype(dtype), (unit * _apply(Ri, ti, l2, p2)).astype(dtype)
 
 
 def estimate(pc1, pc2, **cfg):
@@ -186,8 +198,9 @@ def estimate_segments(pc1, pc2, **cfg):
     What it is for: scoring how many parts the estimator separates (benchmarks/bench_flow.py).
     """
     p1, p2, c, out_dtype = _check_pair(pc1, pc2, cfg)
-    R, t, l1, _ = _solve_pair(p1, p2, c)
-    return _apply(R, t, l1, p1).astype(out_dtype), np.asarray(l1, np.int64)
+    u = _unit(c, [p1, p2])
+    R, t, l1, _ = _solve_pair(p1 / u, p2 / u, c)
+    return (u * _apply(R, t, l1, p1 / u)).astype(out_dtype), np.asarray(l1, np.int64)
 
 
 def estimate_pair(pc1, pc2, **cfg):
@@ -199,7 +212,8 @@ def estimate_pair(pc1, pc2, **cfg):
     pc2 + flow21 on frame 1. flow12 equals `estimate(pc1, pc2, **cfg)`.
     """
     p1, p2, c, out_dtype = _check_pair(pc1, pc2, cfg)
-    return _both_flows(*_solve_pair(p1, p2, c), p1, p2, out_dtype)
+    u = _unit(c, [p1, p2])
+    return _both_flows(*_solve_pair(p1 / u, p2 / u, c), p1 / u, p2 / u, out_dtype, u)
 
 
 def _check_views(pcs, view_pairs):
@@ -239,13 +253,15 @@ def estimate_views(pcs, view_pairs, **cfg):
     """
     pts, pairs = _check_views(pcs, view_pairs)
     _, _, c, out_dtype = _check_pair(pcs[0], pcs[1], cfg)
+    u = _unit(c, pts)
+    pts = [p / u for p in pts]
     frames = [mm.frame(p, c) for p in pts]
     sols = {(i, j): list(mm.solve_pair(frames[i], frames[j], c)) for i, j in pairs}
     if c.multiview and len(pairs) > 0:
         _average_base(frames, sols, c)
     out = {}
     for (i, j), sol in sols.items():
-        out[(i, j)], out[(j, i)] = _both_flows(*sol, pts[i], pts[j], out_dtype)
+        out[(i, j)], out[(j, i)] = _both_flows(*sol, pts[i], pts[j], out_dtype, u)
     return out
 
 

@@ -12,11 +12,9 @@ from __future__ import annotations
 
 import numpy
 
-__all__ = ["segment", "evaluate_segmentation", "evaluate_model", "cloud_scale", "REFERENCE_RADIUS"]
+from .units import REFERENCE_RADIUS, cloud_scale  # noqa: F401 (part of this module's API)
 
-# The RMS radius (about the centroid) of the clouds the presets are made for: SAPIEN-like objects
-# scaled to about a unit box, as the official SAPIEN data is (sapien_tiny: median 0.349 at 128 points).
-REFERENCE_RADIUS = 0.35
+__all__ = ["segment", "evaluate_segmentation", "evaluate_model", "cloud_scale", "REFERENCE_RADIUS"]
 
 
 def fps_subsample(pc, n_points):
@@ -24,20 +22,6 @@ def fps_subsample(pc, n_points):
     from .data.labels import fps_downsample
 
     return fps_downsample(pc, n_points)
-
-
-def cloud_scale(pcs) -> float:
-    """The length unit that brings clouds pcs (S, N, 3) to the presets' scale: the median over clouds
-    of the RMS distance of a cloud's points to its centroid, over REFERENCE_RADIUS (label-free)."""
-    pcs = numpy.asarray(pcs, numpy.float64)
-    if pcs.ndim != 3 or pcs.shape[-1] != 3 or not len(pcs):
-        raise ValueError(f"pcs must have shape (S, N, 3) with S > 0, got {pcs.shape}")
-    c = pcs - pcs.mean(axis=1, keepdims=True)
-    rms = numpy.sqrt((c**2).sum(-1).mean(-1))
-    scale = float(numpy.median(rms)) / REFERENCE_RADIUS
-    if not numpy.isfinite(scale) or scale <= 0:
-        raise ValueError(f"the clouds have no extent to derive a scale from (median RMS radius {scale})")
-    return scale
 
 
 def segment(params, net_cfg, pcs, batch_size=32, n_points=0, input_scale=1.0):

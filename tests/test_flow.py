@@ -136,6 +136,29 @@ def test_deterministic_and_dtype():
     assert c.dtype == np.float64
 
 
+def test_unit_zero_finds_the_same_motion_in_a_scaled_copy():
+    """With unit 0 the estimator works in the clouds' own unit: a copy 2.5x as large gets 2.5x the
+    flow of the original, in every entry point; unit 1 is the data as it is (the default)."""
+    pc1, pc2, _ = _articulated(3)
+    pc1, pc2 = pc1.astype(np.float64), pc2.astype(np.float64)
+    np.testing.assert_array_equal(flow.estimate(pc1, pc2, preset="fast", unit=1.0),
+                                  flow.estimate(pc1, pc2, preset="fast"))
+    one = flow.estimate_pair(pc1, pc2, preset="fast", unit=0)
+    big = flow.estimate_pair(2.5 * pc1, 2.5 * pc2, preset="fast", unit=0)
+    for a, b in zip(one, big):
+        np.testing.assert_allclose(b, 2.5 * a, atol=1e-9)
+    views = [pc1, pc2, pc1 + 0.01]
+    one = flow.estimate_views(views, [(0, 1), (1, 2)], unit=0, n_seeds=2, cosegment=0)
+    big = flow.estimate_views([2.5 * v for v in views], [(0, 1), (1, 2)], unit=0, n_seeds=2, cosegment=0)
+    for k in one:
+        np.testing.assert_allclose(big[k], 2.5 * one[k], atol=1e-9)
+    # a given unit u on u-times-larger clouds is the original solve
+    np.testing.assert_allclose(flow.estimate(3 * pc1, 3 * pc2, preset="fast", unit=3.0),
+                               3 * flow.estimate(pc1, pc2, preset="fast"), atol=1e-9)
+    with pytest.raises(ValueError, match="unit"):
+        flow.estimate(pc1, pc2, unit=-1.0)
+
+
 def test_bad_arguments():
     pc = np.zeros((10, 3), np.float32)
     with pytest.raises(ValueError, match="pc1 must be"):

@@ -80,6 +80,8 @@ def test_presets_and_paper_values():
     # OGC-DR scale its radii are made for
     assert C.preset("tiny").train.input_scale == 0.0 and C.preset("tiny").sup.input_scale == 0.0
     assert C.preset("tiny-ogcdr").train.input_scale == 1.0 and C.preset("tiny-ogcdr").sup.input_scale == 1.0
+    assert C.preset("tiny").flow_unit == 0.0  # and the flow estimator in the clouds' own unit
+    assert C.preset("paper-sapien").flow_unit == 1.0 and C.preset("tiny-ogcdr").flow_unit == 1.0
     with pytest.raises(ValueError, match="unknown preset"):
         C.preset("nope")
 

@@ -24,6 +24,9 @@ def add_parser(subparsers):
     p.add_argument("--allow-pickle", action="store_true", help="allow the pickled SAPIEN 'trans'")
     p.add_argument("--max-objects", type=int, default=None, help="only the first N objects")
     p.add_argument("--preset", default="default", help="FlowConfig preset (see ogc_ref.flow.PRESETS)")
+    p.add_argument("--unit", type=float, default=1.0, metavar="U",
+                   help="length unit of the estimator: 1 = the data as it is (default); 0 = each pair's own "
+                   "(its RMS radius over 0.35), for objects at another scale than SAPIEN's unit box")
     p.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bar")
     p.add_argument("--jobs", type=int, default=None, metavar="N",
                    help="worker processes, one object each at a time (default: one per core, at most 4; "
@@ -43,7 +46,7 @@ def run(args) -> int:
     ds = open_dataset(args.data, allow_pickle=args.allow_pickle, flow_root=args.flow_root)
     res = flow.estimate_dataset(
         ds, args.split, args.out, flow_root=args.flow_root, progress=not args.quiet,
-        max_objects=args.max_objects, preset=args.preset, jobs=flow_jobs(args.jobs),
+        max_objects=args.max_objects, preset=args.preset, unit=args.unit, jobs=flow_jobs(args.jobs),
     )
     out = {"estimated": _pct(res["estimated"]), "zero": _pct(res["zero"])}
     out["seconds_per_pair"] = res["seconds_per_pair"]

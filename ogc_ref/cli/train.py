@@ -229,7 +229,7 @@ def prepare_flow(
 
     t0 = time.perf_counter()
     metrics = {}
-    flow_cfg = flow_cfg or {"preset": cfg.flow_preset}
+    flow_cfg = flow_cfg or {"preset": cfg.flow_preset, "unit": cfg.flow_unit}
     for split in splits:
         sel = iterative.subset(ds, split, max_objects, ids)
         if not ds.names(split, **sel):

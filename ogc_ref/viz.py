@@ -193,17 +193,24 @@ def plot_segmentation_grid(rows, out, *, dpi=120, point_size=6):
     return out
 
 
-def notebook_setup(torch_threads=2, dpi=72):
-    """The settings every notebook starts from; returns (fast, have_torch).
+def notebook_setup(torch_threads=1, dpi=100, blas_threads=None):
+    """The settings every notebook starts from, silently; returns (fast, have_torch).
 
     fast: the environment's OGC_REF_FAST == "1" (the test suite's fast setting: fewer pairs,
     shorter runs). have_torch: torch is importable and OGC_REF_NO_TORCH is not "1" (which forces
     the golden-only verification path); torch then uses `torch_threads` threads (0: its default).
-    Figures are drawn at `dpi`, small enough for the committed .ipynb outputs.
+    blas_threads: every BLAS/OpenMP runtime of the kernel limited to that many threads (None: as
+    every ogc-ref command, `threads.limit_threads`: OGC_REF_BLAS_THREADS, else 1; 0 leaves them
+    alone), so that a notebook computes what the command line computes. Figures at `dpi`.
+    Prints nothing: the notebooks' outputs speak of the method only.
     """
     import os
 
     fast = os.environ.get("OGC_REF_FAST", "0") == "1"
+    if blas_threads != 0:
+        from .threads import limit_threads
+
+        limit_threads(blas_threads)
     have_torch = False
     if os.environ.get("OGC_REF_NO_TORCH", "0") != "1":
         try:
@@ -217,5 +224,4 @@ def notebook_setup(torch_threads=2, dpi=72):
     import matplotlib  # rcParams only: the notebook keeps its own (inline) backend
 
     matplotlib.rcParams.update({"figure.dpi": dpi, "savefig.dpi": dpi})
-    print("fast setting:", fast, "| verification:", "live torch + golden" if have_torch else "golden only")
     return fast, have_torch

@@ -52,10 +52,10 @@ def test_notebook_setup_reads_the_environment(monkeypatch, capsys):
 
     monkeypatch.setenv("OGC_REF_FAST", "1")
     monkeypatch.setenv("OGC_REF_NO_TORCH", "1")
-    assert notebook_setup(dpi=50) == (True, False)  # torch disabled even when installed
+    assert notebook_setup(dpi=50, blas_threads=0) == (True, False)  # torch disabled even when installed
     assert matplotlib.rcParams["figure.dpi"] == 50
-    assert "golden only" in capsys.readouterr().out
+    assert capsys.readouterr().out == ""  # silent: a notebook's outputs speak of the method only
     monkeypatch.setenv("OGC_REF_FAST", "0")
     monkeypatch.delenv("OGC_REF_NO_TORCH")
-    fast, have_torch = notebook_setup(torch_threads=0)
+    fast, have_torch = notebook_setup(torch_threads=0, blas_threads=0)
     assert not fast and have_torch == (importlib.util.find_spec("torch") is not None)

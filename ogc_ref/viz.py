@@ -193,6 +193,26 @@ def plot_segmentation_grid(rows, out, *, dpi=120, point_size=6):
     return out
 
 
+def show_segmentation_grid(rows, **kw) -> bytes:
+    """`plot_segmentation_grid` in a notebook: the grid is displayed (nothing is written to disk)
+    and pyplot's backend is left as it was (the plot_* functions switch it to Agg, after which a
+    notebook's own `plt.show()` would show nothing). kw: `plot_segmentation_grid`'s (dpi,
+    point_size). Returns the PNG bytes."""
+    import io
+
+    import matplotlib
+
+    backend = matplotlib.get_backend()
+    buf = io.BytesIO()
+    plot_segmentation_grid(rows, buf, **kw)
+    if matplotlib.get_backend() != backend:
+        matplotlib.use(backend)
+    from IPython.display import Image, display
+
+    display(Image(data=buf.getvalue()))
+    return buf.getvalue()
+
+
 def notebook_setup(torch_threads=1, dpi=100, blas_threads=None):
     """The settings every notebook starts from, silently; returns (fast, have_torch).
 
@@ -201,7 +221,9 @@ def notebook_setup(torch_threads=1, dpi=100, blas_threads=None):
     the golden-only verification path); torch then uses `torch_threads` threads (0: its default).
     blas_threads: every BLAS/OpenMP runtime of the kernel limited to that many threads (None: as
     every ogc-ref command, `threads.limit_threads`: OGC_REF_BLAS_THREADS, else 1; 0 leaves them
-    alone), so that a notebook computes what the command line computes. Figures at `dpi`.
+    alone), so that a notebook computes what the command line computes. Figures at `dpi`, their
+    markers and patches without antialiasing (sharp points, and a figure of a few thousand
+    points compresses to a sixth of its antialiased size).
     Prints nothing: the notebooks' outputs speak of the method only.
     """
     import os
@@ -223,5 +245,5 @@ def notebook_setup(torch_threads=1, dpi=100, blas_threads=None):
             pass
     import matplotlib  # rcParams only: the notebook keeps its own (inline) backend
 
-    matplotlib.rcParams.update({"figure.dpi": dpi, "savefig.dpi": dpi})
+    matplotlib.rcParams.update({"figure.dpi": dpi, "savefig.dpi": dpi, "patch.antialiased": False})
     return fast, have_torch

@@ -1,6 +1,7 @@
 """`ogc-ref show`, viz helpers and `ogc-ref data` commands produce what they say."""
 
 import numpy as np
+import pytest
 
 from ogc_ref.cli import main
 from ogc_ref.viz import match_labels, plot_segmentations
@@ -59,3 +60,22 @@ def test_notebook_setup_reads_the_environment(monkeypatch, capsys):
     monkeypatch.delenv("OGC_REF_NO_TORCH")
     fast, have_torch = notebook_setup(torch_threads=0, blas_threads=0)
     assert not fast and have_torch == (importlib.util.find_spec("torch") is not None)
+
+
+def test_show_segmentation_grid_keeps_the_backend(capsys):
+    pytest.importorskip("IPython")
+    import matplotlib
+
+    from ogc_ref.viz import show_segmentation_grid
+
+    rng = np.random.default_rng(0)
+    pc = rng.normal(size=(100, 3))
+    gt = (pc[:, 0] > 0).astype(int)
+    before = matplotlib.get_backend()
+    matplotlib.use("svg")  # another backend than the Agg that plot_segmentation_grid switches to
+    try:
+        png = show_segmentation_grid([("frame", pc, {"truth": gt, "pred": 1 - gt})], dpi=50)
+        assert matplotlib.get_backend() == "svg"
+    finally:
+        matplotlib.use(before)
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 1000

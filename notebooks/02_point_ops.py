@@ -12,14 +12,14 @@
 # ---
 
 # %% [markdown]
-# # 1 · Point operations: FPS, kNN, ball query, three-NN interpolation
+# # 2 · Point operations: FPS, kNN, ball query, three-NN interpolation
 #
-# OGC's segmentation network is a PointNet++ backbone (paper Section 3.1, Appendix A.1) and its
-# smoothness loss (eq. 2) compares each point with its neighbours. Both rest on four point
-# operations. This notebook shows what each one picks on a SAPIEN-like object, then checks
-# `ogc_ref.ops` against PyTorch (live) and against the official CUDA semantics (golden cases).
-#
-# The paper's backbone table (Appendix A.1, SAPIEN column):
+# A point cloud has no grid: "the neighbours of a point" and "a coarser version of the cloud" have
+# to be computed. OGC's segmentation network is a PointNet++ backbone (paper Section 3.1,
+# Appendix A.1), its smoothness loss (eq. 2) compares each point with its neighbours, and so does
+# the smoothness term of the scene-flow objective (notebook 3). All of them rest on four
+# operations, shown here on the box of notebook 0. The paper's backbone table (Appendix A.1,
+# SAPIEN column):
 #
 # | level | $s$ | $k$ | $r$ | $c$ |
 # |---|---|---|---|---|
@@ -37,253 +37,252 @@ import matplotlib.pyplot as plt
 import numpy as np
 from autograd import grad
 
-from ogc_ref import ops, paths
-from ogc_ref.data import open_dataset
+from ogc_ref import config, ops, paths, viz
+from ogc_ref.data import fps_downsample, open_dataset
 from ogc_ref.golden import check as gcheck
 from ogc_ref.golden import format as gformat
-from ogc_ref.viz import notebook_setup
 
 # %% tags=["parameters"]
-# Parameters. The test suite runs every notebook with OGC_REF_FAST=1 (and once more with
-# OGC_REF_NO_TORCH=1 to force the golden-only verification path).
-FAST, HAVE_TORCH = notebook_setup(torch_threads=2)  # OGC_REF_FAST, OGC_REF_NO_TORCH
+FAST, HAVE_TORCH = viz.notebook_setup()  # FAST: a shorter run of the same notebook
 N_SAMPLE = 64  # FPS centres to show
 K = 16  # neighbours per centre
 if HAVE_TORCH:
     import torch
 
-# %% [markdown]
-# ## A SAPIEN-like object
-#
-# `tiny_data/sapien_tiny` is a bundled synthetic set in the official SAPIEN layout: a base plus
-# 1-4 parts on revolute or prismatic joints, 512 points per view.
-
 # %%
 ds = open_dataset("sapien_tiny")
-frames = ds.frames("test")
-frame = max(frames, key=lambda f: len(np.unique(f["segm"])))  # the object with most parts
+frame = ds.frames("train")[4 * 37]  # view 0 of notebook 0's box (frames: four views per object)
 pc, segm = frame["pc"], frame["segm"]
-xyz = pc[None]  # (1, N, 3): every op is batched
-print(frame["name"], pc.shape, pc.dtype, "parts:", np.unique(segm))
+xyz = pc[None]  # (1, N, 3): every operation is batched
+XY = viz.principal_plane(pc)  # one 2-D view of this frame for every figure
 
 
-def scatter3(ax, p, **kw):
-    ax.scatter(p[:, 0], p[:, 2], p[:, 1], **kw)  # y up
+def draw(ax, idx=None, title="", **kw):
+    """The frame in grey, the points idx on top."""
+    ax.scatter(*XY.T, s=4, c="0.8", linewidths=0)
+    if idx is not None:
+        ax.scatter(*XY[idx].T, linewidths=0, **kw)
+    ax.set_aspect("equal")
     ax.set_xticks([])
     ax.set_yticks([])
-    ax.set_zticks([])
+    ax.set_title(title, fontsize=9)
 
+
+print(f"object {frame['name']}, view {frame['view']}: {pc.shape[0]} points, {len(np.unique(segm))} parts")
 
 # %% [markdown]
 # ## Furthest point sampling
 #
 # $$ i_1 = 0, \qquad i_{m+1} = \arg\max_{n} \; \min_{j \le m} \; \lVert p_n - p_{i_j} \rVert^2 $$
 #
-# In words: start at point 0, then repeatedly take the point farthest from everything taken so
-# far. The centres spread evenly over the surface, whatever the sampling density. The official
-# CUDA kernel breaks exact ties in a peculiar (bit-reversed thread) order; `ops.furthest_point_sample`
-# reproduces it.
+# Start at point 0, then repeatedly take the point farthest from everything taken so far: the
+# centres spread evenly over the surface, whatever the sampling density. From the definition:
 
 # %%
+def sq_dist(a, b):
+    """Squared distances (n, m) in float32, summed (dx² + dy²) + dz² like the CUDA kernels."""
+    d = a[:, None, :] - b[None, :, :]
+    return (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) + d[..., 2] * d[..., 2]
+
+
+def fps(p, m):
+    idx, nearest = [0], np.full(len(p), np.inf, np.float32)
+    for _ in range(m - 1):
+        nearest = np.minimum(nearest, sq_dist(p, p[idx[-1]][None])[:, 0])  # distance to the chosen set
+        idx.append(int(np.argmax(nearest)))
+    return np.array(idx)
+
+
 fps_idx = ops.furthest_point_sample(xyz, N_SAMPLE)[0]
-print("first FPS indices:", fps_idx[:10])
 rand_idx = np.random.default_rng(0).choice(len(pc), N_SAMPLE, replace=False)
 
 
-def spread(idx):
-    """Mean distance of every point to its closest sample (lower = better coverage)."""
-    d, _ = ops.knn(1, xyz, pc[idx][None])
-    return float(d.mean())
+def coverage(idx):
+    """Mean distance of every point to its closest sample (lower: better coverage)."""
+    return float(ops.knn(1, xyz, pc[idx][None])[0].mean())
 
 
-print(f"coverage (mean distance to closest sample): FPS {spread(fps_idx):.4f}, random {spread(rand_idx):.4f}")
-fig = plt.figure(figsize=(9, 4))
-for k, (idx, name) in enumerate([(fps_idx, "FPS"), (rand_idx, "random")]):
-    ax = fig.add_subplot(1, 2, k + 1, projection="3d")
-    scatter3(ax, pc, s=2, c="0.75")
-    scatter3(ax, pc[idx], s=18, c="C3")
-    ax.set_title(f"{N_SAMPLE} {name} samples")
+fig, axes = plt.subplots(1, 2, figsize=(8, 3.4))
+draw(axes[0], fps_idx, f"{N_SAMPLE} FPS centres: coverage {coverage(fps_idx):.3f}", s=14, c="C3")
+draw(axes[1], rand_idx, f"{N_SAMPLE} random points: coverage {coverage(rand_idx):.3f}", s=14, c="C3")
+plt.tight_layout()
 plt.show()
 
 # %% [markdown]
+# **Figure.** FPS centres (red) cover the object evenly; random samples bunch where the points are
+# dense and leave gaps. (A 2-D view of a 3-D cloud: two points that look close may lie on opposite
+# faces.)
+#
 # ## Neighbourhoods: kNN and ball query
 #
 # The smoothness loss (eq. 2) looks at $H$ neighbours $p_n^h$ of each point, "using either KNN or
 # spherical querying methods":
 #
-# $$
-# \ell_{smooth} = \frac{1}{N} \sum_{n=1}^N \Big( \frac{1}{H}\sum_{h=1}^H
-# d( \boldsymbol{o}_{p_n}, \boldsymbol{o}_{p_n^h} ) \Big)
-# $$
-#
-# * **kNN**: the $k$ closest points, sorted by distance (ties by index). `ops.knn` returns
-#   Euclidean distances and indices.
-# * **ball query**: the *first* `nsample` points in index order with $d^2 < r^2$, padded with the
-#   first hit. It is not the nearest points: with more than `nsample` points in the ball, which
-#   ones are kept depends on the storage order.
-# * The SA layers (and the kNN smoothness term) use a third rule, `knn_within_radius`: the kNN,
-#   with every neighbour farther than $r$ replaced by the nearest one.
+# * **kNN**: the $k$ closest points, sorted by distance (ties by index).
+# * **ball query**: the *first* $k$ points in index order with $d^2 < r^2$, padded with the first
+#   hit. Not the nearest points: with more than $k$ points in the ball, which ones are kept
+#   depends on the storage order.
+# * **kNN within a radius** (the network's grouping and the kNN term of the smoothness loss): the
+#   kNN, with every neighbour farther than $r$ replaced by the nearest one (the point itself).
 
 # %%
-centre = int(fps_idx[5])
-c = xyz[:, [centre]]
-d_knn, i_knn = ops.knn(K, c, xyz)
-i_ball = ops.ball_query(0.2, K, xyz, c)
-i_rad = ops.knn_within_radius(K, 0.05, c, xyz)
-print("kNN distances      :", np.round(d_knn[0, 0], 3))
-print("ball-query indices :", i_ball[0, 0])
-print("ball-query distances:", np.round(np.linalg.norm(pc[i_ball[0, 0]] - pc[centre], axis=1), 3))
-print("kNN within r=0.05  :", i_rad[0, 0], "(repeats = far neighbours replaced by the nearest)")
-fig = plt.figure(figsize=(13, 4))
-for k, (idx, name) in enumerate([(i_knn, f"kNN, k={K}"), (i_ball, f"ball query r=0.2, first {K}"),
-                                 (i_rad, "kNN within r=0.05")]):
-    ax = fig.add_subplot(1, 3, k + 1, projection="3d")
-    scatter3(ax, pc, s=2, c="0.8")
-    scatter3(ax, pc[np.unique(idx[0, 0])], s=25, c="C0")
-    scatter3(ax, pc[[centre]], s=60, c="C3", marker="*")
-    ax.set_title(name)
+def knn(k, q, p):
+    d2 = sq_dist(q, p)
+    idx = np.argsort(d2, axis=1, kind="stable")[:, :k]
+    return np.sqrt(np.take_along_axis(d2, idx, 1)), idx
+
+
+def ball_query(r, k, p, q):
+    out = np.zeros((len(q), k), np.int64)
+    for i, inside in enumerate(sq_dist(q, p) < np.float32(r) ** 2):
+        hits = np.flatnonzero(inside)[:k]  # the first k in index order
+        out[i] = hits[0] if len(hits) else 0  # padded with the first hit
+        out[i, : len(hits)] = hits
+    return out
+
+
+centre = int(fps_idx[np.argmax((sq_dist(pc[fps_idx], pc) < 0.2**2).sum(1))])  # the fullest ball of radius 0.2
+d_knn, i_knn = ops.knn(K, xyz[:, [centre]], xyz)
+i_ball = ops.ball_query(0.2, K, xyz, xyz[:, [centre]])
+i_rad = ops.knn_within_radius(K, 0.05, xyz[:, [centre]], xyz)
+shown = {f"kNN, k = {K}": i_knn, f"ball query r = 0.2: the first {K}": i_ball, f"kNN within r = 0.05": i_rad}
+fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+for ax, (title, idx) in zip(axes, shown.items()):
+    draw(ax, np.unique(idx[0, 0]), title, s=16, c="C0")
+    ax.scatter(*XY[centre], s=80, c="C3", marker="*")
+plt.tight_layout()
 plt.show()
+print(f"ball of radius 0.2: {(sq_dist(pc[[centre]], pc) < 0.2**2).sum()} points; distances of the {K} it keeps:",
+      np.round(np.linalg.norm(pc[i_ball[0, 0]] - pc[centre], axis=1), 2))
+print(f"kNN within r = 0.05: {len(np.unique(i_rad))} distinct points of {K} (the others replaced by the centre)")
 
 # %% [markdown]
+# **Figure.** Three neighbourhoods of the same centre (star): the $k$ nearest points; the first
+# $k$ points of the ball in storage order, scattered across it; and the nearest points within a
+# small radius, fewer than $k$.
+#
 # ## Three-NN interpolation (feature propagation)
 #
-# The FP layers bring features of the $M$ FPS centres back to all $N$ points: each point takes
-# its three nearest centres $j$ with weights $w_j \propto 1/(d_j + 10^{-8})$, normalised to sum 1,
+# The network's upsampling layers bring features of the $M$ FPS centres back to all $N$ points:
+# each point takes its three nearest centres $j$ with weights
 #
 # $$ f(p_n) = \sum_{j=1}^{3} w_j f_{i_j}, \qquad w_j = \frac{1/(d_j+10^{-8})}{\sum_{l} 1/(d_l+10^{-8})}. $$
 #
-# Below: a feature known only at the 64 centres (here the height $y$) interpolated to all 512
-# points, and the interpolation error.
+# Below, a value known only at the 64 centres — the height $y$ — interpolated to all points.
 
 # %%
-known = pc[fps_idx][None]
-feat = known[..., 1:2]  # (1, M, 1): the y coordinate of each centre
-interp = ops.interpolate_features(xyz, known, feat)[0, :, 0]
+def three_interpolate(p, centres, f):
+    d, idx = knn(3, p, centres)
+    w = 1.0 / (d + 1e-8)
+    w = w / w.sum(1, keepdims=True)
+    return (w[..., None] * f[idx]).sum(1)
+
+
+known = pc[fps_idx]
+interp = ops.interpolate_features(xyz, known[None], known[None, :, 1:2])[0, :, 0]
 err = np.abs(interp - pc[:, 1])
-print(f"max |interpolated y - y| = {err.max():.4f}, mean {err.mean():.4f}")
-fig = plt.figure(figsize=(9, 4))
-ax = fig.add_subplot(1, 2, 1, projection="3d")
-scatter3(ax, pc, s=4, c=interp, cmap="viridis")
-ax.set_title("y interpolated from 64 centres")
-ax = fig.add_subplot(1, 2, 2)
-ax.hist(err, bins=30)
-ax.set_xlabel("|error|")
-ax.set_title("interpolation error")
+fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.4), gridspec_kw={"width_ratios": [1.3, 1]})
+sc = axes[0].scatter(*XY.T, c=err, cmap="magma_r", s=6, linewidths=0, vmin=0)
+axes[0].scatter(*XY[fps_idx].T, s=10, facecolors="none", edgecolors="C0", linewidths=0.8)
+plt.colorbar(sc, ax=axes[0], label="|interpolated y - y|")
+axes[0].set_aspect("equal")
+axes[0].set_xticks([])
+axes[0].set_yticks([])
+axes[1].hist(err, bins=30, color="C0")
+axes[1].set_xlabel("|interpolated y - y|")
+axes[1].set_ylabel("points")
+plt.tight_layout()
 plt.show()
 
 # %% [markdown]
-# ## Verification
+# **Figure.** Interpolation error of the height, per point (colour) and as a histogram: zero at the
+# centres (blue circles), growing between them.
 #
-# **Live PyTorch** (when torch is installed): the same four operations written from the
-# definitions above in a few lines of torch, on the same inputs. Index outputs must agree
-# exactly; the differentiable ones (`gather`, `three_interpolate`, `query_and_group`) must agree
-# in value and in gradient, ogc_ref's through `autograd.grad`, torch's through `backward()`.
-# Squared distances are summed as $(d_x^2 + d_y^2) + d_z^2$, the order of the CUDA kernels.
+# ## The network's view: a subsample
 #
-# **Golden** (always): the recorded cases of the official code (`tiny_data/golden/official`),
-# through `ogc_ref.golden`, which runs ogc_ref on the stored inputs and compares every stored
-# output and gradient with its tolerance.
+# The CPU recipe of these notebooks (`config.preset("tiny")`) feeds the network a furthest-point
+# subsample of each frame (`TrainConfig.n_points`) and interpolates its masks back to every point
+# with the three-NN rule above. Fewer points are farther apart — on a surface the distance to the
+# $k$-th neighbour grows like $1/\sqrt{N}$ — and every radius of the method (the network's
+# grouping, the smoothness loss with its $k = 8$ neighbours) is a length: a radius meant for 512
+# points holds fewer neighbours in the subsample.
 
 # %%
-checks = {}
-if HAVE_TORCH:
-    P = torch.from_numpy(pc)
-
-    def t_sqdist(a, b):  # (n, 3), (m, 3) -> (n, m)
-        d = a[:, None, :] - b[None, :, :]
-        return (d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1]) + d[..., 2] * d[..., 2]
-
-    def t_fps(p, m):
-        idx = [0]
-        temp = torch.full((len(p),), 1e10)
-        for _ in range(m - 1):
-            temp = torch.minimum(temp, t_sqdist(p, p[idx[-1]][None])[:, 0])
-            idx.append(int(torch.argmax(temp)))
-        return np.array(idx)
-
-    def t_knn(k, q, p):
-        d2 = t_sqdist(q, p)
-        val, idx = torch.topk(d2, k, dim=1, largest=False, sorted=True)
-        return val.sqrt().numpy(), idx.numpy()
-
-    def t_ball(r, ns, p, q):
-        inside = t_sqdist(q, p) < torch.tensor(r, dtype=torch.float32) ** 2
-        out = np.zeros((len(q), ns), np.int64)
-        for i in range(len(q)):
-            hits = torch.nonzero(inside[i])[:, 0][:ns].numpy()
-            if len(hits):
-                out[i] = hits[0]
-                out[i, : len(hits)] = hits
-        return out
-
-    checks["fps"] = np.array_equal(t_fps(P, N_SAMPLE), fps_idx)
-    Q = P[fps_idx]
-    td, ti = t_knn(K, Q, P)
-    od, oi = ops.knn(K, known, xyz)
-    checks["knn idx"] = np.array_equal(ti, oi[0])
-    checks["knn dist"] = np.allclose(td, od[0], rtol=1e-6, atol=1e-7)
-    checks["ball query"] = np.array_equal(t_ball(0.2, 32, P, Q), ops.ball_query(0.2, 32, xyz, known)[0])
-
-    # three-point interpolation: value and gradient wrt the features, against torch autograd
-    rng = np.random.default_rng(1)
-    F = rng.standard_normal((1, N_SAMPLE, 5)).astype(np.float32)
-    W = rng.standard_normal((1, len(pc), 5)).astype(np.float32)  # a random linear functional
-    d3, i3 = ops.three_nn(xyz, known)
-    w3 = 1.0 / (d3 + 1e-8)
-    w3 = (w3 / w3.sum(-1, keepdims=True)).astype(np.float32)
-    ours = ops.three_interpolate(F, i3, w3)
-    g_ours = grad(lambda f: (ops.three_interpolate(f, i3, w3) * W).sum())(F)
-    Ft = torch.from_numpy(F[0]).requires_grad_()
-    theirs = (torch.from_numpy(w3[0])[..., None] * Ft[torch.from_numpy(i3[0])]).sum(1)
-    (theirs * torch.from_numpy(W[0])).sum().backward()
-    checks["three_interpolate value"] = np.allclose(ours[0], theirs.detach().numpy(), rtol=1e-5, atol=1e-6)
-    checks["three_interpolate grad"] = np.allclose(g_ours[0], Ft.grad.numpy(), rtol=1e-5, atol=1e-5)
-
-    # query_and_group: kNN(nsample) + radius replacement, relative xyz first, grads wrt xyz and features
-    feats = rng.standard_normal((1, len(pc), 4)).astype(np.float32)
-    Wg = rng.standard_normal((1, N_SAMPLE, K, 7)).astype(np.float32)
-
-    def ours_qg(p, f):
-        return (ops.query_and_group(0.1, K, p, ops.gather(p, fps_idx[None]), f) * Wg).sum()
-
-    gp, gf = grad(ours_qg, (0, 1))(xyz, feats)
-    Pt = torch.from_numpy(pc).requires_grad_()
-    Ftq = torch.from_numpy(feats[0]).requires_grad_()
-    ctr = Pt[fps_idx]
-    dist, nb = t_knn(K, ctr.detach(), Pt.detach())
-    nb = np.where(dist > 0.1, nb[:, :1], nb)  # neighbours beyond r -> the nearest one
-    grouped = torch.cat([Pt[nb] - ctr[:, None, :], Ftq[nb]], dim=-1)
-    (grouped * torch.from_numpy(Wg[0])).sum().backward()
-    checks["query_and_group grad xyz"] = np.allclose(gp[0], Pt.grad.numpy(), rtol=1e-5, atol=1e-5)
-    checks["query_and_group grad features"] = np.allclose(gf[0], Ftq.grad.numpy(), rtol=1e-5, atol=1e-5)
-    print("live torch checks:", checks)
-
-# %%
-GOLDEN = paths.tiny_data() / "golden" / "official"
-manifest = gformat.load_manifest(GOLDEN)
-OPS = {"furthest_point_sample", "knn", "three_nn", "ball_query", "gather_operation", "grouping_operation",
-       "three_interpolate", "query_and_group"}
-rows = []
-for case in manifest["cases"]:
-    if case["op"] in OPS:
-        rows += gcheck.check_case(case, gformat.load_case(GOLDEN, case))
-for r in rows:
-    print(f"{r.case:28s} {r.key:22s} max abs err {r.max_abs:9.2e}  {'PASS' if r.ok else 'FAIL'}")
+n_sub = config.preset("tiny").train.n_points
+sub = pc[fps_downsample(pc, n_sub)]
+gap = {n: float(np.median(ops.knn(9, p[None], p[None])[0][0, :, 8])) for n, p in ((len(pc), pc), (n_sub, sub))}
+print(f"median distance to a point's 8th nearest neighbour: {gap[len(pc)]:.3f} at {len(pc)} points, "
+      f"{gap[n_sub]:.3f} at {n_sub} (ratio {gap[n_sub] / gap[len(pc)]:.2f}, sqrt of the point ratio "
+      f"{np.sqrt(len(pc) / n_sub):.2f})")
 
 # %% [markdown]
-# A direct look at one golden case: FPS on a 4×4×4 lattice, where every step is an exact tie
-# and "first maximum" would give another sequence.
+# > **Paper vs code.** The operations follow the official CUDA kernels exactly (CPU versions,
+# > checked against the recorded cases): FPS breaks exact ties in the kernel's (bit-reversed
+# > thread) order; the ball query keeps the *first* points in index order, not the nearest; and
+# > the network's grouping is the kNN within a radius, not the ball query the table's wording
+# > suggests.
+#
+# ## Verification
+#
+# The definitions above against `ogc_ref.ops` (indices must agree exactly, values to rounding);
+# with torch, the gradients of the differentiable operations (`three_interpolate`,
+# `query_and_group`) against `torch.autograd` of the same formulas; and the recorded cases of the
+# official kernels through `ogc_ref.golden`.
 
 # %%
-case = next(c for c in manifest["cases"] if c["name"] == "fps_lattice_ties")
-arr = gformat.load_case(GOLDEN, case)
-ours = ops.furthest_point_sample(arr["in/xyz"], case["params"]["npoint"])
-print("official:", arr["out/idx"][0, :8], " ogc_ref:", ours[0, :8])
+od, oi = ops.knn(K, known[None], xyz)
+same = {
+    "fps": np.array_equal(fps(pc, N_SAMPLE), fps_idx),
+    "knn": np.array_equal(knn(K, known, pc)[1], oi[0]) and np.allclose(knn(K, known, pc)[0], od[0], rtol=1e-6),
+    "ball query": np.array_equal(ball_query(0.2, 32, pc, known), ops.ball_query(0.2, 32, xyz, known[None])[0]),
+    "three-NN": np.allclose(three_interpolate(pc, known, known[:, 1:2])[:, 0], interp, atol=1e-6),
+}
+grad_dev = {}
+if HAVE_TORCH:  # gradients of sum(W * output) wrt the inputs, autograd vs torch
+    rng = np.random.default_rng(1)
+    F, W = rng.standard_normal((1, N_SAMPLE, 5)), rng.standard_normal((1, len(pc), 5))
+    d3, i3 = ops.three_nn(xyz, known[None])
+    w3 = (1 / (d3 + 1e-8)) / (1 / (d3 + 1e-8)).sum(-1, keepdims=True)
+    g_ours = grad(lambda f: (ops.three_interpolate(f, i3, w3) * W).sum())(F)
+    Ft = torch.tensor(F[0], requires_grad=True)
+    (torch.tensor(W[0]) * (torch.tensor(w3[0])[..., None] * Ft[torch.tensor(i3[0])]).sum(1)).sum().backward()
+    grad_dev["three_interpolate"] = np.abs(g_ours[0] - Ft.grad.numpy()).max()
+    feats, Wg = rng.standard_normal((1, len(pc), 4)), rng.standard_normal((1, N_SAMPLE, K, 7))
+    x64 = xyz.astype(np.float64)
+    gp, gf = grad(lambda p, f: (ops.query_and_group(0.1, K, p, ops.gather(p, fps_idx[None]), f) * Wg).sum(),
+                  (0, 1))(x64, feats)
+    Pt, Ftq = torch.tensor(x64[0], requires_grad=True), torch.tensor(feats[0], requires_grad=True)
+    nb = ops.knn_within_radius(K, 0.1, x64[:, fps_idx], x64)[0]  # indices are constants
+    grouped = torch.cat([Pt[nb] - Pt[fps_idx][:, None], Ftq[nb]], -1)  # relative xyz, then features
+    (grouped * torch.tensor(Wg[0])).sum().backward()
+    grad_dev["query_and_group"] = max(np.abs(gp[0] - Pt.grad.numpy()).max(), np.abs(gf[0] - Ftq.grad.numpy()).max())
+
+GOLDEN = paths.tiny_data() / "golden" / "official"
+OPS = {"furthest_point_sample", "knn", "three_nn", "ball_query", "gather_operation", "grouping_operation",
+       "three_interpolate", "query_and_group", "group_all", "data_util_fps_upsample"}
+rows = [r for c in gformat.load_manifest(GOLDEN)["cases"] if c["op"] in OPS
+        for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))]
+print(f"definitions vs ogc_ref, identical: {same}; "
+      + (f"gradients vs torch: max |difference| {max(grad_dev.values()):.1e}; " if grad_dev else "")
+      + f"official cases: {sum(r.ok for r in rows)} of {len(rows)} outputs agree")
 
 # %%
+assert all(same.values()), same
 assert len(rows) >= 15 and all(r.ok for r in rows), [r for r in rows if not r.ok]
-assert np.array_equal(ours, arr["out/idx"])
-assert spread(fps_idx) < spread(rand_idx)  # FPS covers the object better than random samples
-if HAVE_TORCH:
-    assert all(checks.values()), checks
+assert not grad_dev or max(grad_dev.values()) < 1e-12, grad_dev
+assert coverage(fps_idx) < coverage(rand_idx)  # FPS covers the object better than random samples
+assert len(np.unique(i_rad)) < K  # a small radius leaves fewer than k distinct neighbours
+assert np.linalg.norm(pc[i_ball[0, 0]] - pc[centre], axis=1).max() > d_knn.max()  # the ball's first k are not the nearest
+assert 0.7 < (gap[n_sub] / gap[len(pc)]) / np.sqrt(len(pc) / n_sub) < 1.3  # spacing ~ 1 / sqrt(N)
 print("all checks passed")
+
+# %% [markdown]
+# ## Exercises
+#
+# 1. Start FPS at another point (roll the cloud: `np.roll(pc, 100, axis=0)`). Predict: will the
+#    coverage change much? *Hint:* after a few steps FPS forgets where it started.
+# 2. Increase the ball-query radius from 0.2 to 0.4 with $k = 16$. Predict how the kept points
+#    move: nearer to the centre, or farther? *Hint:* the first 16 in index order, among more
+#    candidates.
+# 3. Interpolate from 16 FPS centres instead of 64. By how much does the mean error grow?
+#    *Hint:* the centres' spacing grows like $1/\sqrt{M}$.

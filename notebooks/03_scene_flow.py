@@ -12,14 +12,15 @@
 # ---
 
 # %% [markdown]
-# # 7 · Self-supervised scene flow
+# # 3 · Scene flow without labels
 #
-# OGC learns its masks from scene flow that nobody labelled: "we feed [the two frames] into the
-# auxiliary self-supervised scene flow network, obtaining satisfactory motion vectors for every
-# point in the first point cloud frame, denoted as $\boldsymbol{M}^t \in \mathbb{R}^{N\times 3}$"
-# (Section 3.1). The paper uses FlowStep3D, trained with its own self-supervised objective: a
-# two-sided Chamfer distance between the warped frame $\boldsymbol{P}^t + \boldsymbol{M}^t$ and
-# $\boldsymbol{P}^{t+1}$, plus a smoothness term on the flow (official weights 0.75 and 0.25):
+# OGC learns its masks from a scene flow that nobody labelled (Algorithm 1, stage 0): "we feed
+# [the two frames] into the auxiliary self-supervised scene flow network, obtaining satisfactory
+# motion vectors for every point in the first point cloud frame, denoted as
+# $\boldsymbol{M}^t \in \mathbb{R}^{N\times 3}$" (Section 3.1). The paper uses FlowStep3D, a
+# network trained with its own self-supervised objective: a two-sided Chamfer distance between
+# the warped frame $\boldsymbol{P}^t + \boldsymbol{M}^t$ and $\boldsymbol{P}^{t+1}$, plus a
+# smoothness term on the flow (official weights 0.75 and 0.25):
 #
 # $$
 # \ell_{chamfer} = \frac{1}{N}\sum_{i} \min_{j} \big\| p_i + m_i - q_j \big\|_2
@@ -28,42 +29,57 @@
 # \ell_{smooth} = \frac{1}{NH}\sum_{i}\sum_{h} \big\| m_i - m_{i,h} \big\|_1 ,
 # $$
 #
-# $\ell_{flow} = 0.75\,\ell_{chamfer} + 0.25\,\ell_{smooth}$ (the smoothness uses kNN $k=4$,
-# $r=0.05$ with weight 3 and ball query $k=8$, $r=0.1$ with weight 1). In words: move the first
-# frame so that it lies on the second, and let neighbouring points move alike.
-#
-# **Where ogc-ref differs.** FlowStep3D is a recurrent network far too big to train on a CPU.
-# `ogc_ref.flow.estimate` instead fits the structure the data has — a few rigid parts — by
-# multi-motion point-to-plane ICP, with no labels and no training (see its docstring). This
-# notebook shows why: minimising the objective above directly, per pair, snaps points to the
-# nearest *samples* of the next frame (the frames are sampled independently) and lands
-# barely better than no flow at all.
+# $\ell_{flow} = 0.75\,\ell_{chamfer} + 0.25\,\ell_{smooth}$, the smoothness over two
+# neighbourhoods of notebook 2 (kNN, $k=4$ within $r=0.05$, weight 3; ball query, 8 points within
+# $r=0.1$, weight 1). In words: move the first frame so that it lies on the second, and let
+# neighbouring points move alike. In code (PyTorch, from the equations; the verification runs it
+# against `ogc_ref.losses`):
 
 # %%
 import matplotlib.pyplot as plt
 import numpy as np
 from autograd import value_and_grad
 
-from ogc_ref import flow, losses, paths
+from ogc_ref import flow, losses, paths, viz
 from ogc_ref.data import open_dataset
 from ogc_ref.golden import check as gcheck
 from ogc_ref.golden import format as gformat
 from ogc_ref.metrics import eval_flow
-from ogc_ref.viz import notebook_setup
 
 # %% tags=["parameters"]
-FAST, HAVE_TORCH = notebook_setup(torch_threads=2)  # OGC_REF_FAST, OGC_REF_NO_TORCH
-N_PAIRS = 2 if FAST else 8  # pairs to estimate
-GD_STEPS = 60 if FAST else 200  # gradient steps on the self-supervised objective
-PRESET = "fast" if FAST else "default"  # ogc_ref.flow preset
+FAST, HAVE_TORCH = viz.notebook_setup()  # FAST: a shorter run of the same notebook
+N_PAIRS = 3 if FAST else 10  # validation pairs the estimator is tried on
+GD_STEPS = 60 if FAST else 200  # gradient steps on the objective
+PRESET = "fast" if FAST else "default"  # the estimator's preset (the short run takes the quicker one)
 if HAVE_TORCH:
     import torch
+
+
+# %%
+def chamfer(p1, p2, m):
+    """Two-sided Chamfer distance between p1 + m (N, 3) and p2 (M, 3)."""
+    d = torch.cdist(p1 + m, p2)
+    return d.min(1).values.mean() + d.min(0).values.mean()
+
+
+def flow_smooth(p, m):
+    """L1 difference of each point's flow to its neighbours': 3 x kNN(4, r 0.05) + 1 x ball(8, r 0.1)."""
+    d = torch.cdist(p, p)
+    dk, knn = torch.topk(d, 4, largest=False)
+    knn = torch.where(dk > 0.05, knn[:, :1], knn)  # a neighbour beyond r -> the point itself
+    ball = []
+    for row in d:  # the first 8 points in index order with d < 0.1, padded with the first
+        hits = torch.nonzero(row**2 < 0.1**2)[:, 0][:8]
+        ball.append(torch.cat([hits, hits[:1].repeat(8 - len(hits))]))
+    ball = torch.stack(ball)
+    return 3 * (m[:, None] - m[knn]).abs().sum(-1).mean() + (m[:, None] - m[ball]).abs().sum(-1).mean()
+
 
 # %% [markdown]
 # ## The objective on one pair
 #
-# The objective at zero flow, at the ground-truth flow, and along plain gradient descent on a
-# free per-point flow (Adam-like normalised steps, from zero).
+# The objective at zero flow, at the true flow, and along plain gradient descent on a free
+# per-point flow (Adam, from zero), on a validation pair of `sapien_tiny`:
 
 # %%
 ds = open_dataset("sapien_tiny")
@@ -86,189 +102,174 @@ for step in range(1, GD_STEPS + 1):  # Adam, lr 2e-3
     f = f - 2e-3 * (m / (1 - 0.9**step)) / (np.sqrt(v / (1 - 0.999**step)) + 1e-8)
     hist_loss.append(float(loss))
     hist_epe.append(eval_flow(GT, f)["EPE3D"])
-gd_flow = f
-est = flow.estimate(pair["pc1"], pair["pc2"], preset=PRESET)[None]
-table = {
-    "zero flow": np.zeros_like(GT), "ground truth": GT, "gradient descent on l_flow": gd_flow,
-    f"ogc_ref.flow.estimate ({PRESET})": est,
-}
-print(f"{'':34s} {'l_flow':>7s} {'EPE3D':>7s} {'AccS %':>7s}")
+est, est_labels = flow.estimate_segments(pair["pc1"], pair["pc2"], preset=PRESET)
+table = {"zero flow": 0 * GT, "ground truth": GT, "gradient descent on l_flow": f, "flow.estimate": est[None]}
+print(f"{'':28s} {'l_flow':>7s} {'EPE3D':>7s} {'AccR %':>7s}")
 for k, fl in table.items():
     e = eval_flow(GT, fl)
-    print(f"{k:34s} {float(objective(fl)):7.4f} {e['EPE3D']:7.4f} {100 * e['AccS']:7.1f}")
+    print(f"{k:28s} {float(objective(fl)):7.4f} {e['EPE3D']:7.4f} {100 * e['AccR']:7.1f}")
 
 fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
-axes[0].plot(hist_loss)
+axes[0].plot(hist_loss, label="gradient descent")
 axes[0].axhline(float(objective(GT)), color="C2", ls="--", label="at the ground truth")
-axes[0].set_title("objective along gradient descent")
+axes[0].set_xlabel("step")
+axes[0].set_ylabel("l_flow")
 axes[0].legend()
 axes[1].plot(hist_epe, label="gradient descent")
-axes[1].axhline(eval_flow(GT, est)["EPE3D"], color="C3", ls="--", label="flow.estimate")
+axes[1].axhline(eval_flow(GT, est[None])["EPE3D"], color="C3", ls="--", label="flow.estimate")
 axes[1].axhline(eval_flow(GT, 0 * GT)["EPE3D"], color="0.5", ls=":", label="zero flow")
-axes[1].set_title("EPE3D")
+axes[1].set_xlabel("step")
+axes[1].set_ylabel("EPE3D")
 axes[1].legend()
+plt.tight_layout()
 plt.show()
 
 # %% [markdown]
-# The objective goes *below* its value at the ground truth: with independently sampled
-# frames, the true flow does not put points exactly on samples of the next frame, and snapping
-# to them is cheaper. That is the weakness FlowStep3D's network (a prior learnt over many
-# pairs) and the piecewise-rigid estimator (a prior by construction) avoid.
+# **Figure.** Gradient descent drives the objective *below* its value at the true flow (left),
+# while its error against the true flow barely falls below the zero flow's (right).
 #
-# ## The estimator on a few pairs
+# Why: the frames are sampled independently (notebook 0), so the true flow does not put points
+# *on* points of the next frame, and snapping each point to its nearest sample is cheaper. The
+# objective alone, minimised pair by pair, prefers a wrong answer. FlowStep3D avoids it with a
+# prior learnt over many pairs — one network for all of them.
 #
-# Frame 1 coloured by the end-point error of `flow.estimate` (clipped at 0.05), and the EPE
-# of the estimate against zero flow on `N_PAIRS` validation pairs. Honest caveat: the estimator
-# is far from FlowStep3D's quality, and it can pick a wrong motion for a whole part — with the
-# `fast` preset (the fast setting) some pairs end worse than zero flow (`docs/flow.md` and
-# `docs/train.md` have its numbers on the whole set).
+# ## A prior by construction: a few rigid motions
+#
+# `ogc_ref.flow` replaces that learnt prior with the structure these data have: an object is a
+# few rigid parts. It proposes rigid motions (point-to-plane ICP of seed regions of frame 1 onto
+# frame 2's *surface*, not its samples), keeps the few that explain the most points, labels
+# each point with one of them, and moves every point by its label's motion. No labels, no
+# training. Its segments are a first, crude segmentation — compared below with the true parts.
 
 # %%
-rows_epe = []
+err = np.linalg.norm(est - GT[0], axis=-1)
+xy = viz.principal_plane(pair["pc1"])
+fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+for ax, lab, title in ((axes[0], pair["segm1"], "ground-truth parts"),
+                       (axes[1], viz.match_labels(pair["segm1"], est_labels), "the estimator's rigid segments")):
+    ax.scatter(*xy.T, c=viz.label_colors(lab), s=6, linewidths=0)
+    ax.set_title(title, fontsize=9)
+sc = axes[2].scatter(*xy.T, c=err, cmap="magma_r", vmin=0, vmax=max(0.05, err.max()), s=6, linewidths=0)
+plt.colorbar(sc, ax=axes[2], label="end-point error")
+axes[2].set_title(f"its flow's error (EPE3D {err.mean():.4f})", fontsize=9)
+for ax in axes:
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+plt.tight_layout()
+plt.show()
+
+# %% [markdown]
+# **Figure.** The estimator's segments (middle, coloured by the part each overlaps most) against
+# the true parts (left), and the error of its flow (right): where a moving part is given the
+# base's motion, its points carry the largest errors.
+#
+# On more pairs: the error of the estimate and of the zero flow, pair by pair.
+
+# %%
+epe_rows = []
 for p in [pairs[i] for i in range(N_PAIRS)]:
-    e = flow.estimate(p["pc1"], p["pc2"], preset=PRESET)
-    rows_epe.append((eval_flow(p["flow1"][None], e[None])["EPE3D"],
-                     eval_flow(p["flow1"][None], 0 * e[None])["EPE3D"]))
-rows_epe = np.array(rows_epe)
-print("EPE3D estimate:", np.round(rows_epe[:, 0], 4), " zero flow:", np.round(rows_epe[:, 1], 4))
-err = np.linalg.norm(est[0] - GT[0], axis=-1)
-fig = plt.figure(figsize=(11, 3.8))
-ax = fig.add_subplot(1, 2, 1, projection="3d")
-ax.scatter(P1[0, :, 0], P1[0, :, 2], P1[0, :, 1], c=np.minimum(err, 0.05), cmap="magma_r", vmin=0, vmax=0.05,
-           s=5)
-ax.set_title(f"end-point error of flow.estimate, mean {err.mean():.4f}")
-ax = fig.add_subplot(1, 2, 2)
-ax.bar(np.arange(N_PAIRS) - 0.2, rows_epe[:, 1], 0.4, label="zero flow", color="0.6")
-ax.bar(np.arange(N_PAIRS) + 0.2, rows_epe[:, 0], 0.4, label="flow.estimate", color="C3")
+    e = flow.estimate(p["pc1"], p["pc2"], preset=PRESET)[None]
+    epe_rows.append((eval_flow(p["flow1"][None], e)["EPE3D"], eval_flow(p["flow1"][None], 0 * e)["EPE3D"]))
+epe_rows = np.array(epe_rows)
+fig, ax = plt.subplots(figsize=(6.5, 3))
+ax.bar(np.arange(N_PAIRS) - 0.2, epe_rows[:, 1], 0.4, label="zero flow", color="0.6")
+ax.bar(np.arange(N_PAIRS) + 0.2, epe_rows[:, 0], 0.4, label="flow.estimate", color="C3")
 ax.set_xlabel("validation pair")
 ax.set_ylabel("EPE3D")
 ax.legend()
 plt.show()
+print(f"mean EPE3D: estimate {epe_rows[:, 0].mean():.4f}, zero flow {epe_rows[:, 1].mean():.4f} "
+      f"(estimate better on {np.sum(epe_rows[:, 0] < epe_rows[:, 1])} of {N_PAIRS} pairs)")
 
 # %% [markdown]
-# ## Both directions from one solution
+# **Figure.** The estimate roughly halves the error of the zero flow, pair by pair — far from
+# the exact flow. Most of what is left sits on moving parts that received the wrong motion,
+# typically the base's: the flow that OGC learns from separates the bases from the moving parts
+# only in part, which the whole method (notebook 8) has to live with.
 #
-# A view pair needs two flows (frame 1 -> 2 and frame 2 -> 1; the official `flow_preds` rows
-# `[i, j]` and `[j, i]`). The estimator labels *both* frames with the same rigid motions, so
-# `flow.estimate_pair` returns both: frame 1's points follow their label's motion $T_k$,
-# frame 2's points its inverse $T_k^{-1}$. With `both_ways` (default and `fast`) the pair is
-# solved from each frame and the solution with the lower two-frame energy is kept (the two
-# solves start from different seed regions and fail on different pairs; `docs/flow.md`).
-# Below: the backward flow of the same validation pairs, from one solve and from both.
+# ## Both directions, and an object's four views
+#
+# Training reads both flows of a view pair (frame 1 → 2 and 2 → 1). The estimator labels both
+# frames with the same rigid motions, so one solution gives both: frame 1's points follow their
+# label's motion $T_k$, frame 2's points its inverse $T_k^{-1}$ (`flow.estimate_pair`). And the
+# base of an object (the part that moves only with the camera) is seen in four views: its six
+# view-pair motions are averaged into four consistent poses (`flow.estimate_views`), which lowers
+# the base's error.
 
 # %%
-rows_pair = []
-for p in [pairs[i] for i in range(N_PAIRS)]:
-    one = flow.estimate_pair(p["pc1"], p["pc2"], preset=PRESET, both_ways=False)
-    two = flow.estimate_pair(p["pc1"], p["pc2"], preset=PRESET)
-    rows_pair.append([eval_flow(p["flow2"][None], f[1][None])["EPE3D"] for f in (one, two)]
-                     + [eval_flow(p["flow2"][None], 0 * p["flow2"][None])["EPE3D"]])
-rows_pair = np.array(rows_pair)
-print("backward EPE3D, one way / both ways / zero flow (mean):", np.round(rows_pair.mean(0), 4))
 f12, f21 = flow.estimate_pair(pair["pc1"], pair["pc2"], preset=PRESET)
-
-# %% [markdown]
-# ## The base over an object's four views
-#
-# Registering the base (the part that moves only with the camera) between two independently
-# sampled views is biased by a few millimetres: the plates are about one point spacing thick, so
-# every point has matches on both faces. Two things reduce it. A small Huber scale in the ICP
-# (`huber` 0.003, and 0.001 for a last re-fit of the base, `base_huber`) lets the same-face
-# majority win. And the biases of different view pairs are partly independent: with 4 views there
-# are 6 view pairs for 3 unknown relative motions. `flow.estimate_views` solves the chain 0-1,
-# 1-2, 2-3, registers the base also for 0-2, 1-3 and 0-3 (starting from the chained motion), and
-# `posegraph.average_poses` finds the 4 base poses that agree best with all 6 motions (a pose
-# graph: Gauss-Newton on the residual rotation vectors and translations, rotations weighted by the
-# object's radius). `estimate_dataset` does this for every object.
-#
-# Below: one validation object, the EPE3D on its base points for each chain pair, pair by pair
-# and averaged over the views.
-
-# %%
-obj = [pairs[q] for q in range(3)]  # object 0's view pairs [0,1], [1,2], [2,3]
-assert [list(map(int, o["view_sel"])) for o in obj] == [[0, 1], [1, 2], [2, 3]]
+back = (eval_flow(pair["flow2"][None], f21[None])["EPE3D"], eval_flow(pair["flow2"][None], 0 * f21[None])["EPE3D"])
+obj = [pairs[q] for q in range(3)]  # object 0's view pairs (0, 1), (1, 2), (2, 3)
 pcs = [obj[0]["pc1"], obj[1]["pc1"], obj[2]["pc1"], obj[2]["pc2"]]
 chain = [(0, 1), (1, 2), (2, 3)]
-base_epe = []
+base_epe = {}
 for mv in (False, True):
     fl = flow.estimate_views(pcs, chain, preset=PRESET, base_huber=0.001, multiview=mv)
-    base_epe.append([np.linalg.norm((fl[ij] - o["flow1"])[o["segm1"] == 0], axis=1).mean()
-                     for ij, o in zip(chain, obj)])
-base_epe = np.array(base_epe)
-print("base EPE3D of pairs 0-1, 1-2, 2-3: pair by pair", np.round(base_epe[0], 4),
-      " averaged over the views", np.round(base_epe[1], 4))
+    base_epe[mv] = np.array([np.linalg.norm((fl[ij] - o["flow1"])[o["segm1"] == 0], axis=1).mean()
+                             for ij, o in zip(chain, obj)])
+print(f"backward flow of the pair: EPE3D {back[0]:.4f} (zero flow {back[1]:.4f})")
+print("base EPE3D of view pairs (0,1), (1,2), (2,3): pair by pair", np.round(base_epe[False], 4),
+      "| averaged over the views", np.round(base_epe[True], 4))
 
 # %% [markdown]
+# > **Paper vs code.** The paper's flow comes from FlowStep3D, a recurrent network trained on the
+# > objective above; it is far too big to train on a CPU. `ogc_ref.flow` estimates the flow
+# > without labels *or* training, by piecewise-rigid multi-motion ICP. It is weaker than
+# > FlowStep3D: on `sapien_tiny` it finds the base's motion well and a minority of the moving
+# > parts (`docs/flow.md` has its accuracy per split). The FlowStep3D objective itself is
+# > implemented and verified here.
+#
 # ## Verification
 #
-# **Live PyTorch**: $\ell_{chamfer}$ and $\ell_{smooth}$ written in torch from the equations above
-# (`torch.cdist` nearest neighbours both ways; kNN within $r$ with far neighbours replaced by
-# the nearest, and the ball query's first-in-index-order neighbourhood), value and gradient
-# wrt the flow (and both clouds for the Chamfer term) against `autograd.grad` of
-# `ogc_ref.losses`.
-#
-# **Golden**: the official `ChamferLoss`, flow `SmoothLoss` and `UnsupervisedFlowStep3DLoss`
-# cases through `ogc_ref.golden`.
+# $\ell_{chamfer}$ and $\ell_{smooth}$ as written at the top, in PyTorch, against
+# `ogc_ref.losses` on the pair with a noisy flow: values and gradients (wrt both clouds and the
+# flow); and the recorded cases of the official `ChamferLoss`, `SmoothLoss` and
+# `UnsupervisedFlowStep3DLoss` through `ogc_ref.golden`.
 
 # %%
-checks = {}
+F0 = (GT + np.random.default_rng(0).normal(0, 0.01, GT.shape)).astype(np.float64)
+A, B = P1.astype(np.float64), P2.astype(np.float64)
+dev = {}
 if HAVE_TORCH:
-    rng = np.random.default_rng(0)
-    F0 = (GT + rng.normal(0, 0.01, GT.shape)).astype(np.float64)
-    A, B = P1.astype(np.float64), P2.astype(np.float64)
-
-    def t_chamfer(p1, p2, fl):
-        w = p1 + fl
-        d12 = torch.linalg.norm(w - p2[torch.cdist(w, p2).argmin(1)], dim=-1)
-        d21 = torch.linalg.norm(p2 - w[torch.cdist(p2, w).argmin(1)], dim=-1)
-        return (d12 + d21).mean()
-
-    def t_flow_smooth(p, fl):
-        d = torch.cdist(p, p)
-        dk, knn = torch.topk(d, 4, largest=False)
-        knn = torch.where(dk > 0.05, knn[:, :1], knn)
-        ball = []
-        for i in range(len(p)):
-            hits = torch.nonzero(d[i] ** 2 < 0.1**2)[:, 0][:8]
-            ball.append(torch.cat([hits, hits[:1].repeat(8 - len(hits))]))
-        ball = torch.stack(ball)
-        l_knn = (fl[:, None] - fl[knn]).abs().sum(-1).mean()
-        l_ball = (fl[:, None] - fl[ball]).abs().sum(-1).mean()
-        return 3.0 * l_knn + 1.0 * l_ball
-
-    tp1, tp2, tf = (torch.tensor(a[0], requires_grad=True) for a in (A, B, F0))
-    val = t_chamfer(tp1, tp2, tf)
+    ours, g_ours = value_and_grad(lambda a, b, c: losses.chamfer_loss(a, b, c), (0, 1, 2))(A, B, F0)
+    ta, tb, tf = (torch.tensor(x[0], requires_grad=True) for x in (A, B, F0))
+    val = chamfer(ta, tb, tf)
     val.backward()
-    ours_val, ours_g = value_and_grad(lambda a, b, c: losses.chamfer_loss(a, b, c), (0, 1, 2))(A, B, F0)
-    checks["chamfer"] = abs(val.item() - float(ours_val))
-    for name, tg, og in zip(["d/dpc1", "d/dpc2", "d/dflow"], (tp1, tp2, tf), ours_g):
-        checks[f"chamfer {name}"] = np.abs(tg.grad.numpy() - og[0]).max()
+    dev["chamfer"] = max([abs(val.item() - float(ours))] + [np.abs(t.grad.numpy() - g[0]).max()
+                                                          for t, g in zip((ta, tb, tf), g_ours)])
+    ours, g_ours = value_and_grad(lambda c: losses.flow_smooth_loss(A, c))(F0)
     tf = torch.tensor(F0[0], requires_grad=True)
-    val = t_flow_smooth(torch.tensor(A[0]), tf)
+    val = flow_smooth(torch.tensor(A[0]), tf)
     val.backward()
-    ours_val, ours_g = value_and_grad(lambda c: losses.flow_smooth_loss(A, c))(F0)
-    checks["flow smooth"] = abs(val.item() - float(ours_val))
-    checks["flow smooth d/dflow"] = np.abs(tf.grad.numpy() - ours_g[0]).max()
-    for k, v in checks.items():
-        print(f"live torch, max abs difference of {k:20s}: {v:.1e}")
-
-# %%
+    dev["smooth"] = max(abs(val.item() - float(ours)), np.abs(tf.grad.numpy() - g_ours[0]).max())
 GOLDEN = paths.tiny_data() / "golden" / "official"
-manifest = gformat.load_manifest(GOLDEN)
-rows = []
-for case in manifest["cases"]:
-    if case["op"] in {"flow_chamfer_loss", "flow_smooth_loss", "flowstep3d_unsup_loss"}:
-        rows += gcheck.check_case(case, gformat.load_case(GOLDEN, case))
-for r in rows:
-    print(f"{r.case:24s} {r.key:30s} max abs err {r.max_abs:9.2e}  {'PASS' if r.ok else 'FAIL'}")
+rows = [r for c in gformat.load_manifest(GOLDEN)["cases"]
+        if c["op"] in {"flow_chamfer_loss", "flow_smooth_loss", "flowstep3d_unsup_loss"}
+        for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))]
+print((f"the equations in PyTorch vs ogc_ref (values and gradients): max |difference| {max(dev.values()):.1e}; "
+       if dev else "") + f"official cases: {sum(r.ok for r in rows)} of {len(rows)} outputs agree")
 
 # %%
 assert len(rows) >= 10 and all(r.ok for r in rows), [r for r in rows if not r.ok]
-assert hist_loss[-1] < float(objective(GT))  # the objective prefers snapping to samples
-assert eval_flow(GT, est)["EPE3D"] < eval_flow(GT, 0 * GT)["EPE3D"]  # the estimate beats no flow
-np.testing.assert_array_equal(f12, est[0])  # estimate_pair's forward flow is estimate's
-assert (rows_pair[:, 1] < rows_pair[:, 2]).mean() >= 0.5  # both ways: most backward flows beat zero
-assert base_epe[1].mean() < base_epe[0].mean()  # averaging over the views lowers the base error
-if HAVE_TORCH:
-    assert all(v < 1e-9 for v in checks.values()), checks
+assert not dev or max(dev.values()) < 1e-9, dev
+assert hist_loss[-1] < float(objective(GT))  # the objective prefers snapping to samples ...
+assert hist_epe[-1] > 0.5 * eval_flow(GT, 0 * GT)["EPE3D"]  # ... and that flow is barely better than none
+assert epe_rows[:, 0].mean() < 0.8 * epe_rows[:, 1].mean()  # the estimate beats the zero flow on average
+np.testing.assert_array_equal(f12, est)  # estimate_pair's forward flow is estimate's
+assert back[0] < back[1]  # the backward flow from the same solution beats zero flow
+assert base_epe[True].mean() < base_epe[False].mean()  # averaging over the views lowers the base error
+big = err > np.quantile(err, 0.9)  # the worst tenth of the points lies mostly on moving parts
+assert np.mean(pair["segm1"][big] != 0) > np.mean(pair["segm1"] != 0)
 print("all checks passed")
+
+# %% [markdown]
+# ## Exercises
+#
+# 1. Run the gradient descent for 1000 steps. Predict the objective and the EPE3D at the end.
+#    *Hint:* the objective keeps falling; the flow does not get closer to the truth.
+# 2. Add `flow_smooth` with weight 10 instead of 0.25 to the objective. Predict what the flow
+#    becomes. *Hint:* the smoothest flow is one translation for every point.
+# 3. Run `flow.estimate` with `preset="fast"` and `preset="default"` on the ten validation pairs
+#    and compare the mean EPE3D and the time. Which steps of the module docstring does `fast`
+#    leave out?

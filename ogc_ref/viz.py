@@ -193,11 +193,11 @@ def plot_segmentation_grid(rows, out, *, dpi=120, point_size=6):
     return out
 
 
-def show_segmentation_grid(rows, **kw) -> bytes:
-    """`plot_segmentation_grid` in a notebook: the grid is displayed (nothing is written to disk)
-    and pyplot's backend is left as it was (the plot_* functions switch it to Agg, after which a
-    notebook's own `plt.show()` would show nothing). kw: `plot_segmentation_grid`'s (dpi,
-    point_size). Returns the PNG bytes."""
+def show_segmentation_grid(rows, **kw) -> None:
+    """`plot_segmentation_grid` in a notebook: the grid is displayed (an IPython PNG image; nothing
+    is written to disk) and pyplot's backend is left as it was (the plot_* functions switch it to
+    Agg, after which a notebook's own `plt.show()` would show nothing). kw: `plot_segmentation_grid`'s
+    (dpi, point_size). Returns None, so that a notebook cell ending with it shows the image only."""
     import io
 
     import matplotlib
@@ -210,7 +210,6 @@ def show_segmentation_grid(rows, **kw) -> bytes:
     from IPython.display import Image, display
 
     display(Image(data=buf.getvalue()))
-    return buf.getvalue()
 
 
 def notebook_setup(torch_threads=1, dpi=100, blas_threads=None):

@@ -62,11 +62,15 @@ def test_notebook_setup_reads_the_environment(monkeypatch, capsys):
     assert not fast and have_torch == (importlib.util.find_spec("torch") is not None)
 
 
-def test_show_segmentation_grid_keeps_the_backend(capsys):
+def test_show_segmentation_grid_keeps_the_backend(monkeypatch):
     pytest.importorskip("IPython")
+    import IPython.display
     import matplotlib
 
     from ogc_ref.viz import show_segmentation_grid
+
+    shown = []
+    monkeypatch.setattr(IPython.display, "display", shown.append)
 
     rng = np.random.default_rng(0)
     pc = rng.normal(size=(100, 3))
@@ -74,8 +78,9 @@ def test_show_segmentation_grid_keeps_the_backend(capsys):
     before = matplotlib.get_backend()
     matplotlib.use("svg")  # another backend than the Agg that plot_segmentation_grid switches to
     try:
-        png = show_segmentation_grid([("frame", pc, {"truth": gt, "pred": 1 - gt})], dpi=50)
+        assert show_segmentation_grid([("frame", pc, {"truth": gt, "pred": 1 - gt})], dpi=50) is None
         assert matplotlib.get_backend() == "svg"
     finally:
         matplotlib.use(before)
-    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 1000
+    (image,) = shown
+    assert image.data[:8] == b"\x89PNG\r\n\x1a\n" and len(image.data) > 1000

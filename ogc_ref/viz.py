@@ -195,20 +195,21 @@ def plot_segmentation_grid(rows, out, *, dpi=120, point_size=6):
 
 def show_segmentation_grid(rows, **kw) -> None:
     """`plot_segmentation_grid` in a notebook: the grid is displayed (an IPython PNG image; nothing
-    is written to disk) and pyplot's backend is left as it was (the plot_* functions switch it to
-    Agg, after which a notebook's own `plt.show()` would show nothing). kw: `plot_segmentation_grid`'s
-    (dpi, point_size). Returns None, so that a notebook cell ending with it shows the image only."""
+    is written to disk) and pyplot's backend stays the notebook's (the plot_* functions switch it
+    to Agg, after which a notebook's own `plt.show()` would show nothing, and switching back does
+    not restore IPython's figure display). kw: `plot_segmentation_grid`'s (dpi, point_size).
+    Returns None, so that a notebook cell ending with it shows the image only."""
     import io
 
     import matplotlib
-
-    backend = matplotlib.get_backend()
-    buf = io.BytesIO()
-    plot_segmentation_grid(rows, buf, **kw)
-    if matplotlib.get_backend() != backend:
-        matplotlib.use(backend)
     from IPython.display import Image, display
 
+    buf, use = io.BytesIO(), matplotlib.use
+    matplotlib.use = lambda *args, **kwargs: None  # keep the backend while the grid is drawn
+    try:
+        plot_segmentation_grid(rows, buf, **kw)  # draws, saves, closes its figure
+    finally:
+        matplotlib.use = use
     display(Image(data=buf.getvalue()))
 
 

@@ -64,6 +64,8 @@ def test_notebook_setup_reads_the_environment(monkeypatch, capsys):
 
 def test_show_segmentation_grid_keeps_the_backend(monkeypatch):
     pytest.importorskip("IPython")
+    inline = "module://matplotlib_inline.backend_inline"  # a notebook's backend
+    pytest.importorskip("matplotlib_inline")
     import IPython.display
     import matplotlib
 
@@ -76,10 +78,10 @@ def test_show_segmentation_grid_keeps_the_backend(monkeypatch):
     pc = rng.normal(size=(100, 3))
     gt = (pc[:, 0] > 0).astype(int)
     before = matplotlib.get_backend()
-    matplotlib.use("svg")  # another backend than the Agg that plot_segmentation_grid switches to
+    matplotlib.use(inline)  # another backend than the Agg that plot_segmentation_grid switches to
     try:
         assert show_segmentation_grid([("frame", pc, {"truth": gt, "pred": 1 - gt})], dpi=50) is None
-        assert matplotlib.get_backend() == "svg"
+        assert matplotlib.get_backend() == inline
     finally:
         matplotlib.use(before)
     (image,) = shown

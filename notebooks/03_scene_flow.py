@@ -40,7 +40,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from autograd import value_and_grad
 
-from ogc_ref import flow, losses, paths, viz
+from ogc_ref import flow, losses, ops, paths, viz
 from ogc_ref.data import open_dataset
 from ogc_ref.golden import check as gcheck
 from ogc_ref.golden import format as gformat
@@ -63,16 +63,10 @@ def chamfer(p1, p2, m):
 
 
 def flow_smooth(p, m):
-    """L1 difference of each point's flow to its neighbours': 3 x kNN(4, r 0.05) + 1 x ball(8, r 0.1)."""
-    d = torch.cdist(p, p)
-    dk, knn = torch.topk(d, 4, largest=False)
-    knn = torch.where(dk > 0.05, knn[:, :1], knn)  # a neighbour beyond r -> the point itself
-    ball = []
-    for row in d:  # the first 8 points in index order with d < 0.1, padded with the first
-        hits = torch.nonzero(row**2 < 0.1**2)[:, 0][:8]
-        ball.append(torch.cat([hits, hits[:1].repeat(8 - len(hits))]))
-    ball = torch.stack(ball)
-    return 3 * (m[:, None] - m[knn]).abs().sum(-1).mean() + (m[:, None] - m[ball]).abs().sum(-1).mean()
+    """L1 difference of each flow vector m (N, 3) to its neighbours', over the neighbourhoods (notebook 2) of p."""
+    knn = ops.knn_within_radius(4, 0.05, p[None], p[None])[0]  # 4 nearest, beyond r -> the point itself
+    ball = ops.ball_query(0.1, 8, p[None], p[None])[0]  # the first 8 within r, in index order
+    return sum(w * (m[:, None] - m[idx]).abs().sum(-1).mean() for w, idx in ((3.0, knn), (1.0, ball)))
 
 
 # %% [markdown]
@@ -240,7 +234,7 @@ if HAVE_TORCH:
                                                           for t, g in zip((ta, tb, tf), g_ours)])
     ours, g_ours = value_and_grad(lambda c: losses.flow_smooth_loss(A, c))(F0)
     tf = torch.tensor(F0[0], requires_grad=True)
-    val = flow_smooth(torch.tensor(A[0]), tf)
+    val = flow_smooth(A[0], tf)
     val.backward()
     dev["smooth"] = max(abs(val.item() - float(ours)), np.abs(tf.grad.numpy() - g_ours[0]).max())
 GOLDEN = paths.tiny_data() / "golden" / "official"

@@ -12,25 +12,25 @@
 # ---
 
 # %% [markdown]
-# # 4 · The segmentation network
+# # 6 · The segmentation network: one cloud in, K soft masks out
 #
 # "Given a single point cloud $\boldsymbol{P}^t$ with $N$ points as input, the object segmentation
 # network extracts per-point features and directly reasons a set of object masks, denoted as
 # $\boldsymbol{O}^t\in \mathbb{R}^{N\times K}$ ... we firstly adopt PointNet++ to extract the
 # per-point local features. Then we employ Transformer decoders to attend to the point features
-# and yield all object masks in parallel." (Section 3.1). Appendix A.1: "we obtain each (soft)
-# binary mask $\boldsymbol{O}^t_k$ via a dot product between the $k^{th}$ object embedding and
-# per-point embeddings. For each point, a softmax activation function is applied":
+# and yield all object masks in parallel." (Section 3.1). The stages, each in a few lines below:
 #
-# $$
-# \boldsymbol{O}_{nk} = \frac{\exp\big(\langle \hat e_n, \hat s_k\rangle / T\big)}{\sum_{k'}
-# \exp\big(\langle \hat e_n, \hat s_{k'}\rangle / T\big)},\qquad
-# \hat e_n = \frac{e_n}{\|e_n\|},\ \hat s_k = \frac{s_k}{\|s_k\|},\ T = 0.05
-# $$
-#
-# with $e_n$ the per-point embedding (PointNet++ FP output) and $s_k$ the $k$-th object
-# embedding (Transformer decoder + MLP). This notebook traces the shapes through every stage of
-# `ogc_ref.segnet`, then shows the masks of an untrained and of a briefly trained network.
+# 1. **PointNet++ set abstraction (SA)**: FPS centres, their kNN neighbourhoods (notebook 2), and
+#    a shared MLP on each neighbour's relative position and features, max-pooled over the
+#    neighbours. Every MLP layer is a $1\times1$ convolution, GroupNorm and ReLU.
+# 2. **Feature propagation (FP)**: back to all $N$ points by three-NN interpolation, giving each
+#    point an embedding $e_n$.
+# 3. **Transformer decoder**: $K$ learnt queries attend to the last SA level's features and become
+#    $K$ object embeddings $s_k$ (after an MLP).
+# 4. **Mask head**. The paper, Appendix A.1: "we obtain each (soft) binary mask
+#    $\boldsymbol{O}^t_k$ via a dot product between the $k^{th}$ object embedding and per-point
+#    embeddings. For each point, a softmax activation function is applied" — that is,
+#    $\boldsymbol{O}_{nk} = \mathrm{softmax}_k \langle e_n, s_k\rangle$.
 
 # %%
 import dataclasses
@@ -38,29 +38,64 @@ import dataclasses
 import matplotlib.pyplot as plt
 import numpy as np
 from autograd import grad
-from threadpoolctl import threadpool_limits
 
-from ogc_ref import config, inference, nn, paths, segnet, train
+from ogc_ref import config, inference, nn, paths, segnet, train, viz
 from ogc_ref.data import open_dataset
 from ogc_ref.golden import check as gcheck
 from ogc_ref.golden import format as gformat
-from ogc_ref.viz import notebook_setup
 
 # %% tags=["parameters"]
-FAST, HAVE_TORCH = notebook_setup(torch_threads=1)  # OGC_REF_FAST, OGC_REF_NO_TORCH
-N_OBJECTS = 2 if FAST else 6  # training objects (3 view pairs each) for the brief training
+FAST, HAVE_TORCH = viz.notebook_setup()  # FAST: a shorter run of the same notebook
+N_OBJECTS = 2 if FAST else 6  # training objects (three view pairs each) of the brief training
 EPOCHS = 8 if FAST else 25
-threadpool_limits(1)  # one BLAS thread: faster for these thin matmuls on 2 cores (docs/train.md)
 if HAVE_TORCH:
     import torch
+    import torch.nn.functional as F
+
+# %% [markdown]
+# ## The stages in code
+#
+# The official code's mask head is not the paper's plain dot product: it takes the **cosine**
+# between the two embeddings, divided by a temperature $T = 0.05$, before the softmax,
+#
+# $$
+# \boldsymbol{O}_{nk} = \frac{\exp\big(\langle \hat e_n, \hat s_k\rangle / T\big)}{\sum_{k'}
+# \exp\big(\langle \hat e_n, \hat s_{k'}\rangle / T\big)},\qquad
+# \hat e_n = \frac{e_n}{\|e_n\|},\ \hat s_k = \frac{s_k}{\|s_k\|},
+# $$
+#
+# so a logit lies in $[-20, 20]$ whatever the scale of the embeddings. In PyTorch, with the
+# other two building blocks — one MLP layer of the backbone, and the attention of the decoder
+# ($\mathrm{softmax}(QK^\top/\sqrt{d})\,V$ per head, with learnt projections):
+
+# %%
+def mask_head(e, s, T=0.05):
+    """(B, N, D) point embeddings, (B, K, D) object embeddings -> (B, N, K) soft masks."""
+    return torch.softmax(F.normalize(e, dim=-1) @ F.normalize(s, dim=-1).transpose(1, 2) / T, dim=-1)
+
+
+def mlp_layer(x, W, gamma, beta, groups=4):
+    """1x1 convolution (no bias), GroupNorm, ReLU: (B, P, Cin) -> (B, P, Cout)."""
+    return torch.relu(F.group_norm((x @ W.T).transpose(1, 2), groups, gamma, beta).transpose(1, 2))
+
+
+def attention(q, kv, p, heads):
+    """Multi-head attention of queries q (B, L, E) to kv (B, S, E); p: the packed q/k/v projection."""
+    E = q.shape[-1]
+    Wq, Wk, Wv = p["in_proj_weight"].split(E)
+    bq, bk, bv = p["in_proj_bias"].split(E)
+    split = lambda x: x.reshape(x.shape[0], x.shape[1], heads, E // heads).transpose(1, 2)  # noqa: E731
+    Q, K, V = split(q @ Wq.T + bq), split(kv @ Wk.T + bk), split(kv @ Wv.T + bv)
+    out = torch.softmax(Q @ K.transpose(-1, -2) / (E // heads) ** 0.5, -1) @ V  # (B, heads, L, E / heads)
+    return out.transpose(1, 2).reshape(q.shape) @ p["out_proj.weight"].T + p["out_proj.bias"]
+
 
 # %% [markdown]
 # ## Shapes through every stage
 #
-# The paper's SAPIEN network (`segnet.CONFIGS["sapien"]`): two set-abstraction (SA) levels
-# (256 centres with two grouping scales, then 128 centres), two feature-propagation (FP) levels
-# back to all 512 points, a 2-layer Transformer decoder with $K = 8$ learnt queries reading the
-# last SA level's features, an MLP on the object embeddings, and the cosine-softmax above.
+# The paper's SAPIEN network (`segnet.CONFIGS["sapien"]`): two SA levels (256 centres with two
+# grouping scales, then 128 centres), two FP levels back to all 512 points, a 2-layer Transformer
+# decoder with $K = 8$ queries, an MLP on the object embeddings and the mask head.
 # `apply(..., return_intermediates=True)` returns every stage.
 
 # %%
@@ -68,158 +103,142 @@ ds = open_dataset("sapien_tiny")
 frame = ds.frames("test")[0]
 cfg = segnet.CONFIGS["sapien"]
 params = segnet.init(np.random.default_rng(0), cfg)
-n_par = sum(v.size for v in params.values())
 mask, inter = segnet.apply(params, frame["pc"][None], cfg, return_intermediates=True)
-print(f"parameters: {n_par:,}   input: {frame['pc'][None].shape}   output mask: {mask.shape}")
+print(f"parameters: {sum(v.size for v in params.values()):,}   input: {frame['pc'][None].shape}   "
+      f"output masks: {mask.shape}")
 for k, v in inter.items():
-    if not k.endswith(("fps_idx",)) and "group_idx" not in k:
+    if not k.endswith("fps_idx") and "group_idx" not in k:
         print(f"  {k:40s} {tuple(np.shape(v))}")
-print("rows sum to 1:", np.allclose(mask.sum(-1), 1, atol=1e-5))
 
 # %% [markdown]
-# ## Untrained vs briefly trained
-#
-# Training is the subject of notebook 8; here a smaller network (`"lite"`: half the widths, one
-# decoder layer, $E = 64$) is fitted for a few epochs on the ground-truth flow of a few objects
-# with the OGC losses (dynamic + smoothness, official weights), and evaluated on the same
-# objects' frames — enough to see the masks go from noise to parts.
+# The notebooks train a smaller network on a CPU: the CPU recipe's (`config.preset("tiny")`:
+# the `lite` configuration, narrower layers and one decoder layer, on a furthest-point subsample
+# of each frame, notebook 2).
 
 # %%
-tr_cfg = dataclasses.replace(
-    config.preset("tiny").train, epochs=EPOCHS, batch_size=4, lr=3e-3, n_points=128, start_steps=[0, 24, 0],
-    weights=[10.0, 0.1, 0.1], knn_radius=0.1, ball_q_radius=0.2,  # the official smoothness loss
-)
+tc = config.preset("tiny").train
+lite = config.net_config(tc)
+n_lite = sum(v.size for v in segnet.init(np.random.default_rng(0), lite).values())
+print(f"CPU recipe: segnet {tc.segnet!r}, {n_lite:,} parameters, {tc.n_points or 'all'} points per frame")
+
+# %% [markdown]
+# ## Untrained against briefly trained
+#
+# Training is the subject of notebooks 8 and 9; here the CPU recipe's network is fitted for a few
+# epochs on the ground-truth flow of a few objects with the losses of notebook 5 — a quick recipe
+# for this demo: a larger learning rate (3e-3), the official smoothness (radii 0.1 / 0.2, weight
+# 0.1) switched on early — and evaluated on the same objects' frames. Enough to see the masks go
+# from position-dependent noise to parts.
+
+# %%
+tr_cfg = dataclasses.replace(tc, epochs=EPOCHS, lr=3e-3, start_steps=[0, 24, 0], weights=[10.0, 0.1, 0.1],
+                             knn_radius=0.1, ball_q_radius=0.2, restarts=1, aug_transform_epoch=EPOCHS)
 pairs = list(ds.pairs("train", flow="gt", max_objects=N_OBJECTS))
 frames = [{"pc": p["pc1"], "segm": p["segm1"]} for p in pairs]
-net_cfg = config.net_config(tr_cfg)
-untrained = segnet.init(np.random.default_rng(tr_cfg.seed), net_cfg)
-res = train.train_model(pairs, None, tr_cfg, invariance=False, show_progress=False)
-scores = {
-    "untrained": inference.evaluate_model(untrained, net_cfg, frames, n_points=tr_cfg.n_points),
-    "trained": inference.evaluate_model(res.params, res.net_cfg, frames, n_points=tr_cfg.n_points),
-}
+untrained = segnet.init(np.random.default_rng(tr_cfg.seed), lite)
+res = train.train_model(pairs, None, tr_cfg, show_progress=False)
+scores = {"untrained": inference.evaluate_model(untrained, lite, frames, n_points=tr_cfg.n_points),
+          "trained": inference.evaluate_model(res.params, res.net_cfg, frames, n_points=tr_cfg.n_points)}
 hist = [h["train_loss"] for h in res.history]
-print(f"{len(pairs)} pairs, {EPOCHS} epochs, {res.seconds:.1f} s; train loss {hist[0]:.3f} -> {hist[-1]:.3f}")
 for k, v in scores.items():
     print(f"{k:10s} F1 {v['F1']:5.1f}  mIoU {v['mIoU']:5.1f}  RI {v['RI']:5.1f}")
 
-show = frames[0]
-m_un = inference.segment(untrained, net_cfg, show["pc"][None], n_points=tr_cfg.n_points)[0]
-m_tr = inference.segment(res.params, res.net_cfg, show["pc"][None], n_points=tr_cfg.n_points)[0]
-fig = plt.figure(figsize=(14, 3.8))
-for i, (title, lab) in enumerate([("ground truth", show["segm"]), ("untrained (argmax)", m_un.argmax(-1)),
-                                  ("trained (argmax)", m_tr.argmax(-1))]):
-    ax = fig.add_subplot(1, 4, i + 1, projection="3d")
-    p = show["pc"]
-    ax.scatter(p[:, 0], p[:, 2], p[:, 1], c=lab, cmap="tab10", vmin=0, vmax=9, s=4)
-    ax.set_xticks([])
-    ax.set_yticks([])
-    ax.set_zticks([])
-    ax.set_title(title)
-ax = fig.add_subplot(1, 4, 4)
+rows = []
+for i in (0, len(pairs) - 1):  # the first and the last training pair's frame 1
+    pc = frames[i]["pc"][None]
+    m_un = inference.segment(untrained, lite, pc, n_points=tr_cfg.n_points)[0]
+    m_tr = inference.segment(res.params, res.net_cfg, pc, n_points=tr_cfg.n_points)[0]
+    rows.append((f"object {pairs[i]['name']}", pc[0],
+                 {"ground truth": frames[i]["segm"], "untrained": m_un.argmax(-1), "briefly trained": m_tr.argmax(-1)}))
+viz.show_segmentation_grid(rows, dpi=100)
+fig, ax = plt.subplots(figsize=(4.5, 2.8))
 ax.plot(range(1, EPOCHS + 1), hist, "o-")
 ax.set_xlabel("epoch")
-ax.set_title("training loss")
+ax.set_ylabel("training loss")
 plt.show()
 
 # %% [markdown]
+# **Figures.** Two training frames, colours matched to the ground truth. Untrained, the masks are
+# whatever the random weights make of the coordinates (often one slot for almost every point);
+# after a few epochs of the losses of notebook 5 the segments begin to follow the parts that
+# move. Below: the training loss by epoch.
+#
+# > **Paper vs code.** Where the paper and the official `MaskFormer3D` differ, `ogc_ref` follows
+# > the code: the mask head is a cosine softmax with temperature 0.05, not a plain dot product;
+# > the SA grouping is kNN within a radius (not a ball query); the decoder reads the last SA
+# > level's features (not the FP output) and its layers are pre-LayerNorm (cross-attention,
+# > self-attention, MLP, each with a residual); the input features are the coordinates. The CPU
+# > recipe's `lite` network is smaller than the paper's and sees a subsample of each frame.
+#
 # ## Verification
 #
-# **Live PyTorch**: the network's building blocks against `torch.nn` on the same inputs and
-# parameters, values and gradients (wrt input and parameters): the 1×1 convolution + GroupNorm
-# (4 groups) + ReLU of every PointNet++ layer, LayerNorm, multi-head attention (8 heads, packed
-# q/k/v projection, as `torch.nn.MultiheadAttention`), and the cosine-softmax mask head of
-# the equation above.
-#
-# **Golden**: the whole official `MaskFormer3D` (SAPIEN: forward, every intermediate, the
-# gradient of every parameter; OGC-DR: forward and intermediates), through `ogc_ref.golden`.
+# `mask_head`, `mlp_layer` and `attention` above against `ogc_ref.nn` on random inputs — values
+# and gradients wrt inputs and parameters, and the attention also against
+# `torch.nn.MultiheadAttention`; and the recorded cases of the whole official `MaskFormer3D`
+# (SAPIEN: output, every intermediate, the gradient of every parameter; OGC-DR: output and
+# intermediates) through `ogc_ref.golden`.
 
 # %%
-checks = {}
+dev = {}
 if HAVE_TORCH:
     rng = np.random.default_rng(0)
-    x = rng.standard_normal((2, 50, 12))
-    W, gam, bet = rng.standard_normal((16, 12)), rng.uniform(0.5, 1.5, 16), rng.standard_normal(16) * 0.1
-    Wout = rng.standard_normal((2, 50, 16))
 
-    def f_gn(x, W, gam, bet):
-        return np.sum(Wout * nn.conv_gn(x, W, gam, bet, groups=4, relu=True))
+    def vs_torch(ours_fn, torch_fn, *arrays):
+        """Largest difference of the value and of the gradients of sum(W * f) wrt every input."""
+        out = ours_fn(*arrays)
+        Wt = rng.standard_normal(np.shape(out))
+        g = grad(lambda *a: np.sum(Wt * ours_fn(*a)), tuple(range(len(arrays))))(*arrays)
+        ts = [torch.tensor(a, requires_grad=True) for a in arrays]
+        t_out = torch_fn(*ts)
+        (torch.tensor(Wt) * t_out).sum().backward()
+        return max([np.abs(t_out.detach().numpy() - out).max()] + [np.abs(t.grad.numpy() - gi).max()
+                                                                   for t, gi in zip(ts, g)])
 
-    g_ours = grad(f_gn, (0, 1, 2, 3))(x, W, gam, bet)
-    tx, tW, tg, tb = (torch.tensor(a, requires_grad=True) for a in (x, W, gam, bet))
-    F = torch.nn.functional
-    y = torch.relu(F.group_norm((tx @ tW.T).transpose(1, 2), 4, tg, tb, eps=1e-5)).transpose(1, 2)
-    (torch.tensor(Wout) * y).sum().backward()
-    checks["conv+GroupNorm+ReLU value"] = np.abs(y.detach().numpy() - nn.conv_gn(x, W, gam, bet)).max()
-    for name, t, g in zip(["x", "W", "gamma", "beta"], (tx, tW, tg, tb), g_ours):
-        checks[f"conv+GroupNorm+ReLU d/d{name}"] = np.abs(t.grad.numpy() - g).max()
-
-    E, H = 16, 8
-    q_in, kv_in = rng.standard_normal((2, 5, E)), rng.standard_normal((2, 30, E))
-    p = {"in_proj_weight": rng.standard_normal((3 * E, E)) * 0.3,
-         "in_proj_bias": rng.standard_normal(3 * E) * 0.1,
-         "out_proj.weight": rng.standard_normal((E, E)) * 0.3,
-         "out_proj.bias": rng.standard_normal(E) * 0.1}
-    Wa = rng.standard_normal((2, 5, E))
-    def f_att(a, b):
-        return np.sum(Wa * nn.multi_head_attention(a, b, b, p, n_head=H))
-
-    g_q, g_kv = grad(f_att, (0, 1))(q_in, kv_in)
+    dev["mask head"] = vs_torch(lambda e, s: nn.softmax(nn.l2_normalize(e) @ np.swapaxes(nn.l2_normalize(s), 1, 2)
+                                                        / 0.05), mask_head,
+                                rng.standard_normal((2, 50, 16)), rng.standard_normal((2, 8, 16)))
+    dev["MLP layer"] = vs_torch(nn.conv_gn, mlp_layer, rng.standard_normal((2, 50, 12)),
+                                rng.standard_normal((16, 12)), rng.uniform(0.5, 1.5, 16), 0.1 * rng.standard_normal(16))
+    E, H = 16, 4
+    p = {"in_proj_weight": 0.3 * rng.standard_normal((3 * E, E)), "in_proj_bias": 0.1 * rng.standard_normal(3 * E),
+         "out_proj.weight": 0.3 * rng.standard_normal((E, E)), "out_proj.bias": 0.1 * rng.standard_normal(E)}
+    tp = {k: torch.tensor(v) for k, v in p.items()}
+    q, kv = rng.standard_normal((2, 5, E)), rng.standard_normal((2, 30, E))
+    dev["attention"] = vs_torch(lambda a, b: nn.multi_head_attention(a, b, b, p, n_head=H),
+                                lambda a, b: attention(a, b, tp, H), q, kv)
     mha = torch.nn.MultiheadAttention(E, H, batch_first=True, dtype=torch.float64)
     with torch.no_grad():
-        mha.in_proj_weight.copy_(torch.tensor(p["in_proj_weight"]))
-        mha.in_proj_bias.copy_(torch.tensor(p["in_proj_bias"]))
-        mha.out_proj.weight.copy_(torch.tensor(p["out_proj.weight"]))
-        mha.out_proj.bias.copy_(torch.tensor(p["out_proj.bias"]))
-    tq, tkv = torch.tensor(q_in, requires_grad=True), torch.tensor(kv_in, requires_grad=True)
-    out = mha(tq, tkv, tkv, need_weights=False)[0]
-    (torch.tensor(Wa) * out).sum().backward()
-    ours_att = nn.multi_head_attention(q_in, kv_in, kv_in, p, H)
-    checks["attention value"] = np.abs(out.detach().numpy() - ours_att).max()
-    checks["attention d/dquery"] = np.abs(tq.grad.numpy() - g_q).max()
-    checks["attention d/dkey,value"] = np.abs(tkv.grad.numpy() - g_kv).max()
-
-    lg, lb = rng.uniform(0.5, 1.5, E), rng.standard_normal(E) * 0.1
-    g_ln = grad(lambda a: np.sum(Wa * nn.layer_norm(a, lg, lb)))(q_in)
-    tq = torch.tensor(q_in, requires_grad=True)
-    out = torch.nn.functional.layer_norm(tq, (E,), torch.tensor(lg), torch.tensor(lb), eps=1e-5)
-    (torch.tensor(Wa) * out).sum().backward()
-    checks["LayerNorm d/dx"] = np.abs(tq.grad.numpy() - g_ln).max()
-
-    emb, slots = rng.standard_normal((2, 50, E)), rng.standard_normal((2, 8, E))
-    Wm = rng.standard_normal((2, 50, 8))
-
-    def head(e, s):  # the equation at the top
-        logits = nn.l2_normalize(e) @ np.transpose(nn.l2_normalize(s), (0, 2, 1))
-        return nn.softmax(logits / 0.05, axis=-1)
-
-    g_e, g_s = grad(lambda e, s: np.sum(Wm * head(e, s)), (0, 1))(emb, slots)
-    te, ts = torch.tensor(emb, requires_grad=True), torch.tensor(slots, requires_grad=True)
-    out = torch.softmax(F.normalize(te, dim=-1) @ F.normalize(ts, dim=-1).transpose(1, 2) / 0.05, -1)
-    (torch.tensor(Wm) * out).sum().backward()
-    checks["mask head d/dpoint emb"] = np.abs(te.grad.numpy() - g_e).max()
-    checks["mask head d/dslot emb"] = np.abs(ts.grad.numpy() - g_s).max()
-    for k, v in checks.items():
-        print(f"live torch, max abs difference of {k:32s}: {v:.1e}")
-
-# %%
+        for name, prm in mha.named_parameters():
+            prm.copy_(tp[name])
+    with torch.no_grad():
+        tq, tkv = torch.tensor(q), torch.tensor(kv)
+        dev["vs torch.nn.MultiheadAttention"] = float((mha(tq, tkv, tkv, need_weights=False)[0]
+                                                       - attention(tq, tkv, tp, H)).abs().max())
 GOLDEN = paths.tiny_data() / "golden" / "official"
-manifest = gformat.load_manifest(GOLDEN)
-rows = []
-for case in manifest["cases"]:
-    if case["op"] == "segnet":
-        rows += gcheck.check_case(case, gformat.load_case(GOLDEN, case))
-worst = sorted(rows, key=lambda r: -r.max_abs / max(r.atol, 1e-30))[:8]
-print(f"{len(rows)} golden rows (official MaskFormer3D), {sum(r.ok for r in rows)} pass; nearest the tol.:")
-for r in worst:
-    res_txt = "PASS" if r.ok else "FAIL"
-    print(f"  {r.case:10s} {r.key:52s} max abs err {r.max_abs:9.2e} (atol {r.atol:.0e})  {res_txt}")
+rows_g = [r for c in gformat.load_manifest(GOLDEN)["cases"] if c["op"] == "segnet"
+          for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))]
+worst = max(rows_g, key=lambda r: r.max_abs / max(r.atol, 1e-30))
+print((f"the stages in PyTorch vs ogc_ref (values and gradients): max |difference| {max(dev.values()):.1e}; "
+       if dev else "") + f"official MaskFormer3D: {sum(r.ok for r in rows_g)} of {len(rows_g)} outputs, "
+      f"intermediates and gradients agree (closest to its tolerance: {worst.key}, {worst.max_abs:.1e} "
+      f"against {worst.atol:.0e})")
 
 # %%
-assert len(rows) >= 100 and all(r.ok for r in rows), [r for r in rows if not r.ok]
+assert len(rows_g) >= 100 and all(r.ok for r in rows_g), [r for r in rows_g if not r.ok]
+assert not dev or max(dev.values()) < 1e-9, dev
 assert mask.shape == (1, 512, 8) and np.allclose(mask.sum(-1), 1, atol=1e-5)
+assert n_lite < sum(v.size for v in params.values())  # the CPU network is the smaller one
 assert hist[-1] < hist[0]  # the loss goes down
 assert scores["trained"]["F1"] > scores["untrained"]["F1"]  # and the masks get better
-if HAVE_TORCH:
-    assert all(v < 1e-9 for v in checks.values()), checks
 print("all checks passed")
+
+# %% [markdown]
+# ## Exercises
+#
+# 1. Replace the cosine by a plain dot product (the paper's wording) in `mask_head` and apply it
+#    to embeddings scaled by 10. Predict how the masks change. *Hint:* the softmax of large
+#    logits is one-hot.
+# 2. Raise the temperature $T$ from 0.05 to 1. Predict the masks of the untrained network: more
+#    or fewer points with a confident slot? *Hint:* the logits are cosines in $[-1, 1]$.
+# 3. Train for 3 epochs instead of `EPOCHS`. Predict whether the trained F1 still beats the
+#    untrained one. *Hint:* look at the training loss curve above.

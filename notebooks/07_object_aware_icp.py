@@ -12,7 +12,7 @@
 # ---
 
 # %% [markdown]
-# # 5 · Object-aware ICP
+# # 7 · Object-aware ICP: the masks correct the flow
 #
 # Between the rounds of Algorithm 1, OGC improves the scene flow with the masks it has learnt
 # (paper Appendix A.2, Algorithm 2). Given two frames $\boldsymbol{P}^t, \boldsymbol{P}^{t+1}$, a
@@ -30,14 +30,15 @@
 #    a flow from them,
 #    $$\boldsymbol{m}^t_i = \dfrac{ \sum_{j=1}^{N} \boldsymbol{C}_{ij} (\boldsymbol{p}^{t+1}_j -
 #    \boldsymbol{p}^{t}_i) }{ \sum_{j=1}^{N} \boldsymbol{C}_{ij} },$$
-#    one weighted-Kabsch motion $\boldsymbol{T}_k$ per object, and the rigid flow
+#    one weighted-Kabsch motion $\boldsymbol{T}_k$ per object (notebook 4), and the rigid flow
 #    $$\boldsymbol{M}^t = \sum_{k=1}^K \boldsymbol{O}_k^t * ( \boldsymbol{T}_k \circ \boldsymbol{P}^t -
 #    \boldsymbol{P}^t ).$$
 #
-# In words: classical ICP, but every object is aligned separately, and only to the points of
-# the same object in the next frame. The plain **weighted Kabsch** refinement (one rigid fit
-# per object to the *given* flow, no second frame) can only make the flow rigid; object-aware
-# ICP can also correct it, because it looks at where the next frame's points actually are.
+# In words: classical ICP, but every object is aligned separately, and only to the points of the
+# same object in the next frame. The plain **weighted Kabsch** refinement (one rigid fit per
+# object to the *given* flow, no second frame) can only make the flow rigid; object-aware ICP
+# can also move it, because it looks at where the next frame's points are. In PyTorch, from the
+# algorithm (the verification runs it against `ogc_ref.icp.object_aware_icp`):
 
 # %%
 import matplotlib.pyplot as plt
@@ -45,29 +46,53 @@ import numpy as np
 from autograd import grad
 from scipy.optimize import linear_sum_assignment
 
-from ogc_ref import icp, paths
+from ogc_ref import icp, paths, viz
 from ogc_ref.data import open_dataset
 from ogc_ref.golden import check as gcheck
 from ogc_ref.golden import format as gformat
 from ogc_ref.metrics import eval_flow
-from ogc_ref.viz import notebook_setup
 
 # %% tags=["parameters"]
-FAST, HAVE_TORCH = notebook_setup(torch_threads=2)  # OGC_REF_FAST, OGC_REF_NO_TORCH
-N_PAIRS = 8 if FAST else 24  # pairs for the EPE curves
-N_ITER = 20  # object-aware ICP iterations (round 1 of the paper)
+FAST, HAVE_TORCH = viz.notebook_setup()  # FAST: a shorter run of the same notebook
+N_PAIRS = 8 if FAST else 24  # pairs of the error curves
+N_ITER = 20  # iterations after round 1 (Appendix A.2: 20, 10, 5 after rounds 1, 2, 3)
+ITERS = [0, 1, 2, 3, 4, 6, 8, 10, 14, 20] if FAST else list(range(N_ITER + 1)) + [30, 40]
 TAU = 0.01  # temperature
 K = 8
 if HAVE_TORCH:
     import torch
 
+
+# %%
+def oa_icp_eq(p1, p2, m, o1, o2, n_iter, tau):
+    """Algorithm 2 for one pair: p1 (N, 3), p2 (M, 3), flow m (N, 3), soft masks o1 (N, K), o2 (M, K)."""
+    # step 1: frame 2's mask read off the nearest warped point of frame 1, slots matched by IoU
+    o2_hat = o1[torch.cdist(p2, p1 + m).argmin(1)]
+    h1, h2 = (torch.nn.functional.one_hot(o.argmax(1), o.shape[1]).float() for o in (o2_hat, o2))
+    inter = h1.T @ h2
+    iou = inter / (h1.sum(0)[:, None] + h2.sum(0)[None] - inter).clamp(min=1e-10)
+    O = o1 @ o2[:, linear_sum_assignment(iou.numpy(), maximize=True)[1]].T  # object consistency (N, M)
+    # step 2: soft correspondences within objects -> a flow -> one rigid motion per object
+    for _ in range(n_iter):
+        C = torch.softmax(-torch.cdist(p1 + m, p2) / tau, dim=1) * O
+        target = (C / C.sum(1, keepdim=True).clamp(min=1e-10)) @ p2  # p1_i + m_i
+        w = o1.T  # (K, N): each object's weights
+        mu1, mu2 = w @ p1 / w.sum(1, keepdim=True), w @ target / w.sum(1, keepdim=True)
+        U, _, Vh = torch.linalg.svd(torch.einsum("kn,kni,knj->kij", w, p1 - mu1[:, None], target - mu2[:, None]))
+        d = torch.det(Vh.mT @ U.mT).sign()
+        R = Vh.mT @ torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1)) @ U.mT
+        moved = torch.einsum("kij,nj->kni", R, p1) + (mu2 - torch.einsum("kij,kj->ki", R, mu1))[:, None]
+        m = torch.einsum("nk,kni->ni", o1, moved) - p1
+    return m
+
+
 # %% [markdown]
 # ## A biased flow to correct
 #
-# Pairs of the bundled SAPIEN-like set with the true part masks (slightly soft; the slots of
-# frame 2 shuffled, so step 1 has something to match). The starting flow is the ground truth
-# with a **systematic error per part** (each part's flow shifted by a random 0.03) plus noise
-# (0.01 per coordinate) — the kind of error a flow estimator makes on a whole part.
+# Pairs of `sapien_tiny` with the true part masks (slightly soft, 0.95 on the part's slot; the
+# slots of frame 2 shuffled, so step 1 has something to match). The starting flow is the ground
+# truth with a **systematic error per part** (each part's flow shifted by a random 0.03) plus
+# noise (0.01 per coordinate) — the kind of error a flow estimator makes on a whole part.
 
 # %%
 ds = open_dataset("sapien_tiny")
@@ -81,136 +106,136 @@ def soft(labels, p=0.95):
     return m
 
 
-pc1 = np.stack([p["pc1"] for p in pairs])
-pc2 = np.stack([p["pc2"] for p in pairs])
-gt = np.stack([p["flow1"] for p in pairs])
+pc1, pc2, gt = (np.stack([p[k] for p in pairs]) for k in ("pc1", "pc2", "flow1"))
 mask1 = np.stack([soft(p["segm1"]) for p in pairs])
 mask2 = np.stack([soft(p["segm2"])[:, rng.permutation(K)] for p in pairs])
 bias = np.stack([rng.normal(0, 0.03 / np.sqrt(3), (K, 3))[p["segm1"]] for p in pairs])
 flow0 = (gt + bias + rng.normal(0, 0.01, gt.shape)).astype(np.float32)
 
 
-def epe(f):
-    return eval_flow(gt, f)["EPE3D"]
+def refine(start, n_iter):
+    return icp.object_aware_icp(pc1, pc2, start, mask1, mask2, n_iter=n_iter, temperature=TAU)
 
 
 kabsch_flow = icp.weighted_kabsch_flow(pc1, flow0, mask1)
-curve = [epe(flow0)]
-for it in range(1, N_ITER + 1):
-    curve.append(epe(icp.object_aware_icp(pc1, pc2, flow0, mask1, mask2, n_iter=it, temperature=TAU)))
-oa_flow = icp.object_aware_icp(pc1, pc2, flow0, mask1, mask2, n_iter=N_ITER, temperature=TAU)
+oa_flow = refine(flow0, N_ITER)
 res = {"initial": eval_flow(gt, flow0), "weighted Kabsch": eval_flow(gt, kabsch_flow),
-       "object-aware ICP": eval_flow(gt, oa_flow)}
-print(f"{'':18s} {'EPE3D':>7s} {'AccS':>6s} {'AccR':>6s} {'Outl.':>6s}")
+       f"object-aware ICP, {N_ITER} it.": eval_flow(gt, oa_flow)}
+print(f"{'':24s} {'EPE3D':>7s} {'AccS':>6s} {'AccR':>6s} {'Outl.':>6s}")
 for k, v in res.items():
-    acc = f"{100 * v['AccS']:6.1f} {100 * v['AccR']:6.1f} {100 * v['Outlier']:6.1f}"
-    print(f"{k:18s} {v['EPE3D']:7.4f} {acc}")
-
-plt.figure(figsize=(5.5, 3.5))
-plt.plot(range(N_ITER + 1), curve, "o-", label="object-aware ICP")
-plt.axhline(res["weighted Kabsch"]["EPE3D"], color="C1", ls="--", label="weighted Kabsch")
-plt.axhline(curve[0], color="0.5", ls=":", label="initial flow")
-plt.xlabel("iteration")
-plt.ylabel("EPE3D")
-plt.legend()
-plt.title(f"{N_PAIRS} pairs, tau = {TAU}")
-plt.show()
+    print(f"{k:24s} {v['EPE3D']:7.4f} {100 * v['AccS']:6.1f} {100 * v['AccR']:6.1f} {100 * v['Outlier']:6.1f}")
 
 # %% [markdown]
-# ## The flow of one pair, iteration by iteration
+# Weighted Kabsch removes the noise (one rigid motion per part averages it out) but keeps each
+# part's shift; object-aware ICP removes much of the shift too. (The Outlier rate stays high
+# after both: it counts every point whose error exceeds 10 % of its flow, and these flows are a
+# few centimetres long — notebook 1.)
 #
-# Error of each point (colour, clipped at 0.05) for the initial flow, after 1, 3 and
-# `N_ITER` iterations. Each part's error drops as a whole: the object-level alignment fixes
-# the part's systematic shift.
+# ## The error, iteration by iteration
+#
+# The same refinement stopped after 0, 1, 2, ... iterations — and, to understand the curve, the
+# refinement started from the *true* flow.
+
+# %%
+curve = [eval_flow(gt, refine(flow0, it) if it else flow0)["EPE3D"] for it in ITERS]
+from_truth = [eval_flow(gt, refine(gt, it) if it else gt)["EPE3D"] for it in ITERS]
+plt.figure(figsize=(6, 3.5))
+plt.plot(ITERS, curve, "o-", label="from the biased flow")
+plt.plot(ITERS, from_truth, "s-", label="from the true flow")
+plt.axhline(res["weighted Kabsch"]["EPE3D"], color="C2", ls="--", label="weighted Kabsch")
+plt.axvline(N_ITER, color="0.6", ls=":", lw=1)
+plt.xlabel("iterations")
+plt.ylabel("EPE3D")
+plt.legend(fontsize=8)
+plt.show()
+best = ITERS[int(np.argmin(curve))]
+print(f"from the biased flow: lowest EPE3D {min(curve):.4f} after {best} iterations, {curve[ITERS.index(N_ITER)]:.4f} "
+      f"after {N_ITER}, {curve[-1]:.4f} after {ITERS[-1]}; from the true flow: {from_truth[-1]:.4f} after {ITERS[-1]}")
+
+# %% [markdown]
+# **Figure.** From the biased flow the error falls fast, reaches its lowest after a few
+# iterations and then rises slowly; from the true flow it rises from zero towards the same level.
+#
+# The iteration does not converge to the true flow but to its own fixed point, and both starts
+# end there. The early minimum is the biased flow passing near the truth on its way. Why the fixed
+# point is off: frame 2 is another sample of the surface (notebook 0), so the soft correspondence
+# of a point — a weighted mean of the frame-2 points near it — is not where that point went but
+# an average of neighbouring samples, pulled towards the inside of curved or thin parts; and with
+# soft masks (0.95 here) every point's object weight leaks a little into the other objects'
+# fits. Stopping early would need to know the truth; the paper's schedule (20, then 10, then 5
+# iterations) takes fewer iterations as the flow gets better.
+#
+# ## One pair, iteration by iteration
+#
+# Error of each point for the initial flow and after 1, 3 and `N_ITER` iterations.
 
 # %%
 shots = [0, 1, 3, N_ITER]
-fig = plt.figure(figsize=(14, 3.6))
-for i, it in enumerate(shots):
-    f = flow0[:1] if it == 0 else icp.object_aware_icp(pc1[:1], pc2[:1], flow0[:1], mask1[:1], mask2[:1],
-                                                       n_iter=it, temperature=TAU)
-    e = np.linalg.norm(f[0] - gt[0], axis=-1)
-    ax = fig.add_subplot(1, len(shots), i + 1, projection="3d")
-    ax.scatter(pc1[0, :, 0], pc1[0, :, 2], pc1[0, :, 1], c=np.minimum(e, 0.05), cmap="magma_r",
-               vmin=0, vmax=0.05, s=5)
+xy = viz.principal_plane(pc1[0])
+errs = [np.linalg.norm((refine(flow0, it) if it else flow0)[0] - gt[0], axis=-1) for it in shots]
+fig, axes = plt.subplots(1, len(shots), figsize=(13, 3.2))
+for ax, it, e in zip(axes, shots, errs):
+    sc = ax.scatter(*xy.T, c=e, cmap="magma_r", vmin=0, vmax=max(errs[0].max(), 1e-6), s=6, linewidths=0)
+    ax.set_title(f"iteration {it}: EPE {e.mean():.4f}", fontsize=9)
+    ax.set_aspect("equal")
     ax.set_xticks([])
     ax.set_yticks([])
-    ax.set_zticks([])
-    ax.set_title(f"iteration {it}: EPE {e.mean():.4f}")
+plt.colorbar(sc, ax=axes, label="end-point error", fraction=0.02)
 plt.show()
 
 # %% [markdown]
+# **Figure.** Each part's error drops as a whole: aligning the part to frame 2 removes its shift,
+# and what is left is spread over the part, not concentrated at a few points.
+#
+# > **Paper vs code.** The soft correspondences are the official ones: a softmax of
+# > $-\delta_{ij}/\tau$ over $j$, multiplied by $\boldsymbol{O}$, rows renormalised. In the
+# > method (notebook 8) the masks come from the network, which is applied to each full frame, and
+# > every point takes the refined flow (official); `icp.keep_closer` (not in the paper, an option
+# > of `ogc_ref`) keeps an object's refined flow only where it lands closer to frame 2's surface.
+#
 # ## Verification
 #
-# **Live PyTorch**: Algorithm 2 written in torch from the equations above (nearest-neighbour
-# mask interpolation, IoU + Hungarian, `torch.cdist`, the softmax restricted by
-# $\boldsymbol{O}$, the per-object weighted Kabsch with `torch.linalg.svd`, the blend), run on the
-# same inputs; the output flows must agree. Object-aware ICP is not differentiated in OGC (it
-# produces training targets), so the gradient check is on its differentiable step 1, the
-# mask interpolation: `autograd.grad` vs `backward()` of a random linear functional.
-#
-# **Golden**: the official `object_aware_icp` (5, 10 and 20 iterations), `weighted_kabsch` and
-# `interpolate_mask_by_flow` cases, through `ogc_ref.golden`.
+# `oa_icp_eq` above against `ogc_ref.icp.object_aware_icp` on the first pair (float64, the same
+# inputs); the gradient of the differentiable step 1, the mask interpolation, against
+# `backward()`; and the recorded official `object_aware_icp` (5, 10 and 20 iterations),
+# `weighted_kabsch` and `interpolate_mask_by_flow` cases through `ogc_ref.golden`.
 
 # %%
-checks = {}
+dev = {}
 if HAVE_TORCH:
-    def t_kabsch(p, q, w):
-        mu1, mu2 = (w[:, None] * p).sum(0) / w.sum(), (w[:, None] * q).sum(0) / w.sum()
-        U, s, Vh = torch.linalg.svd((p - mu1).T @ (w[:, None] * (q - mu2)))
-        d = torch.sign(torch.det(Vh.T @ U.T))
-        R = Vh.T @ torch.diag(torch.stack([torch.ones_like(d), torch.ones_like(d), d])) @ U.T
-        return R, mu2 - R @ mu1
-
-    def t_oa_icp(p1, p2, f, o1, o2, n_iter, tau):
-        o2_hat = o1[torch.cdist(p2, p1 + f).argmin(1)]  # step 1: nearest warped point's mask
-        h1 = torch.nn.functional.one_hot(o2_hat.argmax(1), K).double()
-        h2 = torch.nn.functional.one_hot(o2.argmax(1), K).double()
-        inter = h1.T @ h2
-        iou = inter / (h1.sum(0)[:, None] + h2.sum(0)[None] - inter).clamp(min=1e-10)
-        r, c = linear_sum_assignment(iou.float().numpy(), maximize=True)
-        o2 = o2[:, c]  # slot r[i] of frame 1 <- slot c[i] of frame 2
-        O = o1 @ o2.T
-        for _ in range(n_iter):
-            Cm = torch.softmax(-torch.cdist(p1 + f, p2) / tau, dim=1) * O
-            Cm = Cm / Cm.sum(1, keepdim=True).clamp(min=1e-10)
-            target = Cm @ p2  # p1 + m_i with m_i = sum_j C_ij (p2_j - p1_i)
-            f = torch.zeros_like(p1)
-            for k in range(K):
-                R, t = t_kabsch(p1, target, o1[:, k])
-                f = f + o1[:, k:k + 1] * (p1 @ R.T + t - p1)
-        return f
-
-    b = 0
-    T = [torch.tensor(a[b], dtype=torch.float64) for a in (pc1, pc2, flow0, mask1, mask2)]
-    t_flow = t_oa_icp(*T, n_iter=N_ITER, tau=TAU).numpy()
-    checks["OA-ICP flow"] = np.abs(t_flow - oa_flow[b]).max()
-
+    T = [torch.tensor(a[0], dtype=torch.float64) for a in (pc1, pc2, flow0, mask1, mask2)]
+    dev["OA-ICP flow"] = np.abs(oa_icp_eq(*T, n_iter=N_ITER, tau=TAU).numpy() - oa_flow[0]).max()
     Wm = np.random.default_rng(2).standard_normal((1, pc2.shape[1], K))
     g_ours = grad(lambda m: np.sum(Wm * icp.interpolate_mask_by_flow(pc1[:1], pc2[:1], m, flow0[:1])))(
         mask1[:1].astype(np.float64))
     tm = torch.tensor(mask1[0], dtype=torch.float64, requires_grad=True)
-    nn_idx = torch.cdist(T[1], T[0] + T[2]).argmin(1)
-    (torch.tensor(Wm[0]) * tm[nn_idx]).sum().backward()
-    checks["interpolate_mask_by_flow grad"] = np.abs(tm.grad.numpy() - g_ours[0]).max()
-    for k, v in checks.items():
-        print(f"live torch, max abs difference of {k:30s}: {v:.1e}")
-
-# %%
+    (torch.tensor(Wm[0]) * tm[torch.cdist(T[1], T[0] + T[2]).argmin(1)]).sum().backward()
+    dev["mask interpolation gradient"] = np.abs(tm.grad.numpy() - g_ours[0]).max()
 GOLDEN = paths.tiny_data() / "golden" / "official"
-manifest = gformat.load_manifest(GOLDEN)
-rows = []
-for case in manifest["cases"]:
-    if case["op"] in {"object_aware_icp", "weighted_kabsch", "interpolate_mask_by_flow"}:
-        rows += gcheck.check_case(case, gformat.load_case(GOLDEN, case))
-for r in rows:
-    print(f"{r.case:30s} {r.key:26s} max abs err {r.max_abs:9.2e}  {'PASS' if r.ok else 'FAIL'}")
+rows = [r for c in gformat.load_manifest(GOLDEN)["cases"]
+        if c["op"] in {"object_aware_icp", "weighted_kabsch", "interpolate_mask_by_flow"}
+        for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))]
+print(("Algorithm 2 in PyTorch vs ogc_ref: max |difference| " + ", ".join(f"{k} {v:.1e}" for k, v in dev.items())
+       + "; " if dev else "") + f"official cases: {sum(r.ok for r in rows)} of {len(rows)} outputs agree")
 
 # %%
 assert len(rows) >= 10 and all(r.ok for r in rows), [r for r in rows if not r.ok]
-assert res["object-aware ICP"]["EPE3D"] < 0.8 * res["weighted Kabsch"]["EPE3D"]  # ICP corrects the bias
-assert res["weighted Kabsch"]["EPE3D"] < res["initial"]["EPE3D"]  # Kabsch removes the noise only
-assert curve[-1] <= curve[1]
-if HAVE_TORCH:
-    assert checks["OA-ICP flow"] < 1e-4 and checks["interpolate_mask_by_flow grad"] < 1e-12, checks
+assert not dev or (dev["OA-ICP flow"] < 1e-4 and dev["mask interpolation gradient"] < 1e-12), dev
+oa = res[f"object-aware ICP, {N_ITER} it."]
+assert oa["EPE3D"] < 0.8 * res["weighted Kabsch"]["EPE3D"] < 0.8 * res["initial"]["EPE3D"]  # ICP corrects the shift
+assert oa["Outlier"] > 0.5 and oa["AccR"] > res["initial"]["AccR"]  # outliers by the 10 % rule, yet better
+assert 0 < best < ITERS[-1] and curve[-1] > min(curve)  # an early minimum, then a slow rise ...
+assert from_truth[-1] > 0.5 * curve[-1] and from_truth[1] > 0  # ... towards a fixed point the true flow drifts to
+assert errs[-1].mean() < errs[0].mean()
 print("all checks passed")
+
+# %% [markdown]
+# ## Exercises
+#
+# 1. Use hard masks (`soft(labels, p=1.0)`). Predict: does the fixed point move closer to the
+#    truth or away? *Hint:* with hard masks no point's weight leaks into another object's fit.
+# 2. Change the temperature $\tau$ to 0.002 and to 0.05. Predict which converges faster from the
+#    biased flow, and which ends closer to the truth. *Hint:* a small $\tau$ is nearly a
+#    nearest-neighbour correspondence; a large one averages over many points.
+# 3. Give OA-ICP the masks of *one segment* (every point in slot 0). Predict the refined flow's
+#    EPE3D. *Hint:* it becomes classical ICP of the whole object: one rigid motion.

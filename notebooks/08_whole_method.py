@@ -12,285 +12,399 @@
 # ---
 
 # %% [markdown]
-# # 8 · The whole method: Algorithm 1 end to end
+# # 8 · The whole method: Algorithm 1, round by round
 #
 # Paper Section 3.3, Algorithm 1 ("Iterative optimization of object segmentation and scene flow
 # estimation"):
 #
-# * **Stage 0** — estimate the scene flow $\boldsymbol{M}^t$ of every training pair with a
-#   self-supervised estimator (notebook 7).
+# * **Stage 0** — estimate the scene flow $\boldsymbol{M}^t$ of every training pair without labels
+#   (notebook 3).
 # * For $R$ rounds:
-#   * **Stage 1** — train the segmentation network (notebook 4) from scratch with
-#     $$\ell_{seg} = \ell_{dynamic} + \ell_{smooth} + \ell_{invariant}$$
-#     (notebook 3; official weights 10, 0.1, 0.1; "we exclude the invariance loss from object
-#     segmentation optimization stage in the early rounds ... and then add $l_{invariant}$ back
-#     in the final round"), and predict masks $\boldsymbol{O}^t, \boldsymbol{O}^{t+1}$;
-#   * **Stage 2** — improve every pair's flow with object-aware ICP (notebook 5):
+#   * **Stage 1** — train the segmentation network (notebook 6) from scratch with
+#     $\ell_{seg} = \ell_{dynamic} + \ell_{smooth} + \ell_{invariant}$ (notebook 5): "We exclude
+#     the invariance loss $l_{invariant}$ from object segmentation optimization stage in the early
+#     rounds ... and then add $l_{invariant}$ back in the final round"; then predict the masks
+#     $\boldsymbol{O}^t, \boldsymbol{O}^{t+1}$ of every pair;
+#   * **Stage 2** — improve every pair's flow with object-aware ICP (notebook 7):
 #     $\boldsymbol{M}^t \leftarrow \boldsymbol{\hat M}^t$.
 #
-# Then the test frames are segmented from single point clouds (no flow at test time) and
-# scored with the metrics of notebook 6, next to the classical baselines of the paper's
-# Table 1 (WardLinkage and DBSCAN on geometry; TrajAffn and SSC on the same flow). Everything
-# here runs `ogc_ref.iterative.run_ogc` and `ogc_ref.baselines` at a notebook-sized budget on
-# `tiny_data/sapien_tiny`; `ogc-ref demo` runs the same pipeline at a larger one.
+# Then single test frames are segmented — no flow at test time — and scored (notebook 1) next to
+# the classical baselines of the paper's Table 1. This notebook writes the loop out, runs it for
+# three seeds with the CPU recipe `config.preset("tiny")`, and looks at what each round does.
 
 # %%
 import dataclasses
 import tempfile
-import time
 from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
-from autograd import grad
-from IPython.display import Image, display
-from scipy.optimize import linear_sum_assignment
-from threadpoolctl import threadpool_limits
 
-from ogc_ref import baselines, config, flow, inference, iterative, losses, paths, viz
-from ogc_ref.data import augment_transform, open_dataset
+from ogc_ref import baselines, config, flow, icp, inference, iterative, metrics, paths, train, viz
+from ogc_ref.data import open_dataset
 from ogc_ref.golden import check as gcheck
 from ogc_ref.golden import format as gformat
-from ogc_ref.viz import notebook_setup
 
 # %% tags=["parameters"]
-FAST, HAVE_TORCH = notebook_setup(torch_threads=1)  # OGC_REF_FAST, OGC_REF_NO_TORCH
-MAX_OBJECTS = 3 if FAST else 10  # objects per split (train / val / test)
-EPOCHS = 4 if FAST else 10  # epochs per round
-INVARIANCE_EPOCHS = 0  # last epochs of the last round trained on two augmented views + l_invariant
-# the preset's lr 1e-3 and smoothness after 200 samples; the fast setting (36 samples per round)
-# needs a larger step and an earlier smoothness start to get anywhere
-LR, SMOOTH_START = (3e-3, 24) if FAST else (1e-3, 200)
-ROUNDS = 2  # R
-# Stage 0: the fast setting uses the ground truth + noise as a stand-in for the estimator
-# (estimating 6 flow rows per object takes ~1-4 s each); the full setting runs ogc_ref.flow.
-STAGE0 = "gt+noise:0.01" if FAST else "estimate"
-threadpool_limits(1)  # one BLAS thread: faster for these thin matmuls on 2 cores (docs/train.md)
-if HAVE_TORCH:
-    import torch
-T0 = time.perf_counter()
+FAST, HAVE_TORCH = viz.notebook_setup()  # FAST: a shorter run of the same notebook (see below)
+SEEDS = [0, 1, 2]
+N_TRAIN, N_VAL, N_TEST = (3, 2, 3) if FAST else (20, 10, 24)  # objects per split
+EPOCHS = 6 if FAST else None  # epochs per round; None: the recipe's own
+STAGE0 = "gt+noise:0.01" if FAST else "estimated"  # the flow of round 1
 
 # %% [markdown]
-# ## Stage 0: the initial scene flow
+# The outputs shown are those of the full run: 20 training objects, all 10 validation and 24 test
+# objects, the recipe's epochs, the estimated flow. (The notebook's short run — 3 objects, a few
+# epochs, the true flow plus noise in place of the estimator — only checks that the code runs;
+# its numbers say nothing about the method.)
+#
+# ## The recipe
+#
+# `config.preset("tiny")` is the CPU recipe of `ogc_ref`: the paper's method and losses with a
+# smaller network and budget (notebook 6), and settings chosen for that budget. Its values
+# (printed below, not repeated in the text, since the recipe is tuned from time to time):
 
 # %%
 ds = open_dataset("sapien_tiny")
-work = Path(tempfile.mkdtemp(prefix="ogc_nb8_"))
-flow_root = work / "flow_preds"  # never written into the bundled data
-if STAGE0 == "estimate":
-    for split in ("train", "val", "test"):
-        r = flow.estimate_dataset(ds, split, "estimated", flow_root=flow_root, progress=False,
-                                  max_objects=MAX_OBJECTS, preset="fast")
-        print(f"{split:5s}: {r['n_pairs']} flows, EPE3D {r['estimated']['EPE3D']:.4f} "
-              f"(zero flow {r['zero']['EPE3D']:.4f}), {r['seconds_per_pair']:.1f} s each")
-    spec = "estimated"
-else:
-    spec = STAGE0
-print("training flow:", spec)
+cfg = config.preset("tiny")
+rec = cfg.train
+print(f"network {rec.segnet!r} on {rec.n_points} points, K = {rec.n_slot}; {rec.epochs} epochs per round, "
+      f"batches of {rec.batch_size}, lr {rec.lr}")
+print(f"loss weights (dynamic, smooth, invariance) {rec.weights}; smoothness from sample {rec.start_steps[1]}, "
+      f"radii {rec.knn_radius} / {rec.ball_q_radius}; invariance in the last round from epoch "
+      f"{rec.aug_transform_epoch + 1}")
+print(f"R = {cfg.rounds} rounds; OA-ICP after round r: {cfg.icp_iters[:cfg.rounds - 1]} iterations, "
+      f"temperature {cfg.icp_temperature}, accept {cfg.icp_accept!r}; flow estimator preset {cfg.flow_preset!r}")
 
 # %% [markdown]
-# ## Stages 1 and 2, for R rounds
-#
-# The `tiny` preset's network and data (the `lite` network on 128-point subsamples, batches of
-# 4, the schedule shape) with the official loss weights and smoothness radii and lr 1e-3,
-# `EPOCHS` epochs per round, object-aware ICP with 20 iterations after round 1. The invariance
-# loss is implemented (and verified below), but switched off here (`INVARIANCE_EPOCHS = 0`): in
-# rounds this short, adding it for the last 2 of 6 epochs lowered test F1 from 45.6 to 38.6
-# (measured, `ogc_ref.config`); the paper, too, trains without it first (Appendix A.4).
-# `ogc-ref demo` trains longer and differs in three measured ways (`ogc_ref.config._tiny`,
-# docs/train.md): smoothness radii twice the official ones (they are meant for 512 points; at
-# 128 the same neighbours are twice as far) with weight 0.03, the invariance loss in the last
-# round from epoch 11, and 2 seeds probed per round. Note also that an all-in-one-slot mask has
-# zero smoothness *and* zero invariance loss: only the dynamic loss argues against it.
+# The recipe's sample counts (when the smoothness starts, when the learning rate decays) are
+# written for the whole training split of `sapien_tiny`. This notebook trains on fewer objects,
+# so those counts — and the epoch at which the invariance loss joins, if the number of epochs
+# changes — are scaled to keep the run's shape. The recipe also probes two seeds and keeps the
+# one with the lower validation loss (`ogc_ref.probe`, not in the paper); here every seed is
+# shown instead, and the same label-free choice is made at the end.
 
 # %%
-cfg = config.preset("tiny")
-cfg.rounds = ROUNDS
-# one seed per round: the preset's restarts (2 seeds probed, the lowest validation loss kept; not
-# part of the paper) would nearly double the cost of these short rounds
-cfg.train = dataclasses.replace(cfg.train, epochs=EPOCHS, aug_transform_epoch=EPOCHS - INVARIANCE_EPOCHS,
-                                start_steps=[0, SMOOTH_START, 0], lr=LR, restarts=1,
-                                weights=[10.0, 0.1, 0.1], knn_radius=0.1, ball_q_radius=0.2)
-test_frames = list(ds.frames("test", max_objects=MAX_OBJECTS))
-rounds = iterative.run_ogc(ds, cfg, work / "runs", flow=spec, flow_root=flow_root, max_objects=MAX_OBJECTS,
-                       test_frames=test_frames, show_progress=False, log=print,
-                       icp_splits=("train", "val"))  # the flows later rounds train and validate on
-t_train = time.perf_counter() - T0
-final = rounds[-1]["result"]
+def at_budget(tc, n_pairs, epochs=None):
+    """The recipe's TrainConfig for n_pairs training pairs and `epochs` epochs, one seed at a time."""
+    epochs = epochs or tc.epochs
+    f = n_pairs * epochs / (len(ds.pairs("train", view_sel=tc.view_sels)) * tc.epochs)
+    return dataclasses.replace(tc, epochs=epochs, restarts=1, start_steps=[round(s * f) for s in tc.start_steps],
+                               decay_step=max(1, round(tc.decay_step * f)),
+                               aug_transform_epoch=round(tc.aug_transform_epoch * epochs / tc.epochs))
 
-fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
-for r in rounds:
-    axes[0].plot([h["train_loss"] for h in r["history"]], "o-", label=f"round {r['round']}")
-axes[0].set_xlabel("epoch")
-axes[0].set_title("training loss (l_seg)")
-axes[0].legend()
-labels, epe = [], []
-for r in rounds:
-    labels.append(f"R{r['round']} train flow")
-    epe.append(r["flow"]["EPE3D"])
-axes[1].bar(labels, epe, color=["C0", "C2", "C2"][: len(epe)])
-axes[1].set_ylabel("EPE3D")
-axes[1].set_title("flow each round trains on (after OA-ICP)")
+
+# %% [markdown]
+# ## Stage 0: the initial flow
+
+# %%
+work = Path(tempfile.mkdtemp(prefix="ogc_nb8_"))  # estimated flows go here, never into the bundled data
+if STAGE0 == "estimated":
+    for split, n in (("train", N_TRAIN), ("val", N_VAL), ("test", N_TEST)):
+        q = flow.estimate_dataset(ds, split, STAGE0, flow_root=work, progress=False, max_objects=n,
+                                  preset=cfg.flow_preset)
+        print(f"{split:5s}: {q['n_pairs']} flows, EPE3D {q['estimated']['EPE3D']:.4f} (zero flow "
+              f"{q['zero']['EPE3D']:.4f}), AccR {100 * q['estimated']['AccR']:.1f} %")
+TRAIN0 = iterative.flow_pairs(ds, "train", STAGE0, work, iterative.subset(ds, "train", N_TRAIN), view_sel=rec.view_sels)
+VAL0 = iterative.flow_pairs(ds, "val", STAGE0, work, iterative.subset(ds, "val", N_VAL), view_sel=rec.view_sels)
+test_frames = list(ds.frames("test", max_objects=N_TEST))
+tc = at_budget(rec, len(TRAIN0), EPOCHS)
+print(f"{len(TRAIN0)} training pairs, {len(VAL0)} validation pairs, {len(test_frames)} test frames")
+
+# %% [markdown]
+# ## Stages 1 and 2, written out
+#
+# Stage 2 needs the masks of *every* point of both frames, so the network segments the full
+# frames there; object-aware ICP runs in the network's length unit (`TrainResult.input_scale`,
+# 1 unless the recipe rescales its input) and refines both flows of each pair. Every round trains
+# a fresh network from the same seed (as the official scripts do): rounds differ only by their
+# flow.
+
+# %%
+def oa_icp(res, pairs, n_iter):
+    """Stage 2: both flows of every pair refined by object-aware ICP with the round's masks."""
+    s, out = np.float32(res.input_scale), []
+    for a, b, f in (("pc1", "pc2", "flow1"), ("pc2", "pc1", "flow2")):
+        p1, p2, fl = (np.stack([p[k] for p in pairs]) / s for k in (a, b, f))
+        m1, m2 = (inference.segment(res.params, res.net_cfg, x) for x in (p1, p2))
+        new = icp.object_aware_icp(p1, p2, fl, m1, m2, n_iter=n_iter, temperature=cfg.icp_temperature)
+        if cfg.icp_accept == "closer":  # an option of ogc_ref, not the paper's rule
+            new = icp.keep_closer(p1, p2, fl, new, m1)
+        out.append(np.asarray(new * s, np.float32))
+    return [dict(p, flow1=out[0][k], flow2=out[1][k]) for k, p in enumerate(pairs)]
+
+
+def algorithm_1(seed, train_pairs, val_pairs, tc, test):
+    rounds = []
+    for r in range(1, cfg.rounds + 1):
+        res = train.train_model(train_pairs, val_pairs, dataclasses.replace(tc, seed=seed),  # stage 1
+                                invariance=(r == cfg.rounds), show_progress=False)
+        masks = inference.segment(res.params, res.net_cfg, np.stack([f["pc"] for f in test]),
+                                  n_points=res.n_points, input_scale=res.input_scale)
+        rounds.append({"res": res, "pairs": train_pairs, "flow": iterative.flow_quality(train_pairs),
+                       "test": inference.evaluate_segmentation(masks, np.stack([f["segm"] for f in test])),
+                       "segments": metrics.mask_statistics(masks)["segments"]})
+        if r < cfg.rounds:  # stage 2
+            n_iter = cfg.icp_iters[r - 1]
+            train_pairs, val_pairs = oa_icp(res, train_pairs, n_iter), oa_icp(res, val_pairs, n_iter)
+    return rounds
+
+
+runs = {seed: algorithm_1(seed, TRAIN0, VAL0, tc, test_frames) for seed in SEEDS}
+
+# %% [markdown]
+# ## What each round gives
+#
+# Test scores after each round, per seed; and what the network was selected on, without labels:
+# the validation loss of the kept epoch, its segments per cloud, and its **dynamic gain** — the
+# share of what one rigid motion leaves of the validation flow that the masks' motions explain (0
+# for a network that puts everything in one slot, 1 for masks that explain the flow exactly). The
+# label-free choice among the seeds takes the lowest validation loss of round 1, where every seed
+# learns from the same flow.
+
+# %%
+R = cfg.rounds
+f1 = np.array([[runs[s][r]["test"]["F1"] for r in range(R)] for s in SEEDS])  # (seeds, rounds)
+print(f"{'seed':>4s} {'round':>5s} {'F1':>6s} {'AP':>6s} {'Pre':>6s} {'Rec':>6s} | {'val loss':>8s} "
+      f"{'segments':>8s} {'gain':>5s}")
+for s in SEEDS:
+    for r, rd in enumerate(runs[s]):
+        t, sel = rd["test"], rd["res"].selected
+        print(f"{s:4d} {r + 1:5d} {t['F1']:6.1f} {t['AP']:6.1f} {t['Pre']:6.1f} {t['Rec']:6.1f} | "
+              f"{sel['val_loss']:8.4f} {sel['segments']:8.2f} {sel['dynamic_gain']:5.2f}")
+for r in range(R):
+    print(f"round {r + 1}: test F1 {f1[:, r].mean():.1f} ± {f1[:, r].std():.1f} (mean ± std over {len(SEEDS)} seeds, "
+          f"from {f1[:, r].min():.1f} to {f1[:, r].max():.1f})")
+chosen = min(SEEDS, key=lambda s: runs[s][0]["res"].selected["val_loss"])  # round 1: the same flow for all seeds
+print(f"the label-free choice (lowest round-1 validation loss): seed {chosen}, test F1 "
+      + ", ".join(f"{rd['test']['F1']:.1f}" for rd in runs[chosen]) + " after rounds " + ", ".join(map(str, range(1, R + 1))))
+
+fig, axes = plt.subplots(1, 2, figsize=(11, 3.3))
+for i, s in enumerate(SEEDS):
+    for r, rd in enumerate(runs[s]):
+        h = rd["res"].history
+        style = dict(color=f"C{i}", ls="-" if r == 0 else "--", marker="o" if r == 0 else "s", ms=3)
+        axes[0].plot([x["epoch"] for x in h], [x["val_loss"] for x in h], label=f"seed {s}, round {r + 1}", **style)
+        axes[1].plot([x["epoch"] for x in h], [x["val_dynamic_gain"] for x in h], **style)
+axes[0].set_ylabel("validation loss")
+axes[1].set_ylabel("validation dynamic gain")
+for ax in axes:
+    ax.set_xlabel("epoch")
+axes[0].legend(fontsize=7, ncol=2)
 plt.tight_layout()
 plt.show()
 
 # %% [markdown]
+# **Figure.** Validation loss and dynamic gain by epoch, each seed in its colour, round 1 solid,
+# round 2 dashed. (The loss jumps where the invariance term joins in the last round.)
+#
+# Two things stand out. The seeds differ by several points of test F1 — a single run would
+# rank them by chance, which is why three are shown. And round 2 does not improve on round 1 at
+# this scale, although its networks explain their training flow *better* (a higher dynamic gain).
+# The next section shows why.
+#
+# ## What object-aware ICP did to the flow
+#
+# Round 2 learns from round 1's flow after object-aware ICP. Its error against the true flow,
+# overall and split (for this analysis only) into the points of each frame's base — the largest
+# part — and of the moving parts:
+
+# %%
+def flow_errors(pairs):
+    e = np.concatenate([np.linalg.norm(p["flow1"] - p["gt_flow1"], axis=1) for p in pairs])
+    base = np.concatenate([p["segm1"] == np.bincount(p["segm1"]).argmax() for p in pairs])
+    return e, base
+
+
+stats = {}
+for s in SEEDS:
+    for r, rd in enumerate(runs[s]):
+        e, base = flow_errors(rd["pairs"])
+        stats[s, r] = {**rd["flow"], "base": e[base].mean(), "moving": e[~base].mean()}
+print(f"{'training flow of':24s} {'EPE3D':>7s} {'AccS %':>7s} {'AccR %':>7s} {'base':>7s} {'moving':>7s}")
+for r in range(R):
+    name = "round 1 (stage 0)" if r == 0 else f"round {r + 1} (after OA-ICP)"
+    row = [np.mean([stats[s, r][k] for s in SEEDS]) for k in ("EPE3D", "AccS", "AccR", "base", "moving")]
+    print(f"{name:24s} {row[0]:7.4f} {100 * row[1]:7.1f} {100 * row[2]:7.1f} {row[3]:7.4f} {row[4]:7.4f}")
+
+pair_i = 0
+xy = viz.principal_plane(runs[chosen][0]["pairs"][pair_i]["pc1"])
+maps = [np.linalg.norm(rd["pairs"][pair_i]["flow1"] - rd["pairs"][pair_i]["gt_flow1"], axis=1) for rd in runs[chosen]]
+fig, axes = plt.subplots(1, R + 1, figsize=(4 * R + 4, 3.3), gridspec_kw={"width_ratios": [1] * R + [1.1]})
+for r, (ax, e) in enumerate(zip(axes, maps)):
+    sc = ax.scatter(*xy.T, c=e, cmap="magma_r", vmin=0, vmax=max(m.max() for m in maps), s=6, linewidths=0)
+    ax.set_title(f"training flow of round {r + 1}: EPE {e.mean():.4f}", fontsize=9)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+plt.colorbar(sc, ax=axes[:R], label="end-point error", fraction=0.03)
+for r in range(R):
+    v = [np.mean([stats[s, r][k] for s in SEEDS]) for k in ("base", "moving")]
+    axes[R].bar(np.arange(2) + 0.38 * r - 0.19, v, 0.36, label=f"round {r + 1}", color=f"C{r}")
+axes[R].set_xticks(range(2))
+axes[R].set_xticklabels(["base points", "moving parts"])
+axes[R].set_ylabel("mean end-point error")
+axes[R].legend(fontsize=8)
+plt.show()
+
+# %% [markdown]
+# **Figure.** Left: the error of one training pair's flow before and after object-aware ICP (seed
+# of the label-free choice). Right: the mean error on base points and on moving parts, before and
+# after, over all training pairs and seeds.
+#
+# Object-aware ICP lowers the flow's mean error, and it does so on the **moving parts**; on the
+# **base** it makes the error larger. The estimator had aligned each base to the next frame's
+# surface (point-to-plane); object-aware ICP re-fits every object, the base too, with soft
+# point-to-point correspondences between independently sampled frames, which carry the bias of
+# notebook 7. The base holds most of the points, and AccS counts points within a centimetre, most
+# of them base points: so AccS falls while EPE3D falls. And the refined flow is rigid per object
+# *of round 1's masks* — round 2's higher dynamic gain is round 2 finding round 1's segmentation
+# again in it. A moving part that round 1 merged into the base is moved with the base by
+# object-aware ICP: its own motion is gone from the flow round 2 learns from. At this scale the
+# two effects cancel what round 2 could gain.
+#
 # ## The ranking against the baselines
 #
-# Each baseline's free parameter (number of clusters, or DBSCAN's radius) is chosen by F1 on
-# the validation frames; the motion baselines get the same initial flow as OGC — and they need
-# it at test time, while OGC segments single frames. How they rank depends on that flow: with
-# the estimated flow (the full setting, whose outputs are committed here) its errors hit the
-# motion baselines directly, while OGC only learnt from it, as in the paper's Table 1; with the
-# fast setting's near-perfect flow (ground truth + 0.01 noise) the motion baselines win at
-# this tiny training budget (a few hundred gradient steps on a few objects, against the
-# paper's 40 epochs on 82k pairs). `docs/train.md` has larger measured runs.
+# The paper's Table 1 baselines: WardLinkage and DBSCAN cluster the geometry of a frame; TrajAffn
+# and SSC cluster motion and need the flow at test time too (here the same initial flow OGC
+# started from), while OGC segments single frames. Each baseline's free parameter (number of
+# clusters, or DBSCAN's radius) is chosen by F1 on the validation frames. Last, the answer of
+# notebook 1: every point in one segment. (SSC is slow — a sparse regression per point — and is
+# left out of the short run.)
 
 # %%
-sel = iterative.subset(ds, "val", MAX_OBJECTS)
-val = list(ds.pairs("val", view_sel=ds.test_view_sel, flow=spec, flow_root=flow_root, **sel))
-test = list(ds.pairs("test", view_sel=ds.test_view_sel, flow=spec, flow_root=flow_root,
-                     **iterative.subset(ds, "test", MAX_OBJECTS)))
-NAMES = {"ward_linkage": "WardLinkage", "dbscan": "DBSCAN", "traj_affinity": "TrajAffn", "ssc": "SSC"}
-if FAST:  # SSC's sparse coding costs ~1.5 s per frame: left out of the fast setting
+val_frames = list(ds.pairs("val", view_sel=ds.test_view_sel, flow=STAGE0, flow_root=work, max_objects=N_VAL))
+test_with_flow = list(ds.pairs("test", view_sel=ds.test_view_sel, flow=STAGE0, flow_root=work, max_objects=N_TEST))
+NAMES = {"ward_linkage": "WardLinkage", "dbscan": "DBSCAN", "traj_affinity": "TrajAffn", "ssc": "SSC",
+         "one_segment": "one segment"}
+if FAST:
     NAMES.pop("ssc")
-    print("SSC: left out in the fast setting")
-val = val[:12]  # parameter selection on the first 12 validation frames
-table = {}
-base_labels = {}
+segms = np.stack([p["segm1"] for p in test_with_flow])
+table, chosen_param, labels_of, segments = {}, {}, {}, {"ground truth": np.mean([len(np.unique(g)) for g in segms])}
 for m, name in NAMES.items():
-    best, _ = baselines.select_params(m, val, cfg.baseline_candidates[m])
-    par = {baselines.FREE_PARAM[m]: best}
-    table[name] = {k: 100 * v for k, v in baselines.evaluate(m, test, **par).items()}
-    base_labels[name] = [baselines.run(m, p["pc1"], p["flow1"], **par) for p in test[:2]]
-table["OGC (ours)"] = rounds[-1]["OGC"]
-order = sorted(table, key=lambda k: -table[k]["F1"])
+    par = {}
+    if baselines.FREE_PARAM[m]:
+        par = {baselines.FREE_PARAM[m]: baselines.select_params(m, val_frames, cfg.baseline_candidates[m])[0]}
+    labs = [baselines.run(m, p["pc1"], p["flow1"], **par) for p in test_with_flow]
+    n_slots = max(int(lab.max()) for lab in labs) + 1
+    masks = np.stack([baselines.labels_to_mask(lab, n_slots) for lab in labs])
+    chosen_param[name], labels_of[name] = par, labs
+    table[name] = inference.evaluate_segmentation(masks, segms)
+    segments[name] = np.mean([len(np.unique(lab)) for lab in labs])
+for r in range(R):
+    name = f"OGC, round {r + 1}" + (" (Algorithm 1)" if r == R - 1 else "")
+    table[name] = {k: np.mean([runs[s][r]["test"][k] for s in SEEDS]) for k in runs[SEEDS[0]][r]["test"]}
+    table[name]["± F1"] = np.std([runs[s][r]["test"]["F1"] for s in SEEDS])
+    segments[name] = np.mean([runs[s][r]["segments"] for s in SEEDS])
 cols = ["AP", "PQ", "F1", "Pre", "Rec", "mIoU", "RI"]
-print(f"{'method':12s}" + "".join(f"{c:>7s}" for c in cols))
+order = sorted(table, key=lambda k: -table[k]["F1"])
+print(f"{'method':28s}" + "".join(f"{c:>7s}" for c in cols) + "  segments per frame")
 for k in order:
-    print(f"{k:12s}" + "".join(f"{table[k][c]:7.1f}" for c in cols))
+    extra = f"  ± {table[k]['± F1']:.1f} F1 over seeds" if "± F1" in table[k] else f"  {chosen_param[k] or ''}"
+    print(f"{k:28s}" + "".join(f"{table[k][c]:7.1f}" for c in cols) + f"  {segments[k]:5.2f}" + extra)
+print(f"{'ground truth':28s}" + " " * 7 * len(cols) + f"  {segments['ground truth']:5.2f}")
+
+fig, ax = plt.subplots(figsize=(7.5, 3))
+ax.barh(range(len(order)), [table[k]["F1"] for k in order], xerr=[table[k].get("± F1", 0) for k in order],
+        color=["C3" if k.startswith("OGC") else "0.6" for k in order])
+ax.set_yticks(range(len(order)))
+ax.set_yticklabels(order, fontsize=8)
+ax.invert_yaxis()
+ax.set_xlabel("test F1 (%)")
+plt.tight_layout()
+plt.show()
 
 # %% [markdown]
+# **Figure.** Test F1 of every method, best first (OGC: mean and standard deviation over the
+# seeds).
+#
 # ## Segmentations of test frames
 #
-# Ground truth, OGC (single frame in, no flow) and the best baseline, colours matched to the
-# ground truth (`ogc_ref.viz.plot_segmentations`).
+# Ground truth, OGC after each round (the seed of the label-free choice; a single frame in, no
+# flow) and the best baseline, colours matched to the ground truth.
 
 # %%
-best_base = max((k for k in table if k != "OGC (ours)"), key=lambda k: table[k]["F1"])
-pcs = np.stack([p["pc1"] for p in test[:2]])
-ogc_masks = inference.segment(final.params, final.net_cfg, pcs, n_points=cfg.train.n_points)
-panels, titles = [], []
-for i in range(len(pcs)):
-    gt_i = test[i]["segm1"]
-    panels += [gt_i, viz.match_labels(gt_i, ogc_masks[i].argmax(-1)),
-               viz.match_labels(gt_i, base_labels[best_base][i])]
-    titles += [f"{test[i]['name']}: ground truth", "OGC", best_base]
-png = viz.plot_segmentations([pcs[i // 3] for i in range(len(panels))], panels, titles, work / "seg.png",
-                             match_to=None, dpi=50, ncols=3)
-display(Image(filename=str(png)))
-t_all = time.perf_counter() - T0
-print(f"stage 0 + Algorithm 1: {t_train:.1f} s; with baselines and pictures: {t_all:.1f} s")
+best_base = max((k for k in NAMES.values() if k != "one segment"), key=lambda k: table[k]["F1"])
+rows = []
+for i, p in enumerate(test_with_flow[:3]):
+    cols_i = {"ground truth": p["segm1"]}
+    for r, rd in enumerate(runs[chosen]):
+        res = rd["res"]
+        m = inference.segment(res.params, res.net_cfg, p["pc1"][None], n_points=res.n_points, input_scale=res.input_scale)
+        cols_i[f"OGC round {r + 1}"] = m[0].argmax(-1)
+    cols_i[best_base] = labels_of[best_base][i]  # test_with_flow[i] is test_frames[i]
+    rows.append((f"test {p['name']}, view {p['view_sel'][0]}", p["pc1"], cols_i))
+viz.show_segmentation_grid(rows, dpi=100)
 
 # %% [markdown]
+# **Figure.** Each row a test frame; the panel titles count the segments. OGC finds the bases and
+# some of the moving parts; a moving part whose motion the estimated flow missed stays in the
+# base's segment.
+#
+# ## What the outputs say
+#
+# At this scale — 20 objects, minutes of training, a flow estimator much weaker than FlowStep3D
+# (notebook 3) — OGC learns to segment single frames better than WardLinkage, TrajAffn and SSC,
+# but it does not clear the floor of notebook 1: one segment per frame scores about as well (so
+# does DBSCAN, whose chosen radius joins each frame into one segment), because the bases hold most
+# of the points and the flow separates only a minority of the moving parts. Round 2 does not help
+# here, for the reason shown above. The
+# paper's numbers (Table 1: OGC F1 65.1 on SAPIEN) come from 13,682 training objects, 40 epochs
+# per round and FlowStep3D's flow; notebook 9 shows what the losses do when the flow is good.
+#
+# > **Paper vs code.** Algorithm 1 as the official scripts run it: every round trains a fresh
+# > network from the same seed; OA-ICP refines both flows of every training and validation pair;
+# > the invariance loss only in the last round. Not in the paper: the CPU recipe (smaller network
+# > on a subsample of each frame, its own weights, radii and schedule), the scene-flow estimator
+# > in place of FlowStep3D, and the label-free choice among seeds (`TrainConfig.restarts`).
+#
 # ## Verification
 #
-# What training optimises is `losses.ogc_unsup_loss` on two augmented views of each pair
-# (`data.augment_transform`): $10\,\ell_{dynamic} + 0.1\,\ell_{smooth}$ summed over the four
-# frames and halved (two views), plus $0.1\,\ell_{invariant}$ between the views of frame 1 and
-# of frame 2.
-#
-# **Live PyTorch**: that total written in torch from the equations (as in notebook 3, compact)
-# on the four frames with the trained network's masks; value and gradient wrt the masks
-# against `autograd.grad` of ogc_ref.
-#
-# **Golden**: the official `UnsupervisedOGCLoss` cases (4 frames, before and after the
-# smoothness starts) and `augment_transform` (with its recorded random draws).
+# The loop above is Algorithm 1 as `ogc_ref.iterative.run_ogc` runs it: on two objects and two
+# epochs per round, both give the same test scores after each round. And what stage 1 minimises,
+# `losses.ogc_unsup_loss` on two augmented views, against the recorded official
+# `UnsupervisedOGCLoss` (four frames, before and after the smoothness starts) and
+# `augment_transform` cases through `ogc_ref.golden` (its terms are verified one by one in
+# notebook 5).
 
 # %%
-pair = ds.pairs("train", flow="gt")[0]
-aug_pcs, aug_flows = augment_transform(np.stack([pair["pc1"], pair["pc2"]]),
-                                       np.stack([pair["flow1"], pair["flow2"]]), np.random.default_rng(0))
-aug_pcs, aug_flows = aug_pcs.astype(np.float64), aug_flows.astype(np.float64)
-frames4 = [aug_pcs[i][None] for i in range(4)]
-flows4 = [aug_flows[i][None] for i in range(4)]
-masks4 = np.stack([inference.segment(final.params, final.net_cfg, f.astype(np.float32)) for f in frames4])
-masks4 = 0.9 * masks4.astype(np.float64) + 0.1 / masks4.shape[-1]  # (4, 1, N, K); every slot non-empty
-
-
-def ours_total(ms):
-    return losses.ogc_unsup_loss(frames4, ms, flows4, it=None)[0]
-
-
-ours_val = float(ours_total(masks4))
-ours_grad = grad(ours_total)(masks4)
-
-checks = {}
-if HAVE_TORCH:
-    def t_dyn(p, m, f):
-        out = torch.zeros_like(p)
-        for k in range(m.shape[1]):
-            w = m[:, k].detach()
-            mu1, mu2 = (w[:, None] * p).sum(0) / w.sum(), (w[:, None] * (p + f)).sum(0) / w.sum()
-            U, s, Vh = torch.linalg.svd((p - mu1).T @ (w[:, None] * (p + f - mu2)))
-            d = torch.sign(torch.det(Vh.T @ U.T))
-            R = Vh.T @ torch.diag(torch.stack([torch.ones_like(d), torch.ones_like(d), d])) @ U.T
-            out = out + m[:, k:k + 1] * (p @ R.T + mu2 - R @ mu1).detach()
-        return torch.linalg.norm(out - (p + f), dim=-1).mean()
-
-    def t_smooth(p, m):
-        d = torch.cdist(p, p)
-        dk, knn = torch.topk(d, 8, largest=False)
-        knn = torch.where(dk > 0.1, knn[:, :1], knn)
-        ball = []
-        for i in range(len(p)):
-            hits = torch.nonzero(d[i] ** 2 < 0.2**2)[:, 0][:16]
-            ball.append(torch.cat([hits, hits[:1].repeat(16 - len(hits))]))
-        ball = torch.stack(ball)
-        return 3 * (m[:, None] - m[knn]).abs().sum(-1).mean() + (m[:, None] - m[ball]).abs().sum(-1).mean()
-
-    def t_match(a, b):
-        K = a.shape[1]
-        ha = torch.nn.functional.one_hot(a.argmax(-1), K).double()
-        hb = torch.nn.functional.one_hot(b.argmax(-1), K).double()
-        inter = ha.T @ hb
-        iou = inter / (ha.sum(0)[:, None] + hb.sum(0)[None] - inter).clamp(min=1e-10)
-        r, c = linear_sum_assignment(iou.float().numpy(), maximize=True)
-        P = torch.zeros_like(iou)
-        P[r, c] = 1
-        return (b @ P.T).detach()
-
-    def t_inv(a, b):
-        d_ab = torch.linalg.norm(a - t_match(a, b), dim=-1).mean()
-        return d_ab + torch.linalg.norm(b - t_match(b, a), dim=-1).mean()
-
-    tp = [torch.tensor(f[0]) for f in frames4]
-    tf = [torch.tensor(f[0]) for f in flows4]
-    tm = [torch.tensor(m[0], requires_grad=True) for m in masks4]
-    total = 0.5 * sum(10 * t_dyn(p, m, f) + 0.1 * t_smooth(p, m) for p, m, f in zip(tp, tm, tf))
-    total = total + 0.1 * (t_inv(tm[0], tm[2]) + t_inv(tm[1], tm[3]))
-    total.backward()
-    checks["total loss"] = abs(total.item() - ours_val)
-    checks["d/dmasks"] = max(np.abs(t.grad.numpy() - g[0]).max() for t, g in zip(tm, ours_grad))
-    for k, v in checks.items():
-        print(f"live torch, max abs difference of {k:10s}: {v:.1e}")
-
-# %%
+small = {s: iterative.flow_pairs(ds, s, STAGE0, work, iterative.subset(ds, s, 2), view_sel=rec.view_sels)
+         for s in ("train", "val")}
+small_tc = dataclasses.replace(at_budget(rec, len(small["train"]), 2), aug_transform_epoch=1)
+mine = [rd["test"] for rd in algorithm_1(0, small["train"], small["val"], small_tc, test_frames[:8])]
+lib = iterative.run_ogc(ds, dataclasses.replace(cfg, train=small_tc), work / "runs", flow=STAGE0, flow_root=work,
+                        max_objects=2, test_frames=test_frames[:8], show_progress=False, icp_splits=("train", "val"))
+same = max(abs(a[k] - b["OGC"][k]) for a, b in zip(mine, lib) for k in a)
 GOLDEN = paths.tiny_data() / "golden" / "official"
-manifest = gformat.load_manifest(GOLDEN)
-rows = []
-for case in manifest["cases"]:
-    if case["op"] in {"ogc_unsup_loss", "augment_transform"}:
-        rows += gcheck.check_case(case, gformat.load_case(GOLDEN, case))
-for r in rows:
-    note = f" ({r.note})" if r.note else ""
-    print(f"{r.case:30s} {r.key:32s} max abs err {r.max_abs:9.2e} (atol {r.atol:.0e})  "
-          f"{'PASS' if r.ok else 'FAIL'}{note}")
+rows_g = [r for c in gformat.load_manifest(GOLDEN)["cases"] if c["op"] in {"ogc_unsup_loss", "augment_transform"}
+          for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))]
+print(f"the loop vs iterative.run_ogc: max |difference| of the test scores {same:.1e}; "
+      f"official cases: {sum(r.ok for r in rows_g)} of {len(rows_g)} outputs agree")
+
 # %%
-assert all(r.ok for r in rows), [r for r in rows if not r.ok]
-assert len(rows) >= 10
-assert all(np.isfinite(v) for v in table["OGC (ours)"].values())
-assert table["OGC (ours)"]["F1"] > table["WardLinkage"]["F1"]  # learnt parts beat geometric clustering
-if HAVE_TORCH:
-    assert all(v < 1e-9 for v in checks.values()), checks
+assert same < 1e-9 and len(rows_g) >= 10 and all(r.ok for r in rows_g), [r for r in rows_g if not r.ok]
+assert all(np.isfinite(v) for k in table for v in table[k].values())
+assert all(stats[s, 1]["EPE3D"] != stats[s, 0]["EPE3D"] for s in SEEDS)  # stage 2 changed the flow
+if not FAST:  # the claims of the text, on the full run
+    ogc = table[f"OGC, round {R} (Algorithm 1)"]
+    assert f1[:, 0].max() - f1[:, 0].min() > 3  # seeds differ by several points
+    assert f1[:, 1].mean() <= f1[:, 0].mean()  # round 2 does not improve on round 1 ...
+    assert all(runs[s][1]["res"].selected["dynamic_gain"] > runs[s][0]["res"].selected["dynamic_gain"] for s in SEEDS)
+    for s in SEEDS:  # ... although OA-ICP lowers the EPE3D, on the moving parts, not on the base; AccS falls
+        assert stats[s, 1]["EPE3D"] < stats[s, 0]["EPE3D"] and stats[s, 1]["AccS"] < stats[s, 0]["AccS"]
+        assert stats[s, 1]["moving"] < stats[s, 0]["moving"] and stats[s, 1]["base"] > stats[s, 0]["base"]
+    assert all(ogc["F1"] > table[k]["F1"] for k in ("WardLinkage", "TrajAffn", "SSC"))  # above the clusterings
+    assert table["one segment"]["F1"] >= ogc["F1"] - ogc["± F1"]  # ... not clearly above one segment
+    assert abs(table["DBSCAN"]["F1"] - table["one segment"]["F1"]) < 1 and segments["DBSCAN"] < 1.2
 print("all checks passed")
+
+# %% [markdown]
+# ## Exercises
+#
+# 1. Set `cfg.icp_accept = "closer"` (each object keeps its refined flow only where it lands
+#    closer to frame 2's surface, `icp.keep_closer`) and rerun. Predict what happens to the
+#    base's error and to AccS after stage 2. *Hint:* the base was aligned to the surface already.
+# 2. Replace stage 0 by the true flow (`STAGE0 = "gt"`). Predict the ranking: which baselines
+#    gain most? *Hint:* TrajAffn and SSC read the flow at test time; OGC only learns from it.
+# 3. Run a third round (`cfg.rounds = 3`). Predict round 3's test F1 from what stage 2 did to the
+#    flow. *Hint:* what can a round learn that the previous round's masks did not contain?

@@ -198,8 +198,9 @@ print(f"DBSCAN radius {eps}: {100 * np.mean(apart):.0f} % of the object pairs li
 #   apart than DBSCAN's radius (printed above) — a room without its floor is made of islands. The
 #   paper's OGC overtakes them after training on 3,750 rooms; a few rooms and minutes of training
 #   do not get there.
-# * **One segment scores almost nothing** on rooms, unlike on the objects of notebook 1: no object
-#   holds half of a room's points, so a single segment matches no object with IoU above 0.5.
+# * **One segment scores almost nothing** on rooms, unlike on the objects of notebook 1: the
+#   largest object holds about a third of a room's points on average (printed above), so a single
+#   segment rarely matches an object with IoU above 0.5.
 #
 # > **Paper vs code.** OGC-DR's rooms hold ShapeNet furniture and 2048 points per frame, and
 # > OGC trains on 3,750 training rooms with FlowStep3D's flow for 40 epochs per round. Here:

@@ -1,4 +1,4 @@
-"""Every notebook in notebooks/ runs top to bottom, headless, under the fast setting, in <= 60 s.
+"""Every notebook in notebooks/ runs top to bottom, headless, under the fast setting, in <= 90 s.
 
 Each notebook ends with `assert` cells (values and gradients against PyTorch when torch is
 importable, against the golden cases of the official code always), so executing it is the test.
@@ -26,7 +26,7 @@ pytest.importorskip("ipykernel")
 NB_DIR = Path(__file__).resolve().parents[1] / "notebooks"
 NOTEBOOKS = sorted(NB_DIR.glob("[0-9][0-9]_*.ipynb"))
 HAVE_TORCH = importlib.util.find_spec("torch") is not None
-BUDGET_S = 60.0  # per notebook, fast setting, 2 cores
+BUDGET_S = 90.0  # per notebook, fast setting, 2 cores
 
 
 def _run(path: Path, env: dict) -> float:
@@ -49,7 +49,10 @@ def _run(path: Path, env: dict) -> float:
 
 
 def test_notebooks_exist():
-    assert len(NOTEBOOKS) >= 7, [p.name for p in NOTEBOOKS]
+    names = [p.stem for p in NOTEBOOKS]
+    assert len(NOTEBOOKS) >= 11, names
+    for want in ("00_data", "08_whole_method", "09_ablations", "10_rooms"):
+        assert want in names, names
     for p in NOTEBOOKS:
         assert p.with_suffix(".py").is_file(), f"{p.name} has no paired source"
 

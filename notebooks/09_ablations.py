@@ -130,7 +130,8 @@ for i in np.linspace(0, len(test) - 1, 3).astype(int):
 viz.show_segmentation_grid(rows, dpi=100)
 
 # %% [markdown]
-# **Figure.** Each row a test frame; the titles count the segments.
+# **Figure.** Each row a test frame; the titles count the segments. Without $\ell_{dynamic}$ every
+# frame is one colour; without $\ell_{smooth}$ small stray pieces appear inside the parts.
 #
 # ## Why: what each run minimised
 #

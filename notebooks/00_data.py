@@ -34,6 +34,7 @@
 # | 7 | object-aware ICP | the masks correct the flow |
 # | 8 | the whole method | Algorithm 1: train, refine the flow, train again |
 # | 9 | ablations | what each loss prevents (the paper's Table 4) |
+# | 10 | rooms | whole objects instead of parts: OGC on OGC-DR-like rooms |
 
 # %%
 import json

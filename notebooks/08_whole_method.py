@@ -40,29 +40,29 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ogc_ref import baselines, config, flow, icp, inference, iterative, metrics, paths, train, viz
+from ogc_ref import baselines, config, flow, icp, inference, iterative, kabsch, metrics, paths, train, viz
 from ogc_ref.data import open_dataset
 from ogc_ref.golden import check as gcheck
 from ogc_ref.golden import format as gformat
 
 # %% tags=["parameters"]
 FAST, HAVE_TORCH = viz.notebook_setup()  # FAST: a shorter run of the same notebook (see below)
-SEEDS = [0, 1, 2]
-N_TRAIN, N_VAL, N_TEST = (3, 2, 3) if FAST else (20, 10, 24)  # objects per split
-EPOCHS = 6 if FAST else None  # epochs per round; None: the recipe's own
+SEEDS = [0, 1] if FAST else [0, 1, 2]
+N_TRAIN, N_VAL, N_TEST = (1, 1, 2) if FAST else (8, 3, 8)  # objects per split (each: 4 views)
+EPOCHS = 2 if FAST else None  # epochs per round; None: the recipe's own
 STAGE0 = "gt+noise:0.01" if FAST else "estimated"  # the flow of round 1
 
 # %% [markdown]
-# The outputs shown are those of the full run: 20 training objects, all 10 validation and 24 test
-# objects, the recipe's epochs, the estimated flow. (The notebook's short run — 3 objects, a few
+# The outputs shown are those of the full run: the objects of the parameters cell, three seeds,
+# the recipe's epochs, the estimated flow. (The notebook's short run — one object, two seeds, two
 # epochs, the true flow plus noise in place of the estimator — only checks that the code runs;
 # its numbers say nothing about the method.)
 #
 # ## The recipe
 #
 # `config.preset("tiny")` is the CPU recipe of `ogc_ref`: the paper's method and losses with a
-# smaller network and budget (notebook 6), and settings chosen for that budget. Its values
-# (printed below, not repeated in the text, since the recipe is tuned from time to time):
+# smaller network and budget (notebook 6), and settings chosen for that budget. Its values are
+# printed below (the text does not repeat them):
 
 # %%
 ds = open_dataset("sapien_tiny")
@@ -99,12 +99,12 @@ def at_budget(tc, n_pairs, epochs=None):
 
 # %%
 work = Path(tempfile.mkdtemp(prefix="ogc_nb8_"))  # estimated flows go here, never into the bundled data
-if STAGE0 == "estimated":
-    for split, n in (("train", N_TRAIN), ("val", N_VAL), ("test", N_TEST)):
+if STAGE0 == "estimated":  # both directions of every training pair of the training and validation objects
+    for split, n in (("train", N_TRAIN), ("val", N_VAL)):
         q = flow.estimate_dataset(ds, split, STAGE0, flow_root=work, progress=False, max_objects=n,
                                   preset=cfg.flow_preset)
         print(f"{split:5s}: {q['n_pairs']} flows, EPE3D {q['estimated']['EPE3D']:.4f} (zero flow "
-              f"{q['zero']['EPE3D']:.4f}), AccR {100 * q['estimated']['AccR']:.1f} %")
+              f"{q['zero']['EPE3D']:.4f}), AccS {100 * q['estimated']['AccS']:.1f} %")
 TRAIN0 = iterative.flow_pairs(ds, "train", STAGE0, work, iterative.subset(ds, "train", N_TRAIN), view_sel=rec.view_sels)
 VAL0 = iterative.flow_pairs(ds, "val", STAGE0, work, iterative.subset(ds, "val", N_VAL), view_sel=rec.view_sels)
 test_frames = list(ds.frames("test", max_objects=N_TEST))
@@ -121,14 +121,14 @@ print(f"{len(TRAIN0)} training pairs, {len(VAL0)} validation pairs, {len(test_fr
 # flow.
 
 # %%
-def oa_icp(res, pairs, n_iter):
+def oa_icp(res, pairs, n_iter, accept=cfg.icp_accept):
     """Stage 2: both flows of every pair refined by object-aware ICP with the round's masks."""
     s, out = np.float32(res.input_scale), []
     for a, b, f in (("pc1", "pc2", "flow1"), ("pc2", "pc1", "flow2")):
         p1, p2, fl = (np.stack([p[k] for p in pairs]) / s for k in (a, b, f))
         m1, m2 = (inference.segment(res.params, res.net_cfg, x) for x in (p1, p2))
         new = icp.object_aware_icp(p1, p2, fl, m1, m2, n_iter=n_iter, temperature=cfg.icp_temperature)
-        if cfg.icp_accept == "closer":  # an option of ogc_ref, not the paper's rule
+        if accept == "closer":  # an option of ogc_ref, not the paper's rule
             new = icp.keep_closer(p1, p2, fl, new, m1)
         out.append(np.asarray(new * s, np.float32))
     return [dict(p, flow1=out[0][k], flow2=out[1][k]) for k, p in enumerate(pairs)]
@@ -190,78 +190,142 @@ axes[0].set_ylabel("validation loss")
 axes[1].set_ylabel("validation dynamic gain")
 for ax in axes:
     ax.set_xlabel("epoch")
+    ax.axvline(tc.aug_transform_epoch + 0.5, color="0.8", lw=1)
 axes[0].legend(fontsize=7, ncol=2)
 plt.tight_layout()
 plt.show()
 
 # %% [markdown]
 # **Figure.** Validation loss and dynamic gain by epoch, each seed in its colour, round 1 solid,
-# round 2 dashed. (The loss jumps where the invariance term joins in the last round.)
+# round 2 dashed; after the grey line the invariance loss is part of round 2's loss.
 #
-# Two things stand out. The seeds differ by several points of test F1 — a single run would
-# rank them by chance, which is why three are shown. And round 2 does not improve on round 1 at
-# this scale, although its networks explain their training flow *better* (a higher dynamic gain).
-# The next section shows why.
+# What the table and the figure show:
+#
+# * **The seeds differ by several points of test F1** in round 1, with the same data, flow and
+#   recipe: one run would rank methods by chance, which is why three are shown.
+# * **Round 2 does not improve on round 1 on average** (the mean F1 of the two rounds within a
+#   point), although most of its networks explain their training flow far *better*: their
+#   dynamic gain is several times round 1's.
+# * **A collapse can look like a gain.** In the round 2 of one seed the dynamic gain drops to 0
+#   when the invariance loss joins (notebook 9: one segment has no smoothness and no invariance
+#   loss), and the selection, which starts afresh when the loss changes, keeps an epoch of that
+#   collapsed network: almost one segment per frame. Its precision is the highest of the OGC
+#   runs, and its F1 rises towards that of one segment, the floor of notebook 1 (below) — a
+#   higher F1 without a better segmentation; the label-free columns (segments, gain) show it
+#   without looking at a label.
+# * **The label-free choice** among the seeds, the lowest round-1 validation loss, picks the seed
+#   with the fewest segments: a coarser segmentation has a lower smoothness loss, so a lower
+#   validation loss does not mean better masks.
+#
+# Why does round 2 not gain? It learns from round 1's flow after object-aware ICP.
 #
 # ## What object-aware ICP did to the flow
 #
-# Round 2 learns from round 1's flow after object-aware ICP. Its error against the true flow,
-# overall and split (for this analysis only) into the points of each frame's base — the largest
-# part — and of the moving parts:
+# The training flow's error against the true flow before and after stage 2, for each seed (the
+# masks are each seed's round-1 network's): overall, and split — for this analysis only — into
+# the points of each frame's base (its largest part) and of its moving parts. For reference, the
+# error the moving parts would have if they simply moved with the base (the base's true motion),
+# and the flow of `ExperimentConfig.icp_accept`'s other rule on the same masks: "closer" keeps an
+# object's refined flow only where it lands closer to the next frame's surface than before
+# (`icp.keep_closer`, label-free; not in the paper).
 
 # %%
 def flow_errors(pairs):
-    e = np.concatenate([np.linalg.norm(p["flow1"] - p["gt_flow1"], axis=1) for p in pairs])
-    base = np.concatenate([p["segm1"] == np.bincount(p["segm1"]).argmax() for p in pairs])
-    return e, base
+    """End-point errors (N,) of the pairs' flow1, the base mask, and the error the moving parts would
+    have if they moved rigidly with the base (its true motion, weighted Kabsch of notebook 4)."""
+    e, base, folded = [], [], []
+    for p in pairs:
+        b = p["segm1"] == np.bincount(p["segm1"]).argmax()
+        Rb, tb = kabsch.weighted_kabsch(p["pc1"][None], (p["pc1"] + p["gt_flow1"])[None], b[None].astype(np.float32))
+        with_base = np.asarray(kabsch.apply_transform(Rb, tb, p["pc1"][None]))[0] - p["pc1"]
+        e.append(np.linalg.norm(p["flow1"] - p["gt_flow1"], axis=1))
+        folded.append(np.linalg.norm(with_base - p["gt_flow1"], axis=1))
+        base.append(b)
+    e, base, folded = map(np.concatenate, (e, base, folded))
+    return e, base, folded[~base].mean()
 
 
-stats = {}
+def flow_row(pairs):
+    e, base, folded = flow_errors(pairs)
+    return {**iterative.flow_quality(pairs), "base": e[base].mean(), "moving": e[~base].mean(), "folded": folded}
+
+
+n_iter = cfg.icp_iters[0]
+stats = {(s, r): flow_row(rd["pairs"]) for s in SEEDS for r, rd in enumerate(runs[s])}
+other = "closer" if cfg.icp_accept == "all" else "all"  # the other acceptance rule, on the same round-1 masks
 for s in SEEDS:
-    for r, rd in enumerate(runs[s]):
-        e, base = flow_errors(rd["pairs"])
-        stats[s, r] = {**rd["flow"], "base": e[base].mean(), "moving": e[~base].mean()}
-print(f"{'training flow of':24s} {'EPE3D':>7s} {'AccS %':>7s} {'AccR %':>7s} {'base':>7s} {'moving':>7s}")
-for r in range(R):
-    name = "round 1 (stage 0)" if r == 0 else f"round {r + 1} (after OA-ICP)"
-    row = [np.mean([stats[s, r][k] for s in SEEDS]) for k in ("EPE3D", "AccS", "AccR", "base", "moving")]
-    print(f"{name:24s} {row[0]:7.4f} {100 * row[1]:7.1f} {100 * row[2]:7.1f} {row[3]:7.4f} {row[4]:7.4f}")
+    stats[s, other] = flow_row(oa_icp(runs[s][0]["res"], TRAIN0, n_iter, accept=other))
+print(f"moving parts moved rigidly with their base would have a mean error of {stats[SEEDS[0], 0]['folded']:.4f}")
+print(f"{'training flow':38s} {'EPE3D':>7s} {'AccS %':>7s} {'base':>7s} {'moving':>7s} | round 1's masks")
+for s in SEEDS:
+    for key, name in ((0, "stage 0"), (1, f"OA-ICP, accept {cfg.icp_accept!r} (round 2)"), (other, f"OA-ICP, accept {other!r}")):
+        q = stats[s, key]
+        print(f"seed {s}: {name:30s} {q['EPE3D']:7.4f} {100 * q['AccS']:7.1f} {q['base']:7.4f} {q['moving']:7.4f}"
+              + (f" | {runs[s][0]['segments']:.2f} segments per test frame" if key == 0 else ""))
 
 pair_i = 0
-xy = viz.principal_plane(runs[chosen][0]["pairs"][pair_i]["pc1"])
+xy = viz.principal_plane(TRAIN0[pair_i]["pc1"])
 maps = [np.linalg.norm(rd["pairs"][pair_i]["flow1"] - rd["pairs"][pair_i]["gt_flow1"], axis=1) for rd in runs[chosen]]
-fig, axes = plt.subplots(1, R + 1, figsize=(4 * R + 4, 3.3), gridspec_kw={"width_ratios": [1] * R + [1.1]})
+fig = plt.figure(figsize=(12, 3.4))
+grid = fig.add_gridspec(1, R + 3, width_ratios=[1] * R + [0.06, 0.45, 1.2], wspace=0.25)
+axes = [fig.add_subplot(grid[0, r]) for r in range(R)]
 for r, (ax, e) in enumerate(zip(axes, maps)):
     sc = ax.scatter(*xy.T, c=e, cmap="magma_r", vmin=0, vmax=max(m.max() for m in maps), s=6, linewidths=0)
     ax.set_title(f"training flow of round {r + 1}: EPE {e.mean():.4f}", fontsize=9)
     ax.set_aspect("equal")
     ax.set_xticks([])
     ax.set_yticks([])
-plt.colorbar(sc, ax=axes[:R], label="end-point error", fraction=0.03)
+fig.colorbar(sc, cax=fig.add_subplot(grid[0, R]), label="end-point error")
+ax = fig.add_subplot(grid[0, R + 2])
 for r in range(R):
     v = [np.mean([stats[s, r][k] for s in SEEDS]) for k in ("base", "moving")]
-    axes[R].bar(np.arange(2) + 0.38 * r - 0.19, v, 0.36, label=f"round {r + 1}", color=f"C{r}")
-axes[R].set_xticks(range(2))
-axes[R].set_xticklabels(["base points", "moving parts"])
-axes[R].set_ylabel("mean end-point error")
-axes[R].legend(fontsize=8)
+    ax.bar(np.arange(2) + 0.38 * r - 0.19, v, 0.36, label=f"round {r + 1}", color=f"C{r}")
+ax.axhline(stats[SEEDS[0], 0]["folded"], color="0.4", ls=":", lw=1, label="moving parts moved with the base")
+ax.set_xticks(range(2))
+ax.set_xticklabels(["base points", "moving parts"])
+ax.set_ylabel("mean end-point error")
+ax.legend(fontsize=7, loc="upper left")
 plt.show()
 
 # %% [markdown]
 # **Figure.** Left: the error of one training pair's flow before and after object-aware ICP (seed
 # of the label-free choice). Right: the mean error on base points and on moving parts, before and
-# after, over all training pairs and seeds.
+# after, over all training pairs and seeds; dotted: the moving parts moved with their base.
 #
-# Object-aware ICP lowers the flow's mean error, and it does so on the **moving parts**; on the
-# **base** it makes the error larger. The estimator had aligned each base to the next frame's
-# surface (point-to-plane); object-aware ICP re-fits every object, the base too, with soft
-# point-to-point correspondences between independently sampled frames, which carry the bias of
-# notebook 7. The base holds most of the points, and AccS counts points within a centimetre, most
-# of them base points: so AccS falls while EPE3D falls. And the refined flow is rigid per object
-# *of round 1's masks* — round 2's higher dynamic gain is round 2 finding round 1's segmentation
-# again in it. A moving part that round 1 merged into the base is moved with the base by
-# object-aware ICP: its own motion is gone from the flow round 2 learns from. At this scale the
-# two effects cancel what round 2 could gain.
+# Object-aware ICP lowers every seed's EPE3D, and it does so on the **moving parts**; on the
+# **base** it makes the error larger, and AccS falls with it. Both have a reason:
+#
+# * The stage-0 flow of the moving parts is almost as wrong as moving them with the base (the
+#   dotted line): the estimator of notebook 3 missed most of the parts' own motions. Object-aware
+#   ICP re-fits each object of round 1's masks to the next frame and recovers part of them.
+# * The estimator had aligned each base to the next frame's *surface* (point-to-plane);
+#   object-aware ICP re-fits every object, the base too, with soft point-to-point
+#   correspondences between two independently sampled frames, which carry the bias of notebook 7.
+#   The base holds most of the points, and AccS counts the points within a centimetre, most of
+#   them base points: so AccS falls while EPE3D falls.
+#
+# The "closer" rule keeps more of the base's alignment — AccS falls far less — and lowers the
+# EPE3D almost as much. And whatever it improves, the refined flow is rigid per object *of
+# round 1's masks*: round 2 learns round 1's segmentation back from it. Round 2's test
+# segmentation, scored against round 1's instead of the ground truth:
+
+# %%
+def test_labels(res):
+    return inference.segment(res.params, res.net_cfg, np.stack([f["pc"] for f in test_frames]),
+                             n_points=res.n_points, input_scale=res.input_scale)
+
+
+agree = {}
+for s in SEEDS:
+    m1, m2 = (test_labels(rd["res"]) for rd in runs[s])
+    agree[s] = inference.evaluate_segmentation(m2, m1.argmax(-1))["F1"]
+    print(f"seed {s}: round 2 against round 1 F1 {agree[s]:.1f} (against the ground truth: round 1 "
+          f"{runs[s][0]['test']['F1']:.1f}, round 2 {runs[s][1]['test']['F1']:.1f})")
+
+# %% [markdown]
+# Scored against round 1, every seed's round-2 segmentation agrees far better than with the
+# ground truth: round 2 has learnt back much of round 1's segmentation, its mistakes included.
+# The rounds pass on only what round 1's masks contain, and at this scale that is little.
 #
 # ## The ranking against the baselines
 #
@@ -269,12 +333,16 @@ plt.show()
 # and SSC cluster motion and need the flow at test time too (here the same initial flow OGC
 # started from), while OGC segments single frames. Each baseline's free parameter (number of
 # clusters, or DBSCAN's radius) is chosen by F1 on the validation frames. Last, the answer of
-# notebook 1: every point in one segment. (SSC is slow — a sparse regression per point — and is
-# left out of the short run.)
+# notebook 1: every point in one segment.
 
 # %%
 val_frames = list(ds.pairs("val", view_sel=ds.test_view_sel, flow=STAGE0, flow_root=work, max_objects=N_VAL))
-test_with_flow = list(ds.pairs("test", view_sel=ds.test_view_sel, flow=STAGE0, flow_root=work, max_objects=N_TEST))
+if STAGE0 == "estimated":  # the test frames' flow to the next view, estimated as in stage 0
+    test_with_flow = [dict(p, flow1=flow.estimate(p["pc1"], p["pc2"], preset=cfg.flow_preset))
+                      for p in ds.pairs("test", view_sel=ds.test_view_sel, max_objects=N_TEST)]
+else:
+    test_with_flow = list(ds.pairs("test", view_sel=ds.test_view_sel, flow=STAGE0, max_objects=N_TEST))
+assert [p["name"] for p in test_with_flow] == [f["name"] for f in test_frames]  # the same frames, in order
 NAMES = {"ward_linkage": "WardLinkage", "dbscan": "DBSCAN", "traj_affinity": "TrajAffn", "ssc": "SSC",
          "one_segment": "one segment"}
 if FAST:
@@ -321,36 +389,44 @@ plt.show()
 # ## Segmentations of test frames
 #
 # Ground truth, OGC after each round (the seed of the label-free choice; a single frame in, no
-# flow) and the best baseline, colours matched to the ground truth.
+# flow), the round-2 network of the seed whose validation masks explain their flow best (the
+# highest dynamic gain, also label-free), and the best baseline; colours matched to the ground
+# truth.
 
 # %%
 best_base = max((k for k in NAMES.values() if k != "one segment"), key=lambda k: table[k]["F1"])
+best_gain = max(SEEDS, key=lambda s: runs[s][-1]["res"].selected["dynamic_gain"])
 rows = []
-for i, p in enumerate(test_with_flow[:3]):
+for i in np.linspace(0, len(test_with_flow) - 1, 3).astype(int):  # three objects
+    p = test_with_flow[i]
     cols_i = {"ground truth": p["segm1"]}
     for r, rd in enumerate(runs[chosen]):
         res = rd["res"]
         m = inference.segment(res.params, res.net_cfg, p["pc1"][None], n_points=res.n_points, input_scale=res.input_scale)
-        cols_i[f"OGC round {r + 1}"] = m[0].argmax(-1)
+        cols_i[f"OGC round {r + 1}, seed {chosen}"] = m[0].argmax(-1)
+    res = runs[best_gain][-1]["res"]
+    m = inference.segment(res.params, res.net_cfg, p["pc1"][None], n_points=res.n_points, input_scale=res.input_scale)
+    cols_i[f"OGC round {R}, seed {best_gain}"] = m[0].argmax(-1)
     cols_i[best_base] = labels_of[best_base][i]  # test_with_flow[i] is test_frames[i]
     rows.append((f"test {p['name']}, view {p['view_sel'][0]}", p["pc1"], cols_i))
 viz.show_segmentation_grid(rows, dpi=100)
 
 # %% [markdown]
-# **Figure.** Each row a test frame; the panel titles count the segments. OGC finds the bases and
-# some of the moving parts; a moving part whose motion the estimated flow missed stays in the
-# base's segment.
+# **Figure.** Each row a test frame; the panel titles count the segments. The networks of the
+# label-free choice put most frames in one or two segments; the round-2 network with the highest
+# dynamic gain finds more pieces, not always along the parts; a moving part whose motion the flow
+# missed stays in the base's segment.
 #
 # ## What the outputs say
 #
-# At this scale — 20 objects, minutes of training, a flow estimator much weaker than FlowStep3D
-# (notebook 3) — OGC learns to segment single frames better than WardLinkage, TrajAffn and SSC,
-# but it does not clear the floor of notebook 1: one segment per frame scores about as well (so
-# does DBSCAN, whose chosen radius joins each frame into one segment), because the bases hold most
-# of the points and the flow separates only a minority of the moving parts. Round 2 does not help
-# here, for the reason shown above. The
-# paper's numbers (Table 1: OGC F1 65.1 on SAPIEN) come from 13,682 training objects, 40 epochs
-# per round and FlowStep3D's flow; notebook 9 shows what the losses do when the flow is good.
+# At this scale — a few objects, minutes of training, a flow estimator that misses most of the
+# moving parts' motions (above) — OGC segments single frames better than every classical
+# baseline, whether it reads the same flow (TrajAffn, SSC) or only the geometry (WardLinkage,
+# DBSCAN); but it does not clear the floor of notebook 1: one segment per frame scores a higher
+# F1, because the bases hold most of the points and the flow separates only a minority of the
+# moving parts. Round 2 does not help here, for the reasons shown above. The paper's numbers
+# (Table 1: OGC F1 65.1 on SAPIEN) come from 13,682 training objects, 40 epochs per round and
+# FlowStep3D's flow; notebook 9 shows what the losses do when the flow is the true one.
 #
 # > **Paper vs code.** Algorithm 1 as the official scripts run it: every round trains a fresh
 # > network from the same seed; OA-ICP refines both flows of every training and validation pair;
@@ -360,7 +436,7 @@ viz.show_segmentation_grid(rows, dpi=100)
 #
 # ## Verification
 #
-# The loop above is Algorithm 1 as `ogc_ref.iterative.run_ogc` runs it: on two objects and two
+# The loop above is Algorithm 1 as `ogc_ref.iterative.run_ogc` runs it: on one object and two
 # epochs per round, both give the same test scores after each round. And what stage 1 minimises,
 # `losses.ogc_unsup_loss` on two augmented views, against the recorded official
 # `UnsupervisedOGCLoss` (four frames, before and after the smoothness starts) and
@@ -368,12 +444,12 @@ viz.show_segmentation_grid(rows, dpi=100)
 # notebook 5).
 
 # %%
-small = {s: iterative.flow_pairs(ds, s, STAGE0, work, iterative.subset(ds, s, 2), view_sel=rec.view_sels)
+small = {s: iterative.flow_pairs(ds, s, STAGE0, work, iterative.subset(ds, s, 1), view_sel=rec.view_sels)
          for s in ("train", "val")}
 small_tc = dataclasses.replace(at_budget(rec, len(small["train"]), 2), aug_transform_epoch=1)
 mine = [rd["test"] for rd in algorithm_1(0, small["train"], small["val"], small_tc, test_frames[:8])]
 lib = iterative.run_ogc(ds, dataclasses.replace(cfg, train=small_tc), work / "runs", flow=STAGE0, flow_root=work,
-                        max_objects=2, test_frames=test_frames[:8], show_progress=False, icp_splits=("train", "val"))
+                        max_objects=1, test_frames=test_frames[:8], show_progress=False, icp_splits=("train", "val"))
 same = max(abs(a[k] - b["OGC"][k]) for a, b in zip(mine, lib) for k in a)
 GOLDEN = paths.tiny_data() / "golden" / "official"
 rows_g = [r for c in gformat.load_manifest(GOLDEN)["cases"] if c["op"] in {"ogc_unsup_loss", "augment_transform"}
@@ -386,24 +462,40 @@ assert same < 1e-9 and len(rows_g) >= 10 and all(r.ok for r in rows_g), [r for r
 assert all(np.isfinite(v) for k in table for v in table[k].values())
 assert all(stats[s, 1]["EPE3D"] != stats[s, 0]["EPE3D"] for s in SEEDS)  # stage 2 changed the flow
 if not FAST:  # the claims of the text, on the full run
-    ogc = table[f"OGC, round {R} (Algorithm 1)"]
+    gain = {(s, r): runs[s][r]["res"].selected["dynamic_gain"] for s in SEEDS for r in range(R)}
+    collapsed = [s for s in SEEDS if runs[s][-1]["res"].selected["segments"] < 1.2]
+    ogc, ogc1 = table[f"OGC, round {R} (Algorithm 1)"], table["OGC, round 1"]
     assert f1[:, 0].max() - f1[:, 0].min() > 3  # seeds differ by several points
-    assert f1[:, 1].mean() <= f1[:, 0].mean()  # round 2 does not improve on round 1 ...
-    assert all(runs[s][1]["res"].selected["dynamic_gain"] > runs[s][0]["res"].selected["dynamic_gain"] for s in SEEDS)
-    for s in SEEDS:  # ... although OA-ICP lowers the EPE3D, on the moving parts, not on the base; AccS falls
-        assert stats[s, 1]["EPE3D"] < stats[s, 0]["EPE3D"] and stats[s, 1]["AccS"] < stats[s, 0]["AccS"]
-        assert stats[s, 1]["moving"] < stats[s, 0]["moving"] and stats[s, 1]["base"] > stats[s, 0]["base"]
-    assert all(ogc["F1"] > table[k]["F1"] for k in ("WardLinkage", "TrajAffn", "SSC"))  # above the clusterings
-    assert table["one segment"]["F1"] >= ogc["F1"] - ogc["± F1"]  # ... not clearly above one segment
-    assert abs(table["DBSCAN"]["F1"] - table["one segment"]["F1"]) < 1 and segments["DBSCAN"] < 1.2
+    assert abs(f1[:, 1].mean() - f1[:, 0].mean()) < 1  # round 2 does not improve on average
+    assert all(gain[s, 1] > 3 * gain[s, 0] for s in SEEDS if s not in collapsed)  # explains its flow better
+    assert len(collapsed) == 1  # one seed collapses when the invariance loss joins
+    c, inv_ep = collapsed[0], tc.aug_transform_epoch  # epochs 1..inv_ep without the invariance loss
+    h = runs[c][-1]["res"].history
+    assert h[inv_ep - 1]["val_dynamic_gain"] > 0.3 and all(x["val_dynamic_gain"] < 0.1 for x in h[inv_ep:])
+    assert runs[c][-1]["res"].selected["epoch"] > inv_ep and gain[c, 1] < 0.05
+    assert runs[c][1]["test"]["Pre"] == max(runs[s][r]["test"]["Pre"] for s in SEEDS for r in range(R))
+    assert runs[c][0]["test"]["F1"] < runs[c][1]["test"]["F1"] <= table["one segment"]["F1"]
+    assert runs[chosen][0]["res"].selected["segments"] == min(runs[s][0]["res"].selected["segments"] for s in SEEDS)
+    for s in SEEDS:  # OA-ICP: EPE3D falls, on the moving parts; the base's error rises; AccS falls
+        st0, st1, oth = stats[s, 0], stats[s, 1], stats[s, other]
+        assert st1["EPE3D"] < st0["EPE3D"] and st1["AccS"] < st0["AccS"]
+        assert st1["moving"] < st0["moving"] and st1["base"] > st0["base"]
+        assert st0["moving"] > 0.85 * st0["folded"]  # the stage-0 flow nearly moved the parts with the base
+        if other == "closer":  # the closer rule keeps the base's alignment, lowers EPE3D almost as much
+            assert oth["AccS"] > st1["AccS"] + 0.05 and oth["base"] < st1["base"]
+            assert oth["EPE3D"] < st0["EPE3D"] and oth["EPE3D"] - st1["EPE3D"] < 0.002
+    classical = ("WardLinkage", "DBSCAN", "TrajAffn", "SSC")
+    assert all(min(ogc["F1"], ogc1["F1"]) > table[k]["F1"] for k in classical)  # above the classical baselines
+    assert table["one segment"]["F1"] > max(ogc["F1"], ogc1["F1"])  # ... below the floor
+    assert all(agree[s] > runs[s][1]["test"]["F1"] + 15 for s in SEEDS)  # round 2 learns round 1 back
 print("all checks passed")
 
 # %% [markdown]
 # ## Exercises
 #
-# 1. Set `cfg.icp_accept = "closer"` (each object keeps its refined flow only where it lands
-#    closer to frame 2's surface, `icp.keep_closer`) and rerun. Predict what happens to the
-#    base's error and to AccS after stage 2. *Hint:* the base was aligned to the surface already.
+# 1. Train round 2 on the "closer" flow (`cfg.icp_accept = "closer"`) and rerun. Predict round
+#    2's test F1 against the rule of the paper. *Hint:* which of the two effects of object-aware
+#    ICP above does the rule undo, and which one does round 2 learn from?
 # 2. Replace stage 0 by the true flow (`STAGE0 = "gt"`). Predict the ranking: which baselines
 #    gain most? *Hint:* TrajAffn and SSC read the flow at test time; OGC only learns from it.
 # 3. Run a third round (`cfg.rounds = 3`). Predict round 3's test F1 from what stage 2 did to the

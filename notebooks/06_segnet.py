@@ -138,7 +138,8 @@ frames = [{"pc": p["pc1"], "segm": p["segm1"]} for p in pairs]
 untrained = segnet.init(np.random.default_rng(tr_cfg.seed), lite)
 res = train.train_model(pairs, None, tr_cfg, show_progress=False)
 scores = {"untrained": inference.evaluate_model(untrained, lite, frames, n_points=tr_cfg.n_points),
-          "trained": inference.evaluate_model(res.params, res.net_cfg, frames, n_points=tr_cfg.n_points)}
+          "trained": inference.evaluate_model(res.params, res.net_cfg, frames, n_points=tr_cfg.n_points,
+                                              input_scale=res.input_scale)}
 hist = [h["train_loss"] for h in res.history]
 for k, v in scores.items():
     print(f"{k:10s} F1 {v['F1']:5.1f}  mIoU {v['mIoU']:5.1f}  RI {v['RI']:5.1f}")
@@ -147,7 +148,7 @@ rows = []
 for i in (0, len(pairs) - 1):  # the first and the last training pair's frame 1
     pc = frames[i]["pc"][None]
     m_un = inference.segment(untrained, lite, pc, n_points=tr_cfg.n_points)[0]
-    m_tr = inference.segment(res.params, res.net_cfg, pc, n_points=tr_cfg.n_points)[0]
+    m_tr = inference.segment(res.params, res.net_cfg, pc, n_points=tr_cfg.n_points, input_scale=res.input_scale)[0]
     rows.append((f"object {pairs[i]['name']}", pc[0],
                  {"ground truth": frames[i]["segm"], "untrained": m_un.argmax(-1), "briefly trained": m_tr.argmax(-1)}))
 viz.show_segmentation_grid(rows, dpi=100)

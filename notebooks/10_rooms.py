@@ -100,7 +100,7 @@ dense_share, official_share, recipe_share = share.values()
 if STAGE0 == "estimated":
     for split, n in (("train", N_TRAIN), ("val", N_VAL)):
         q = flow.estimate_dataset(ds, split, STAGE0, flow_root=work, progress=False, max_objects=n,
-                                  preset=cfg.flow_preset)
+                                  preset=cfg.flow_preset, unit=cfg.flow_unit)
         print(f"{split:5s}: {q['n_pairs']} flows, EPE3D {q['estimated']['EPE3D']:.4f} (zero flow "
               f"{q['zero']['EPE3D']:.4f}), AccS {100 * q['estimated']['AccS']:.1f} %")
 n_pairs = N_TRAIN * len(rec.view_sels)

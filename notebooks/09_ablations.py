@@ -103,7 +103,7 @@ segms = np.stack([t["segm"] for t in test])
 pcs = np.stack([t["pc"] for t in test])
 masks, table = {}, {}
 for name, res in runs.items():
-    masks[name] = inference.segment(res.params, res.net_cfg, pcs, n_points=res.n_points)
+    masks[name] = inference.segment(res.params, res.net_cfg, pcs, n_points=res.n_points, input_scale=res.input_scale)
     table[name] = {**inference.evaluate_segmentation(masks[name], segms), **metrics.mask_statistics(masks[name])}
 one = np.stack([baselines.labels_to_mask(baselines.one_segment(p), 1) for p in pcs])  # notebook 1's floor
 table["one segment"] = {**inference.evaluate_segmentation(one, segms), **metrics.mask_statistics(one)}
@@ -153,14 +153,17 @@ print(f"{'':14s}{'epoch':>6s}{'dynamic':>10s}{'smooth':>10s}{'segments':>10s}{'g
 kept = {}
 for name, res in runs.items():
     h = res.history[res.selected["epoch"] - 1]
-    m1, m2 = (inference.segment(res.params, res.net_cfg, two[:, v], n_points=res.n_points) for v in (0, 1))
+    m1, m2 = (inference.segment(res.params, res.net_cfg, two[:, v], n_points=res.n_points, input_scale=res.input_scale)
+              for v in (0, 1))
     kept[name] = {"dynamic": h["val_dynamic"], "smooth": h["val_smooth"], "segments": h["val_segments"],
                   "gain": h["val_dynamic_gain"], "invariance": float(losses.invariance_loss(m1, m2))}
     k = kept[name]
     print(f"{name:14s}{res.selected['epoch']:6d}{k['dynamic']:10.4f}{k['smooth']:10.4f}{k['segments']:10.2f}"
           f"{k['gain']:7.2f}{k['invariance']:19.4f}")
 
+unit = np.float32(runs["full"].input_scale)  # the recipe's length unit, derived from the training clouds
 val = stack_pairs(val_pairs, base.n_points)  # epoch 0: the untrained network every run starts from
+val = (val[0] / unit, val[1] / unit, val[2])
 untrained = segnet.init(np.random.default_rng(SEED), runs["full"].net_cfg)
 _, t0 = validation_loss(untrained, runs["full"].net_cfg, dataclasses.replace(base, weights=VARIANTS["full"]), *val)
 print(f"untrained: {t0['segments']:.2f} segments per validation cloud, the largest holding "
@@ -202,22 +205,22 @@ print(f"full loss: dynamic {w_dyn} x {k['dynamic']:.4f} = {weighted['dynamic']:.
 #   dynamic gain stays 0. Every test frame is one segment, so its scores are those of the
 #   one-segment answer (all but AP, which ranks segments by the masks' confidence): the highest
 #   precision of the table and the lowest recall, the paper's pattern.
-# * **Without $\ell_{smooth}$ the masks fragment more**: more segments per frame than the full
-#   loss and a lower precision, at the same dynamic loss — cutting a rigid part in pieces costs
+# * **Without $\ell_{smooth}$ the masks fragment**: more segments per frame than the full loss
+#   and a lower precision, at the same dynamic loss — cutting a rigid part in pieces costs
 #   $\ell_{dynamic}$ nothing (notebook 5), only $\ell_{smooth}$, whose unweighted value is the
-#   highest of the four runs. The effect is much milder than in the paper (precision 19.1
-#   there): in the recipe's full loss the smoothness term weighs a small fraction of the
-#   dynamic term (printed above), so removing it changes the training little in these few
-#   epochs.
+#   highest of the four runs. The paper's pattern, if milder (precision 19.1 there); and it
+#   appears although in the full loss the smoothness term weighs only a small fraction of the
+#   dynamic term (printed above): that fraction is what decides where a rigid part is cut.
 # * **Without $\ell_{invariant}$** the run is the full run until the invariance loss joins (the
-#   curves coincide up to the grey line), and its F1 ends within a few points of the full run's.
-#   What the loss buys here is what it asks for: the full run's masks of two augmented views of
-#   a test frame agree better (the invariance column). The paper's gain of 3.8 F1 comes from
-#   generalising over 13,682 training objects; a few epochs on a few objects do not show it.
-# * **The floor.** At this scale the full loss does not clear the one-segment answer (and so
-#   the collapsed run) in F1: on frames of two or three parts, one segment still matches the
-#   base with IoU above 0.5 (notebook 1) — the reason the paper gives for the fair score of its
-#   row without $\ell_{dynamic}$, and why the paper adds tables on frames of three or more parts.
+#   curves coincide up to the grey line). After it, the full run's masks of two augmented views
+#   of a test frame agree better (the invariance column), and the full run ends several F1 points
+#   higher — more than the paper's 3.8, but from one seed on a few objects, and notebook 8 shows
+#   seeds that differ by as much.
+# * **The floor.** At this scale even the best run, the full loss, only about reaches the F1 of
+#   the one-segment answer (and so of the collapsed run): on frames of two or three parts, one
+#   segment still matches the base with IoU above 0.5 (notebook 1) — the reason the paper gives
+#   for the fair score of its row without $\ell_{dynamic}$, and why the paper adds tables on
+#   frames of three or more parts.
 #
 # > **Paper vs code.** The paper's ablation trains the official network for the full schedule on
 # > SAPIEN's 13,682 training objects with FlowStep3D's flow. Here: the CPU recipe's network on a
@@ -237,7 +240,8 @@ aug_p, aug_f = augment_transform(np.stack([train_pairs[0]["pc1"], train_pairs[0]
 res = runs["full"]
 fr = [aug_p[t][None].astype(np.float64) for t in range(4)]
 fl = [aug_f[t][None].astype(np.float64) for t in range(4)]
-ms = [inference.segment(res.params, res.net_cfg, p.astype(np.float32)).astype(np.float64) for p in fr]
+ms = [inference.segment(res.params, res.net_cfg, p.astype(np.float32), input_scale=res.input_scale).astype(np.float64)
+      for p in fr]
 kw = dict(smooth=dict(knn=dict(k=base.knn_k, radius=base.knn_radius), ball_q=dict(k=base.ball_q_k, radius=base.ball_q_radius)))
 _, t_full = losses.ogc_unsup_loss(fr, ms, fl, None, weights=tuple(VARIANTS["full"]), **kw)
 dev = max(abs(float(losses.ogc_unsup_loss(fr, ms, fl, None, weights=tuple(w), **kw)[0])
@@ -265,14 +269,15 @@ if not FAST:  # the claims of the text, on the full run
     assert t["w/o smooth"]["segments"] > t["full"]["segments"] and t["w/o smooth"]["Pre"] < t["full"]["Pre"]
     assert abs(k["w/o smooth"]["dynamic"] / k["full"]["dynamic"] - 1) < 0.1  # the same dynamic loss
     assert k["w/o smooth"]["smooth"] == max(k[n]["smooth"] for n in runs)
-    assert t["w/o smooth"]["Pre"] > 19.1 + 5  # milder than the paper's
+    assert t["w/o smooth"]["Pre"] > 19.1  # milder than the paper's
     assert weighted["smooth"] < 0.2 * weighted["dynamic"]  # smoothness weighs little in the full loss
     h_full, h_noinv = runs["full"].history, runs["w/o invariant"].history
     same = [a["val_loss"] == b["val_loss"] for a, b in zip(h_full, h_noinv)]
     assert all(same[: base.aug_transform_epoch]) and not all(same)  # identical until the invariance joins
-    assert abs(t["w/o invariant"]["F1"] - t["full"]["F1"]) < 3
     assert k["full"]["invariance"] < k["w/o invariant"]["invariance"]  # the full run is more invariant
-    assert t["full"]["F1"] < t["one segment"]["F1"]  # the floor is not cleared at this scale
+    assert t["full"]["F1"] > t["w/o invariant"]["F1"] + 3  # several points higher
+    assert t["full"]["F1"] == max(t[n]["F1"] for n in others)  # the best run
+    assert abs(t["full"]["F1"] - t["one segment"]["F1"]) < 2  # about the floor
 print("all checks passed")
 
 # %% [markdown]

@@ -75,6 +75,8 @@ print(f"loss weights (dynamic, smooth, invariance) {rec.weights}; smoothness fro
       f"{rec.aug_transform_epoch + 1}")
 print(f"R = {cfg.rounds} rounds; OA-ICP after round r: {cfg.icp_iters[:cfg.rounds - 1]} iterations, "
       f"temperature {cfg.icp_temperature}, accept {cfg.icp_accept!r}; flow estimator preset {cfg.flow_preset!r}")
+print(f"length unit of the network (input_scale) {rec.input_scale} and of the estimator (flow_unit) {cfg.flow_unit} "
+      "(0: derived from the clouds, their RMS radius over units.REFERENCE_RADIUS)")
 
 # %% [markdown]
 # The recipe's sample counts (when the smoothness starts, when the learning rate decays) are
@@ -102,7 +104,7 @@ work = Path(tempfile.mkdtemp(prefix="ogc_nb8_"))  # estimated flows go here, nev
 if STAGE0 == "estimated":  # both directions of every training pair of the training and validation objects
     for split, n in (("train", N_TRAIN), ("val", N_VAL)):
         q = flow.estimate_dataset(ds, split, STAGE0, flow_root=work, progress=False, max_objects=n,
-                                  preset=cfg.flow_preset)
+                                  preset=cfg.flow_preset, unit=cfg.flow_unit)
         print(f"{split:5s}: {q['n_pairs']} flows, EPE3D {q['estimated']['EPE3D']:.4f} (zero flow "
               f"{q['zero']['EPE3D']:.4f}), AccS {100 * q['estimated']['AccS']:.1f} %")
 TRAIN0 = iterative.flow_pairs(ds, "train", STAGE0, work, iterative.subset(ds, "train", N_TRAIN), view_sel=rec.view_sels)
@@ -116,7 +118,7 @@ print(f"{len(TRAIN0)} training pairs, {len(VAL0)} validation pairs, {len(test_fr
 #
 # Stage 2 needs the masks of *every* point of both frames, so the network segments the full
 # frames there; object-aware ICP runs in the network's length unit (`TrainResult.input_scale`,
-# 1 unless the recipe rescales its input) and refines both flows of each pair. Every round trains
+# which the recipe derives from the training clouds) and refines both flows of each pair. Every round trains
 # a fresh network from the same seed (as the official scripts do): rounds differ only by their
 # flow.
 
@@ -203,21 +205,21 @@ plt.show()
 #
 # * **The seeds differ by several points of test F1** in round 1, with the same data, flow and
 #   recipe: one run would rank methods by chance, which is why three are shown.
-# * **Round 2 does not improve on round 1 on average** (the mean F1 of the two rounds within a
-#   point), although most of its networks explain their training flow far *better*: their
-#   dynamic gain is several times round 1's.
+# * **Round 2 raises the mean F1 a little and narrows the spread**, and most of its networks
+#   explain their training flow far *better*: their dynamic gain is several times round 1's. But
+#   much of the rise is not a better segmentation:
 # * **A collapse can look like a gain.** In the round 2 of one seed the dynamic gain drops to 0
 #   when the invariance loss joins (notebook 9: one segment has no smoothness and no invariance
 #   loss), and the selection, which starts afresh when the loss changes, keeps an epoch of that
 #   collapsed network: almost one segment per frame. Its precision is the highest of the OGC
 #   runs, and its F1 rises towards that of one segment, the floor of notebook 1 (below) — a
-#   higher F1 without a better segmentation; the label-free columns (segments, gain) show it
-#   without looking at a label.
+#   higher F1 without a better segmentation, and more than the mean's rise; the label-free
+#   columns (segments, gain) show it without looking at a label.
 # * **The label-free choice** among the seeds, the lowest round-1 validation loss, picks the seed
 #   with the fewest segments: a coarser segmentation has a lower smoothness loss, so a lower
 #   validation loss does not mean better masks.
 #
-# Why does round 2 not gain? It learns from round 1's flow after object-aware ICP.
+# Why does round 2 gain so little? It learns from round 1's flow after object-aware ICP.
 #
 # ## What object-aware ICP did to the flow
 #
@@ -338,7 +340,7 @@ for s in SEEDS:
 # %%
 val_frames = list(ds.pairs("val", view_sel=ds.test_view_sel, flow=STAGE0, flow_root=work, max_objects=N_VAL))
 if STAGE0 == "estimated":  # the test frames' flow to the next view, estimated as in stage 0
-    test_with_flow = [dict(p, flow1=flow.estimate(p["pc1"], p["pc2"], preset=cfg.flow_preset))
+    test_with_flow = [dict(p, flow1=flow.estimate(p["pc1"], p["pc2"], preset=cfg.flow_preset, unit=cfg.flow_unit))
                       for p in ds.pairs("test", view_sel=ds.test_view_sel, max_objects=N_TEST)]
 else:
     test_with_flow = list(ds.pairs("test", view_sel=ds.test_view_sel, flow=STAGE0, max_objects=N_TEST))
@@ -422,9 +424,10 @@ viz.show_segmentation_grid(rows, dpi=100)
 # At this scale — a few objects, minutes of training, a flow estimator that misses most of the
 # moving parts' motions (above) — OGC segments single frames better than every classical
 # baseline, whether it reads the same flow (TrajAffn, SSC) or only the geometry (WardLinkage,
-# DBSCAN); but it does not clear the floor of notebook 1: one segment per frame scores a higher
-# F1, because the bases hold most of the points and the flow separates only a minority of the
-# moving parts. Round 2 does not help here, for the reasons shown above. The paper's numbers
+# DBSCAN); but it does not clear the floor of notebook 1: one segment per frame scores at least
+# as high an F1, because the bases hold most of the points and the flow separates only a
+# minority of the moving parts. Round 2 adds little here, and part of what it adds is a collapse,
+# for the reasons shown above. The paper's numbers
 # (Table 1: OGC F1 65.1 on SAPIEN) come from 13,682 training objects, 40 epochs per round and
 # FlowStep3D's flow; notebook 9 shows what the losses do when the flow is the true one.
 #
@@ -466,7 +469,7 @@ if not FAST:  # the claims of the text, on the full run
     collapsed = [s for s in SEEDS if runs[s][-1]["res"].selected["segments"] < 1.2]
     ogc, ogc1 = table[f"OGC, round {R} (Algorithm 1)"], table["OGC, round 1"]
     assert f1[:, 0].max() - f1[:, 0].min() > 3  # seeds differ by several points
-    assert abs(f1[:, 1].mean() - f1[:, 0].mean()) < 1  # round 2 does not improve on average
+    assert f1[:, 1].mean() > f1[:, 0].mean() and f1[:, 1].std() < f1[:, 0].std()  # a little higher, narrower
     assert all(gain[s, 1] > 3 * gain[s, 0] for s in SEEDS if s not in collapsed)  # explains its flow better
     assert len(collapsed) == 1  # one seed collapses when the invariance loss joins
     c, inv_ep = collapsed[0], tc.aug_transform_epoch  # epochs 1..inv_ep without the invariance loss
@@ -475,6 +478,7 @@ if not FAST:  # the claims of the text, on the full run
     assert runs[c][-1]["res"].selected["epoch"] > inv_ep and gain[c, 1] < 0.05
     assert runs[c][1]["test"]["Pre"] == max(runs[s][r]["test"]["Pre"] for s in SEEDS for r in range(R))
     assert runs[c][0]["test"]["F1"] < runs[c][1]["test"]["F1"] <= table["one segment"]["F1"]
+    assert runs[c][1]["test"]["F1"] - runs[c][0]["test"]["F1"] > f1[:, 1].mean() - f1[:, 0].mean()  # > the rise
     assert runs[chosen][0]["res"].selected["segments"] == min(runs[s][0]["res"].selected["segments"] for s in SEEDS)
     for s in SEEDS:  # OA-ICP: EPE3D falls, on the moving parts; the base's error rises; AccS falls
         st0, st1, oth = stats[s, 0], stats[s, 1], stats[s, other]
@@ -486,7 +490,7 @@ if not FAST:  # the claims of the text, on the full run
             assert oth["EPE3D"] < st0["EPE3D"] and oth["EPE3D"] - st1["EPE3D"] < 0.002
     classical = ("WardLinkage", "DBSCAN", "TrajAffn", "SSC")
     assert all(min(ogc["F1"], ogc1["F1"]) > table[k]["F1"] for k in classical)  # above the classical baselines
-    assert table["one segment"]["F1"] > max(ogc["F1"], ogc1["F1"])  # ... below the floor
+    assert table["one segment"]["F1"] >= max(ogc["F1"], ogc1["F1"])  # ... not above the floor
     assert all(agree[s] > runs[s][1]["test"]["F1"] + 15 for s in SEEDS)  # round 2 learns round 1 back
 print("all checks passed")
 

@@ -64,7 +64,9 @@ OBJECT = 37  # the train object shown (a box with two lids)
 
 # %%
 ds = open_dataset("sapien_tiny")
-n_parts = {s: [len(np.unique(ds.load_item(it)["segm"][0])) for it in ds.items(s)] for s in ("train", "val", "test")}
+n_parts = {
+    s: [len(np.unique(ds.load_item(it)["segm"][0])) for it in ds.items(s)] for s in ("train", "val", "test")
+}
 for split, counts in n_parts.items():
     hist = ", ".join(f"{c} with {p} parts" for p, c in enumerate(np.bincount(counts)) if c)
     print(f"{split:5s}: {len(counts):2d} objects ({hist})")
@@ -120,15 +122,25 @@ print({k: (v.shape, v.dtype.name) if hasattr(v, "shape") else v for k, v in pair
 speed = np.linalg.norm(pair["flow1"], axis=1)
 for part in np.unique(pair["segm1"]):
     s = speed[pair["segm1"] == part]
-    print(f"part {part}: {len(s):3d} points, |flow| from {s.min():.3f} to {s.max():.3f} (mean {s.mean():.3f})")
+    print(
+        f"part {part}: {len(s):3d} points, |flow| from {s.min():.3f} to {s.max():.3f} (mean {s.mean():.3f})"
+    )
 
 # %%
 both = viz.principal_plane(np.concatenate([pair["pc1"], pair["pc1"] + pair["flow1"], pair["pc2"]]))
 start, end, frame2 = np.split(both, 3)
 fig, ax = plt.subplots(figsize=(6.5, 4.6))
 ax.scatter(*frame2.T, c="0.75", s=6, linewidths=0, label="frame 2")
-ax.quiver(*start.T, *(end - start).T, color=viz.label_colors(pair["segm1"]), angles="xy", scale_units="xy",
-          scale=1, width=0.0035, label="flow of frame 1's points")
+ax.quiver(
+    *start.T,
+    *(end - start).T,
+    color=viz.label_colors(pair["segm1"]),
+    angles="xy",
+    scale_units="xy",
+    scale=1,
+    width=0.0035,
+    label="flow of frame 1's points",
+)
 ax.set_aspect("equal")
 ax.set_xticks([])
 ax.set_yticks([])
@@ -173,8 +185,11 @@ print(f"frame-2 point -> its nearest neighbour:       median {np.median(spacing)
 segm = pair["segm1"]
 onehot = segm_to_mask(segm, 8)  # (N, 8): slot k holds part k
 slots = np.array([5, 2, 7])[segm]  # the same parts in other slots
-panels = {"ground-truth parts": segm, "slots 5, 2, 7 (raw colours)": slots,
-          "slots matched to the parts": viz.match_labels(segm, slots)}
+panels = {
+    "ground-truth parts": segm,
+    "slots 5, 2, 7 (raw colours)": slots,
+    "slots matched to the parts": viz.match_labels(segm, slots),
+}
 fig, axes = plt.subplots(1, 3, figsize=(11, 3.3), sharex=True, sharey=True)
 for ax, (title, lab) in zip(axes, panels.items()):
     ax.scatter(*start.T, c=viz.label_colors(lab), s=6, linewidths=0)
@@ -225,8 +240,10 @@ axes[1].set_ylabel("test frames")
 plt.tight_layout()
 plt.show()
 one = baselines.evaluate("one_segment", test)
-print(f"largest part > half of the frame in {100 * np.mean(share > 0.5):.0f} % of the test frames; "
-      f"every point in one segment scores F1 {100 * one['F1']:.1f} %")
+print(
+    f"largest part > half of the frame in {100 * np.mean(share > 0.5):.0f} % of the test frames; "
+    f"every point in one segment scores F1 {100 * one['F1']:.1f} %"
+)
 
 # %% [markdown]
 # **Figure.** Left: most test objects have two to four parts. Right: in most frames one part
@@ -240,7 +257,9 @@ print(f"largest part > half of the frame in {100 * np.mean(share > 0.5):.0f} % o
 # | file | content |
 # |---|---|
 # | `meta.json` | the object ids of each split |
-# | `data/%06d.npz` | `pc` (4, 512, 3): the four views, each in its camera's frame; `segm` (4, 512): part ids 1..P; `trans`: camera poses `'cam'` (4, 4, 4) and each part's poses (4, 4, 4), stored as a pickle |
+# | `data/%06d.npz` | `pc` (4, 512, 3): the four views, each in its camera's frame |
+# | | `segm` (4, 512): part ids 1..P |
+# | | `trans`: camera poses `'cam'` (4, 4, 4) and each part's poses (4, 4, 4), a pickle |
 # | `flow_preds/<name>/%06d.npy` | (6, 512, 3): an estimated flow, the six rows of `FLOW_PRED_VIEW_SEL` |
 #
 # A pickle can run code when it is read, so `open_dataset` refuses `trans` unless told
@@ -253,7 +272,9 @@ print({s: f"{len(v)} ids, {v[0]}..{v[-1]}" for s, v in meta.items()})
 with np.load(root / "data" / f"{obj:06d}.npz", allow_pickle=True) as z:
     raw = {k: z[k] for k in z.files}
 trans = raw["trans"].item()
-print({k: v.shape for k, v in raw.items() if k != "trans"}, "| trans:", {k: v.shape for k, v in trans.items()})
+print(
+    {k: v.shape for k, v in raw.items() if k != "trans"}, "| trans:", {k: v.shape for k, v in trans.items()}
+)
 
 # %% [markdown]
 # ## Verification
@@ -261,6 +282,7 @@ print({k: v.shape for k, v in raw.items() if k != "trans"}, "| trans:", {k: v.sh
 # The flow formula above, written in NumPy from the stored poses, against the reader's
 # ground-truth flow for every pair of this object; and the recorded cases of the official label
 # utilities (`compress_label_id`, `segm_to_mask`) through `ogc_ref.golden`.
+
 
 # %%
 def flow_from_poses(pc, segm, trans, i, j):
@@ -276,13 +298,22 @@ def flow_from_poses(pc, segm, trans, i, j):
 dev = 0.0
 for k, (i, j) in enumerate(TRAIN_VIEW_SEL):
     p = pairs[3 * OBJECT + k]
-    dev = max(dev, np.abs(flow_from_poses(raw["pc"][i], raw["segm"][i], trans, i, j) - p["flow1"]).max(),
-              np.abs(flow_from_poses(raw["pc"][j], raw["segm"][j], trans, j, i) - p["flow2"]).max())
+    dev = max(
+        dev,
+        np.abs(flow_from_poses(raw["pc"][i], raw["segm"][i], trans, i, j) - p["flow1"]).max(),
+        np.abs(flow_from_poses(raw["pc"][j], raw["segm"][j], trans, j, i) - p["flow2"]).max(),
+    )
 GOLDEN = paths.tiny_data() / "golden" / "official"
-rows = [r for c in gformat.load_manifest(GOLDEN)["cases"] if c["op"] == "data_util_labels"
-        for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))]
-print(f"flow from the poses vs the reader: max |difference| {dev:.1e}; "
-      f"official label utilities: {sum(r.ok for r in rows)} of {len(rows)} outputs agree")
+rows = [
+    r
+    for c in gformat.load_manifest(GOLDEN)["cases"]
+    if c["op"] == "data_util_labels"
+    for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))
+]
+print(
+    f"flow from the poses vs the reader: max |difference| {dev:.1e}; "
+    f"official label utilities: {sum(r.ok for r in rows)} of {len(rows)} outputs agree"
+)
 
 # %%
 assert dev < 1e-5 and len(rows) >= 8 and all(r.ok for r in rows)

@@ -59,6 +59,7 @@ N_FRAMES = 8 if FAST else 48  # test frames for the comparison with ogc_ref
 # its points), makes the precision along that ranking monotone, and averages it at the 101 recall
 # levels 0, 0.01, ..., 1 (COCO). In code, from the definitions:
 
+
 # %%
 def iou_table(gt, seg):
     """IoU of every ground-truth object (rows) with every predicted segment (columns)."""
@@ -85,8 +86,13 @@ def pooled_scores(masks, gts):
     prec = np.maximum.accumulate((np.cumsum(ranked) / np.arange(1, len(ranked) + 1))[::-1])[::-1]
     at = np.searchsorted(np.cumsum(ranked) / n_gt, np.linspace(0, 1, 101))  # first rank reaching each level
     ap = np.where(at < len(prec), prec[np.minimum(at, len(prec) - 1)], 0.0).mean()
-    return {"AP": ap, "PQ": best_iou[hit].sum() / (tp + fp / 2 + fn / 2), "F1": 2 * pre * rec / max(pre + rec, 1e-10),
-            "Pre": pre, "Rec": rec}
+    return {
+        "AP": ap,
+        "PQ": best_iou[hit].sum() / (tp + fp / 2 + fn / 2),
+        "F1": 2 * pre * rec / max(pre + rec, 1e-10),
+        "Pre": pre,
+        "Rec": rec,
+    }
 
 
 # %% [markdown]
@@ -99,12 +105,15 @@ def pooled_scores(masks, gts):
 #
 # Both are computed per frame, then averaged over frames.
 
+
 # %%
 def miou_ri(mask, gt):
     """mIoU and RI of one frame: mask (N, K) soft, gt (N,) int ids 0..G-1."""
     seg = mask.argmax(1)
     G = (gt[:, None] == np.arange(gt.max() + 1)).astype(float)
-    P = (seg[:, None] == np.arange(max(mask.shape[1], gt.max() + 1))).astype(float)  # every slot, empty ones too
+    P = (seg[:, None] == np.arange(max(mask.shape[1], gt.max() + 1))).astype(
+        float
+    )  # every slot, empty ones too
     inter = G.T @ P
     iou = inter / (G.sum(0)[:, None] + P.sum(0)[None] - inter + 1e-8)
     rows, cols = linear_sum_assignment(iou, maximize=True)
@@ -149,7 +158,7 @@ def pieces(frac):
     out = gt * 2
     for g in range(3):
         idx = np.flatnonzero(gt == g)
-        out[idx[int(frac * len(idx)):]] += 1
+        out[idx[int(frac * len(idx)) :]] += 1
     return out
 
 
@@ -167,8 +176,15 @@ CASES = {
 EXPECTED = {
     "perfect": dict(AP=1, PQ=1, F1=1, Pre=1, Rec=1, mIoU=1, RI=1),
     "one segment": dict(AP=0, PQ=0, F1=0, Pre=0, Rec=0, mIoU=0.4 / 3, RI=0.34),
-    "fragmented": dict(AP=1.0, PQ=2.1 / 4.5, F1=2 / 3, Pre=0.5, Rec=1, mIoU=0.7,
-                       RI=1 - 2 * (28 * 12 + 21 * 9 + 21 * 9) / 100**2),
+    "fragmented": dict(
+        AP=1.0,
+        PQ=2.1 / 4.5,
+        F1=2 / 3,
+        Pre=0.5,
+        Rec=1,
+        mIoU=0.7,
+        RI=1 - 2 * (28 * 12 + 21 * 9 + 21 * 9) / 100**2,
+    ),
     "spurious, confident": dict(AP=0.75, F1=6 / 7, Pre=0.75, Rec=1),
     "spurious, unsure": dict(AP=1.0, F1=6 / 7, Pre=0.75, Rec=1),
 }
@@ -210,7 +226,9 @@ for g in np.unique(segm):
     cut[np.flatnonzero(segm == g)[x @ np.linalg.svd(x, full_matrices=False)[2][0] > 0]] += 1
 real = {"ground truth": segm, "one segment": np.zeros_like(segm), "parts cut in two": cut}
 viz.show_segmentation_grid([(f"test frame {frame['name']}", pc, real)], dpi=100)
-real_scores = {name: all_scores(masks_from(lab, np.full(len(lab), 0.9)), segm[None]) for name, lab in real.items()}
+real_scores = {
+    name: all_scores(masks_from(lab, np.full(len(lab), 0.9)), segm[None]) for name, lab in real.items()
+}
 for name, r in real_scores.items():
     print(f"{name:18s}" + "  ".join(f"{n} {r[n]:.2f}" for n in NAMES))
 
@@ -246,12 +264,17 @@ print("every point in one segment:", "  ".join(f"{k} {v:.1f}" for k, v in one.it
 # \mathrm{Outlier} = \tfrac1N\#\{e_n > 6\theta \text{ or } r_n > 10\%\}.
 # $$
 
+
 # %%
 def flow_scores(gt, pred, thr=0.01):
     e = np.linalg.norm(pred - gt, axis=-1)
     r = e / (np.linalg.norm(gt, axis=-1) + 1e-10)
-    return {"EPE3D": e.mean(), "AccS": np.mean((e < thr) | (r < 0.05)), "AccR": np.mean((e < 2 * thr) | (r < 0.1)),
-            "Outlier": np.mean((e > 6 * thr) | (r > 0.1))}
+    return {
+        "EPE3D": e.mean(),
+        "AccS": np.mean((e < thr) | (r < 0.05)),
+        "AccR": np.mean((e < 2 * thr) | (r < 0.1)),
+        "Outlier": np.mean((e > 6 * thr) | (r > 0.1)),
+    }
 
 
 # %% [markdown]
@@ -284,8 +307,10 @@ plt.tight_layout()
 plt.show()
 at_1cm = curves[list(noise).index(0.01)]
 by_rel = np.mean(np.linalg.norm(rng.normal(0, 0.01, gt_flow.shape), axis=-1) / (speed + 1e-10) > 0.1)
-print(f"median |flow| {np.median(speed):.3f}; with noise 0.01: EPE3D {at_1cm['EPE3D']:.4f}, "
-      f"AccS {100 * at_1cm['AccS']:.0f} %, Outlier {100 * at_1cm['Outlier']:.0f} %")
+print(
+    f"median |flow| {np.median(speed):.3f}; with noise 0.01: EPE3D {at_1cm['EPE3D']:.4f}, "
+    f"AccS {100 * at_1cm['AccS']:.0f} %, Outlier {100 * at_1cm['Outlier']:.0f} %"
+)
 
 # %% [markdown]
 # **Figure.** Left: most points move by a few centimetres (dotted: the median). Right: noise of
@@ -318,12 +343,20 @@ noisy, segms = np.stack(noisy), np.stack(segms)
 ours, lib = all_scores(noisy, segms), segmentation_metrics(noisy, segms)
 dev_seg = max(abs(ours[k] - lib[k]) for k in NAMES)
 noisy_flow = gt_flow + rng.normal(0, 0.005, gt_flow.shape)
-dev_flow = max(abs(flow_scores(gt_flow, noisy_flow)[k] - v) for k, v in eval_flow(gt_flow, noisy_flow).items())
+dev_flow = max(
+    abs(flow_scores(gt_flow, noisy_flow)[k] - v) for k, v in eval_flow(gt_flow, noisy_flow).items()
+)
 GOLDEN = paths.tiny_data() / "golden" / "official"
-rows = [r for c in gformat.load_manifest(GOLDEN)["cases"] if c["op"] in {"seg_metrics", "ap_pq", "eval_flow"}
-        for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))]
-print(f"definitions vs ogc_ref: max |difference| {dev_seg:.1e} (segmentation), {dev_flow:.1e} (flow); "
-      f"official cases: {sum(r.ok for r in rows)} of {len(rows)} outputs agree")
+rows = [
+    r
+    for c in gformat.load_manifest(GOLDEN)["cases"]
+    if c["op"] in {"seg_metrics", "ap_pq", "eval_flow"}
+    for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))
+]
+print(
+    f"definitions vs ogc_ref: max |difference| {dev_seg:.1e} (segmentation), {dev_flow:.1e} (flow); "
+    f"official cases: {sum(r.ok for r in rows)} of {len(rows)} outputs agree"
+)
 
 # %%
 assert dev_seg < 1e-9 and dev_flow < 1e-9

@@ -78,6 +78,7 @@ print(f"object {frame['name']}, view {frame['view']}: {pc.shape[0]} points, {len
 # Start at point 0, then repeatedly take the point farthest from everything taken so far: the
 # centres spread evenly over the surface, whatever the sampling density. From the definition:
 
+
 # %%
 def sq_dist(a, b):
     """Squared distances (n, m) in float32, summed (dx² + dy²) + dz² like the CUDA kernels."""
@@ -125,6 +126,7 @@ plt.show()
 # * **kNN within a radius** (the network's grouping and the kNN term of the smoothness loss): the
 #   kNN, with every neighbour farther than $r$ replaced by the nearest one (the point itself).
 
+
 # %%
 def knn(k, q, p):
     d2 = sq_dist(q, p)
@@ -145,16 +147,21 @@ centre = int(fps_idx[np.argmax((sq_dist(pc[fps_idx], pc) < 0.2**2).sum(1))])  # 
 d_knn, i_knn = ops.knn(K, xyz[:, [centre]], xyz)
 i_ball = ops.ball_query(0.2, K, xyz, xyz[:, [centre]])
 i_rad = ops.knn_within_radius(K, 0.05, xyz[:, [centre]], xyz)
-shown = {f"kNN, k = {K}": i_knn, f"ball query r = 0.2: the first {K}": i_ball, f"kNN within r = 0.05": i_rad}
+shown = {f"kNN, k = {K}": i_knn, f"ball query r = 0.2: the first {K}": i_ball, "kNN within r = 0.05": i_rad}
 fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
 for ax, (title, idx) in zip(axes, shown.items()):
     draw(ax, np.unique(idx[0, 0]), title, s=16, c="C0")
     ax.scatter(*XY[centre], s=80, c="C3", marker="*")
 plt.tight_layout()
 plt.show()
-print(f"ball of radius 0.2: {(sq_dist(pc[[centre]], pc) < 0.2**2).sum()} points; distances of the {K} it keeps:",
-      np.round(np.linalg.norm(pc[i_ball[0, 0]] - pc[centre], axis=1), 2))
-print(f"kNN within r = 0.05: {len(np.unique(i_rad))} distinct points of {K} (the others replaced by the centre)")
+print(
+    f"ball of radius 0.2: {(sq_dist(pc[[centre]], pc) < 0.2**2).sum()} points; distances of the {K} "
+    f"it keeps:",
+    np.round(np.linalg.norm(pc[i_ball[0, 0]] - pc[centre], axis=1), 2),
+)
+print(
+    f"kNN within r = 0.05: {len(np.unique(i_rad))} distinct points of {K} (the others replaced by the centre)"
+)
 
 # %% [markdown]
 # **Figure.** Three neighbourhoods of the same centre (star): the $k$ nearest points; the first
@@ -169,6 +176,7 @@ print(f"kNN within r = 0.05: {len(np.unique(i_rad))} distinct points of {K} (the
 # $$ f(p_n) = \sum_{j=1}^{3} w_j f_{i_j}, \qquad w_j = \frac{1/(d_j+10^{-8})}{\sum_{l} 1/(d_l+10^{-8})}. $$
 #
 # Below, a value known only at the 64 centres — the height $y$ — interpolated to all points.
+
 
 # %%
 def three_interpolate(p, centres, f):
@@ -210,10 +218,14 @@ plt.show()
 # %%
 n_sub = config.preset("tiny").train.n_points
 sub = pc[fps_downsample(pc, n_sub)]
-gap = {n: float(np.median(ops.knn(9, p[None], p[None])[0][0, :, 8])) for n, p in ((len(pc), pc), (n_sub, sub))}
-print(f"median distance to a point's 8th nearest neighbour: {gap[len(pc)]:.3f} at {len(pc)} points, "
-      f"{gap[n_sub]:.3f} at {n_sub} (ratio {gap[n_sub] / gap[len(pc)]:.2f}, sqrt of the point ratio "
-      f"{np.sqrt(len(pc) / n_sub):.2f})")
+gap = {
+    n: float(np.median(ops.knn(9, p[None], p[None])[0][0, :, 8])) for n, p in ((len(pc), pc), (n_sub, sub))
+}
+print(
+    f"median distance to a point's 8th nearest neighbour: {gap[len(pc)]:.3f} at {len(pc)} points, "
+    f"{gap[n_sub]:.3f} at {n_sub} (ratio {gap[n_sub] / gap[len(pc)]:.2f}, sqrt of the point ratio "
+    f"{np.sqrt(len(pc) / n_sub):.2f})"
+)
 
 # %% [markdown]
 # > **Paper vs code.** The operations follow the official CUDA kernels exactly (CPU versions,
@@ -233,8 +245,11 @@ print(f"median distance to a point's 8th nearest neighbour: {gap[len(pc)]:.3f} a
 od, oi = ops.knn(K, known[None], xyz)
 same = {
     "fps": np.array_equal(fps(pc, N_SAMPLE), fps_idx),
-    "knn": np.array_equal(knn(K, known, pc)[1], oi[0]) and np.allclose(knn(K, known, pc)[0], od[0], rtol=1e-6),
-    "ball query": np.array_equal(ball_query(0.2, 32, pc, known), ops.ball_query(0.2, 32, xyz, known[None])[0]),
+    "knn": np.array_equal(knn(K, known, pc)[1], oi[0])
+    and np.allclose(knn(K, known, pc)[0], od[0], rtol=1e-6),
+    "ball query": np.array_equal(
+        ball_query(0.2, 32, pc, known), ops.ball_query(0.2, 32, xyz, known[None])[0]
+    ),
     "three-NN": np.allclose(three_interpolate(pc, known, known[:, 1:2])[:, 0], interp, atol=1e-6),
 }
 grad_dev = {}
@@ -249,22 +264,41 @@ if HAVE_TORCH:  # gradients of sum(W * output) wrt the inputs, autograd vs torch
     grad_dev["three_interpolate"] = np.abs(g_ours[0] - Ft.grad.numpy()).max()
     feats, Wg = rng.standard_normal((1, len(pc), 4)), rng.standard_normal((1, N_SAMPLE, K, 7))
     x64 = xyz.astype(np.float64)
-    gp, gf = grad(lambda p, f: (ops.query_and_group(0.1, K, p, ops.gather(p, fps_idx[None]), f) * Wg).sum(),
-                  (0, 1))(x64, feats)
+    gp, gf = grad(
+        lambda p, f: (ops.query_and_group(0.1, K, p, ops.gather(p, fps_idx[None]), f) * Wg).sum(), (0, 1)
+    )(x64, feats)
     Pt, Ftq = torch.tensor(x64[0], requires_grad=True), torch.tensor(feats[0], requires_grad=True)
     nb = ops.knn_within_radius(K, 0.1, x64[:, fps_idx], x64)[0]  # indices are constants
     grouped = torch.cat([Pt[nb] - Pt[fps_idx][:, None], Ftq[nb]], -1)  # relative xyz, then features
     (grouped * torch.tensor(Wg[0])).sum().backward()
-    grad_dev["query_and_group"] = max(np.abs(gp[0] - Pt.grad.numpy()).max(), np.abs(gf[0] - Ftq.grad.numpy()).max())
+    grad_dev["query_and_group"] = max(
+        np.abs(gp[0] - Pt.grad.numpy()).max(), np.abs(gf[0] - Ftq.grad.numpy()).max()
+    )
 
 GOLDEN = paths.tiny_data() / "golden" / "official"
-OPS = {"furthest_point_sample", "knn", "three_nn", "ball_query", "gather_operation", "grouping_operation",
-       "three_interpolate", "query_and_group", "group_all", "data_util_fps_upsample"}
-rows = [r for c in gformat.load_manifest(GOLDEN)["cases"] if c["op"] in OPS
-        for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))]
-print(f"definitions vs ogc_ref, identical: {same}; "
-      + (f"gradients vs torch: max |difference| {max(grad_dev.values()):.1e}; " if grad_dev else "")
-      + f"official cases: {sum(r.ok for r in rows)} of {len(rows)} outputs agree")
+OPS = {
+    "furthest_point_sample",
+    "knn",
+    "three_nn",
+    "ball_query",
+    "gather_operation",
+    "grouping_operation",
+    "three_interpolate",
+    "query_and_group",
+    "group_all",
+    "data_util_fps_upsample",
+}
+rows = [
+    r
+    for c in gformat.load_manifest(GOLDEN)["cases"]
+    if c["op"] in OPS
+    for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))
+]
+print(
+    f"definitions vs ogc_ref, identical: {same}; "
+    + (f"gradients vs torch: max |difference| {max(grad_dev.values()):.1e}; " if grad_dev else "")
+    + f"official cases: {sum(r.ok for r in rows)} of {len(rows)} outputs agree"
+)
 
 # %%
 assert all(same.values()), same
@@ -272,7 +306,9 @@ assert len(rows) >= 15 and all(r.ok for r in rows), [r for r in rows if not r.ok
 assert not grad_dev or max(grad_dev.values()) < 1e-12, grad_dev
 assert coverage(fps_idx) < coverage(rand_idx)  # FPS covers the object better than random samples
 assert len(np.unique(i_rad)) < K  # a small radius leaves fewer than k distinct neighbours
-assert np.linalg.norm(pc[i_ball[0, 0]] - pc[centre], axis=1).max() > d_knn.max()  # the ball's first k are not the nearest
+assert (
+    np.linalg.norm(pc[i_ball[0, 0]] - pc[centre], axis=1).max() > d_knn.max()
+)  # the ball's first k are not the nearest
 assert 0.7 < (gap[n_sub] / gap[len(pc)]) / np.sqrt(len(pc) / n_sub) < 1.3  # spacing ~ 1 / sqrt(N)
 print("all checks passed")
 

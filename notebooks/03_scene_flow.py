@@ -63,7 +63,8 @@ def chamfer(p1, p2, m):
 
 
 def flow_smooth(p, m):
-    """L1 difference of each flow vector m (N, 3) to its neighbours', over the neighbourhoods (notebook 2) of p."""
+    """L1 difference of each flow vector m (N, 3) to its neighbours', over the neighbourhoods
+    (notebook 2) of p."""
     knn = ops.knn_within_radius(4, 0.05, p[None], p[None])[0]  # 4 nearest, beyond r -> the point itself
     ball = ops.ball_query(0.1, 8, p[None], p[None])[0]  # the first 8 within r, in index order
     return sum(w * (m[:, None] - m[idx]).abs().sum(-1).mean() for w, idx in ((3.0, knn), (1.0, ball)))
@@ -139,8 +140,10 @@ plt.show()
 err = np.linalg.norm(est - GT[0], axis=-1)
 xy = viz.principal_plane(pair["pc1"])
 fig, axes = plt.subplots(1, 3, figsize=(12, 3.4))
-for ax, lab, title in ((axes[0], pair["segm1"], "ground-truth parts"),
-                       (axes[1], viz.match_labels(pair["segm1"], est_labels), "the estimator's rigid segments")):
+for ax, lab, title in (
+    (axes[0], pair["segm1"], "ground-truth parts"),
+    (axes[1], viz.match_labels(pair["segm1"], est_labels), "the estimator's rigid segments"),
+):
     ax.scatter(*xy.T, c=viz.label_colors(lab), s=6, linewidths=0)
     ax.set_title(title, fontsize=9)
 sc = axes[2].scatter(*xy.T, c=err, cmap="magma_r", vmin=0, vmax=max(0.05, err.max()), s=6, linewidths=0)
@@ -173,8 +176,10 @@ ax.set_xlabel("validation pair")
 ax.set_ylabel("EPE3D")
 ax.legend()
 plt.show()
-print(f"mean EPE3D: estimate {epe_rows[:, 0].mean():.4f}, zero flow {epe_rows[:, 1].mean():.4f} "
-      f"(estimate better on {np.sum(epe_rows[:, 0] < epe_rows[:, 1])} of {N_PAIRS} pairs)")
+print(
+    f"mean EPE3D: estimate {epe_rows[:, 0].mean():.4f}, zero flow {epe_rows[:, 1].mean():.4f} "
+    f"(estimate better on {np.sum(epe_rows[:, 0] < epe_rows[:, 1])} of {N_PAIRS} pairs)"
+)
 
 # %% [markdown]
 # **Figure.** The estimate roughly halves the error of the zero flow, pair by pair — far from
@@ -193,18 +198,26 @@ print(f"mean EPE3D: estimate {epe_rows[:, 0].mean():.4f}, zero flow {epe_rows[:,
 
 # %%
 f12, f21 = flow.estimate_pair(pair["pc1"], pair["pc2"], preset=PRESET)
-back = (eval_flow(pair["flow2"][None], f21[None])["EPE3D"], eval_flow(pair["flow2"][None], 0 * f21[None])["EPE3D"])
+back = (
+    eval_flow(pair["flow2"][None], f21[None])["EPE3D"],
+    eval_flow(pair["flow2"][None], 0 * f21[None])["EPE3D"],
+)
 obj = [pairs[q] for q in range(3)]  # object 0's view pairs (0, 1), (1, 2), (2, 3)
 pcs = [obj[0]["pc1"], obj[1]["pc1"], obj[2]["pc1"], obj[2]["pc2"]]
 chain = [(0, 1), (1, 2), (2, 3)]
 base_epe = {}
 for mv in (False, True):
     fl = flow.estimate_views(pcs, chain, preset=PRESET, base_huber=0.001, multiview=mv)
-    base_epe[mv] = np.array([np.linalg.norm((fl[ij] - o["flow1"])[o["segm1"] == 0], axis=1).mean()
-                             for ij, o in zip(chain, obj)])
+    base_epe[mv] = np.array(
+        [np.linalg.norm((fl[ij] - o["flow1"])[o["segm1"] == 0], axis=1).mean() for ij, o in zip(chain, obj)]
+    )
 print(f"backward flow of the pair: EPE3D {back[0]:.4f} (zero flow {back[1]:.4f})")
-print("base EPE3D of view pairs (0,1), (1,2), (2,3): pair by pair", np.round(base_epe[False], 4),
-      "| averaged over the views", np.round(base_epe[True], 4))
+print(
+    "base EPE3D of view pairs (0,1), (1,2), (2,3): pair by pair",
+    np.round(base_epe[False], 4),
+    "| averaged over the views",
+    np.round(base_epe[True], 4),
+)
 
 # %% [markdown]
 # > **Paper vs code.** The paper's flow comes from FlowStep3D, a recurrent network trained on the
@@ -230,19 +243,31 @@ if HAVE_TORCH:
     ta, tb, tf = (torch.tensor(x[0], requires_grad=True) for x in (A, B, F0))
     val = chamfer(ta, tb, tf)
     val.backward()
-    dev["chamfer"] = max([abs(val.item() - float(ours))] + [np.abs(t.grad.numpy() - g[0]).max()
-                                                          for t, g in zip((ta, tb, tf), g_ours)])
+    dev["chamfer"] = max(
+        [abs(val.item() - float(ours))]
+        + [np.abs(t.grad.numpy() - g[0]).max() for t, g in zip((ta, tb, tf), g_ours)]
+    )
     ours, g_ours = value_and_grad(lambda c: losses.flow_smooth_loss(A, c))(F0)
     tf = torch.tensor(F0[0], requires_grad=True)
     val = flow_smooth(A[0], tf)
     val.backward()
     dev["smooth"] = max(abs(val.item() - float(ours)), np.abs(tf.grad.numpy() - g_ours[0]).max())
 GOLDEN = paths.tiny_data() / "golden" / "official"
-rows = [r for c in gformat.load_manifest(GOLDEN)["cases"]
-        if c["op"] in {"flow_chamfer_loss", "flow_smooth_loss", "flowstep3d_unsup_loss"}
-        for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))]
-print((f"the equations in PyTorch vs ogc_ref (values and gradients): max |difference| {max(dev.values()):.1e}; "
-       if dev else "") + f"official cases: {sum(r.ok for r in rows)} of {len(rows)} outputs agree")
+rows = [
+    r
+    for c in gformat.load_manifest(GOLDEN)["cases"]
+    if c["op"] in {"flow_chamfer_loss", "flow_smooth_loss", "flowstep3d_unsup_loss"}
+    for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))
+]
+print(
+    (
+        f"the equations in PyTorch vs ogc_ref (values and gradients): max |difference| "
+        f"{max(dev.values()):.1e}; "
+        if dev
+        else ""
+    )
+    + f"official cases: {sum(r.ok for r in rows)} of {len(rows)} outputs agree"
+)
 
 # %%
 assert len(rows) >= 10 and all(r.ok for r in rows), [r for r in rows if not r.ok]

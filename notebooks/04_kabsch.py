@@ -78,13 +78,19 @@ for part in np.unique(segm):
     res = np.linalg.norm(kabsch.apply_transform(R, t, P1) - P2, axis=-1)[0]
     res_parts[segm == part] = res[segm == part]
     angle = np.degrees(np.arccos(np.clip((np.trace(R[0]) - 1) / 2, -1, 1)))
-    print(f"part {part}: {np.sum(segm == part):3d} points, rotation {angle:5.2f} deg, |t| {np.linalg.norm(t):.3f}, "
-          f"max residual {res[segm == part].max():.1e}")
+    print(
+        f"part {part}: {np.sum(segm == part):3d} points, rotation {angle:5.2f} deg, |t| "
+        f"{np.linalg.norm(t):.3f}, "
+        f"max residual {res[segm == part].max():.1e}"
+    )
 R_all, t_all = kabsch.weighted_kabsch(P1, P2, None)
 res_all = np.linalg.norm(kabsch.apply_transform(R_all, t_all, P1) - P2, axis=-1)[0]
 xy = viz.principal_plane(pc1)
 fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.6))
-for ax, r, title in ((axes[0], res_parts, "one motion per part"), (axes[1], res_all, "one motion for the object")):
+for ax, r, title in (
+    (axes[0], res_parts, "one motion per part"),
+    (axes[1], res_all, "one motion for the object"),
+):
     sc = ax.scatter(*xy.T, c=r, cmap="magma_r", vmin=0, vmax=res_all.max(), s=6, linewidths=0)
     ax.set_title(f"{title}: mean residual {r.mean():.1e}", fontsize=9)
     ax.set_aspect("equal")
@@ -150,8 +156,16 @@ g1, g2, gm = grad(L, (0, 1, 2))(x1, x2, mw)
 e1, e2, em = rng.standard_normal(x1.shape), rng.standard_normal(x2.shape), rng.standard_normal(mw.shape)
 analytic = np.sum(g1 * e1) + np.sum(g2 * e2) + np.sum(gm * em)
 hs = np.logspace(-10, -1, 19)
-fd_err = np.array([abs((L(x1 + h * e1, x2 + h * e2, mw + h * em) - L(x1 - h * e1, x2 - h * e2, mw - h * em))
-                       / (2 * h) - analytic) / abs(analytic) for h in hs])
+fd_err = np.array(
+    [
+        abs(
+            (L(x1 + h * e1, x2 + h * e2, mw + h * em) - L(x1 - h * e1, x2 - h * e2, mw - h * em)) / (2 * h)
+            - analytic
+        )
+        / abs(analytic)
+        for h in hs
+    ]
+)
 plt.figure(figsize=(5, 3.3))
 plt.loglog(hs, fd_err, "o-")
 plt.xlabel("step h")
@@ -224,8 +238,10 @@ plt.ylabel("|gradient - finite difference|")
 plt.legend(fontsize=8)
 plt.grid(True, which="both", alpha=0.3)
 plt.show()
-print(f"at eps = 0: ogc_ref's gradient finite: {bool(np.all(np.isfinite(g0)))}"
-      + "".join(f"; through the SVD ({k}): {v[-1]}" for k, v in svd_err.items()))
+print(
+    f"at eps = 0: ogc_ref's gradient finite: {bool(np.all(np.isfinite(g0)))}"
+    + "".join(f"; through the SVD ({k}): {v[-1]}" for k, v in svd_err.items())
+)
 
 # %% [markdown]
 # **Figure.** The analytic gradient stays exact as the singular values meet; through the SVD the
@@ -251,18 +267,33 @@ if HAVE_TORCH:
     Rt_, tt_ = kabsch_eq(T1, T2, Tm)
     ((torch.tensor(W1[0]) * Rt_).sum() + (torch.tensor(W2[0]) * tt_).sum()).backward()
     R_o, t_o = kabsch.weighted_kabsch(x1, x2, mw)
-    dev = max(np.abs(R_o[0] - Rt_.detach().numpy()).max(), np.abs(t_o[0] - tt_.detach().numpy()).max(),
-              *(np.abs(g[0] - T.grad.numpy()).max() for g, T in ((g1, T1), (g2, T2), (gm, Tm))))
+    dev = max(
+        np.abs(R_o[0] - Rt_.detach().numpy()).max(),
+        np.abs(t_o[0] - tt_.detach().numpy()).max(),
+        *(np.abs(g[0] - T.grad.numpy()).max() for g, T in ((g1, T1), (g2, T2), (gm, Tm))),
+    )
 GOLDEN = paths.tiny_data() / "golden" / "official"
-rows = [r for c in gformat.load_manifest(GOLDEN)["cases"] if c["op"] == "fit_motion_svd_batch"
-        for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))]
-print((f"kabsch_eq (PyTorch) vs ogc_ref, R, t and gradients: max |difference| {dev:.1e}; " if dev is not None
-       else "") + f"official cases: {sum(r.ok for r in rows)} of {len(rows)} outputs agree")
+rows = [
+    r
+    for c in gformat.load_manifest(GOLDEN)["cases"]
+    if c["op"] == "fit_motion_svd_batch"
+    for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))
+]
+print(
+    (
+        f"kabsch_eq (PyTorch) vs ogc_ref, R, t and gradients: max |difference| {dev:.1e}; "
+        if dev is not None
+        else ""
+    )
+    + f"official cases: {sum(r.ok for r in rows)} of {len(rows)} outputs agree"
+)
 
 # %%
 assert len(rows) >= 20 and all(r.ok for r in rows), [r for r in rows if not r.ok]
 assert dev is None or dev < 1e-9
-assert res_parts.max() < 1e-5 < 1e-2 < res_all[segm != 0].mean()  # one motion per part fits; one for all does not
+assert (
+    res_parts.max() < 1e-5 < 1e-2 < res_all[segm != 0].mean()
+)  # one motion per part fits; one for all does not
 assert fd_err.min() < 1e-8  # finite differences confirm the analytic gradient
 assert np.all(np.isfinite(g0)) and ours_err.max() < 1e-8  # exact even at repeated singular values
 if svd_err:  # the SVD route loses the gradient near the degeneracy (NaN or O(1) errors in float32)

@@ -63,8 +63,12 @@ def soft(labels, p=0.995):
 x = pc[segm == 0] - pc[segm == 0].mean(0)
 fragmented = segm.copy()  # the base cut in two by a plane through its centre
 fragmented[np.flatnonzero(segm == 0)[x @ np.linalg.svd(x, full_matrices=False)[2][0] > 0]] = segm.max() + 1
-LABELS = {"true parts": segm, "merged lids": np.where(segm == 2, 1, segm), "fragmented base": fragmented,
-          "one segment": np.zeros_like(segm)}
+LABELS = {
+    "true parts": segm,
+    "merged lids": np.where(segm == 2, 1, segm),
+    "fragmented base": fragmented,
+    "one segment": np.zeros_like(segm),
+}
 MASKS = {k: soft(v) for k, v in LABELS.items()}
 viz.show_segmentation_grid([("the pair's frame 1", pc, LABELS)], dpi=100)
 
@@ -85,6 +89,7 @@ viz.show_segmentation_grid([("the pair's frame 1", pc, LABELS)], dpi=100)
 # cloud can be only in favor of one moving direction, thereby resulting in higher errors." A
 # fragmented part is *not* penalised: each fragment still moves rigidly. In code — all $K$
 # Kabsch fits at once:
+
 
 # %%
 def dynamic_eq(p, o, m):
@@ -112,6 +117,7 @@ def dynamic_eq(p, o, m):
 # $r = 0.1$, weight 3; the ball query's first 16 within $r = 0.2$, weight 1). A cut through a
 # part costs along the cut; merging costs nothing.
 
+
 # %%
 def smooth_eq(o, neighbourhoods):
     """eq. 2: o (N, K) soft masks; neighbourhoods: [(weight, (N, H) neighbour indices), ...]."""
@@ -119,7 +125,10 @@ def smooth_eq(o, neighbourhoods):
 
 
 def sapien_neighbourhoods(p, r_knn=0.1, r_ball=0.2):
-    return [(3.0, ops.knn_within_radius(8, r_knn, p[None], p[None])[0]), (1.0, ops.ball_query(r_ball, 16, p[None], p[None])[0])]
+    return [
+        (3.0, ops.knn_within_radius(8, r_knn, p[None], p[None])[0]),
+        (1.0, ops.ball_query(r_ball, 16, p[None], p[None])[0]),
+    ]
 
 
 # %% [markdown]
@@ -127,13 +136,22 @@ def sapien_neighbourhoods(p, r_knn=0.1, r_ball=0.2):
 # terms differently, `config.preset("tiny").train.weights`, for reasons given in notebook 8):
 
 # %%
-table = {name: {"dynamic": float(losses.dynamic_loss(pc[None], m, flow[None])),
-                "smooth": float(losses.smooth_loss(pc[None], m))} for name, m in MASKS.items()}
+table = {
+    name: {
+        "dynamic": float(losses.dynamic_loss(pc[None], m, flow[None])),
+        "smooth": float(losses.smooth_loss(pc[None], m)),
+    }
+    for name, m in MASKS.items()
+}
 print(f"{'mask':16s} {'dynamic':>9s} {'smooth':>9s}")
 for name, row in table.items():
     print(f"{name:16s} {row['dynamic']:9.4f} {row['smooth']:9.4f}")
-print("weights (dynamic, smooth, invariance): official", OGC_WEIGHTS,
-      "| CPU recipe", tuple(config.preset("tiny").train.weights))
+print(
+    "weights (dynamic, smooth, invariance): official",
+    OGC_WEIGHTS,
+    "| CPU recipe",
+    tuple(config.preset("tiny").train.weights),
+)
 fig, axes = plt.subplots(1, 2, figsize=(9, 2.8))
 for ax, term in zip(axes, ["dynamic", "smooth"]):
     ax.bar(list(table), [table[n][term] for n in table], color=["C2", "C3", "C1", "C7"])
@@ -169,8 +187,10 @@ plt.xlabel(r"$w_{smooth}$")
 plt.ylabel(r"$10\,\ell_{dynamic} + w_{smooth}\,\ell_{smooth}$")
 plt.legend(fontsize=7)
 plt.show()
-print(f"the true parts have the lowest loss for w_smooth in [{inside.min():.3f}, {inside.max():.3f}]; "
-      f"below: {winner[0]}, above: {winner[-1]}")
+print(
+    f"the true parts have the lowest loss for w_smooth in [{inside.min():.3f}, {inside.max():.3f}]; "
+    f"below: {winner[0]}, above: {winner[-1]}"
+)
 
 # %% [markdown]
 # **Figure.** The total loss of each mask against the smoothness weight; the true parts win in
@@ -200,17 +220,21 @@ print(f"the true parts have the lowest loss for w_smooth in [{inside.min():.3f},
 # an object the same wherever and however it stands, so that what the dynamic loss taught on
 # moving objects carries over.
 
+
 # %%
 def invariance_eq(o1, o2):
     """eq. 3 both ways: o1, o2 (N, K) soft masks of the same points in two views."""
+
     def reordered(a, b):  # b with its slots moved to the slots of a they match best
         ha, hb = (torch.nn.functional.one_hot(x.argmax(1), x.shape[1]).float() for x in (a, b))
         inter = ha.T @ hb
         iou = inter / (ha.sum(0)[:, None] + hb.sum(0)[None] - inter).clamp(min=1e-10)
         return b[:, linear_sum_assignment(iou.numpy(), maximize=True)[1]].detach()
 
-    return torch.linalg.norm(o1 - reordered(o1, o2), dim=-1).mean() + torch.linalg.norm(
-        o2 - reordered(o2, o1), dim=-1).mean()
+    return (
+        torch.linalg.norm(o1 - reordered(o1, o2), dim=-1).mean()
+        + torch.linalg.norm(o2 - reordered(o2, o1), dim=-1).mean()
+    )
 
 
 # %% [markdown]
@@ -223,8 +247,9 @@ def invariance_eq(o1, o2):
 tc = config.preset("tiny").train
 net_cfg = config.net_config(tc)
 params = segnet.init(np.random.default_rng(2), net_cfg)
-aug_pcs, aug_flows = augment_transform(np.stack([pair["pc1"], pair["pc2"]]), np.stack([pair["flow1"], pair["flow2"]]),
-                                       np.random.default_rng(1))  # [view 1 frame 1, view 1 frame 2, view 2 ...]
+aug_pcs, aug_flows = augment_transform(
+    np.stack([pair["pc1"], pair["pc2"]]), np.stack([pair["flow1"], pair["flow2"]]), np.random.default_rng(1)
+)  # [view 1 frame 1, view 1 frame 2, view 2 ...]
 masks4 = inference.segment(params, net_cfg, aug_pcs.astype(np.float32), n_points=tc.n_points)  # (4, N, K)
 v1, v2 = masks4[0], masks4[2]  # frame 1 in the two views: the same points, moved
 match = match_mask_by_iou(v1[None], v2[None])[0]  # match[i, j] = 1: slot i of view 1 is slot j of view 2
@@ -233,8 +258,11 @@ dist = np.linalg.norm(v1 - v2_matched, axis=-1)
 l_inv = float(losses.invariance_loss(v1[None], v2[None]))
 xy = viz.principal_plane(pc)  # every panel in frame 1's own coordinates: the points correspond
 fig, axes = plt.subplots(1, 4, figsize=(14, 3.3))
-for ax, lab, title in ((axes[0], v1.argmax(1), "view 1: segments"), (axes[1], v2.argmax(1), "view 2: raw slots"),
-                       (axes[2], v2_matched.argmax(1), "view 2: slots matched to view 1")):
+for ax, lab, title in (
+    (axes[0], v1.argmax(1), "view 1: segments"),
+    (axes[1], v2.argmax(1), "view 2: raw slots"),
+    (axes[2], v2_matched.argmax(1), "view 2: slots matched to view 1"),
+):
     ax.scatter(*xy.T, c=viz.label_colors(lab), s=6, linewidths=0)
     ax.set_title(title, fontsize=9)
 sc = axes[3].scatter(*xy.T, c=dist, cmap="magma_r", vmin=0, s=6, linewidths=0)
@@ -247,9 +275,12 @@ for ax in axes:
 plt.tight_layout()
 plt.show()
 aligned = np.mean(v1.argmax(1) == v2_matched.argmax(1))
-print(f"points in the same segment in both views: {100 * np.mean(v1.argmax(1) == v2.argmax(1)):.0f} % by raw slot, "
-      f"{100 * aligned:.0f} % after matching; l_invariant of any hand-made mask with itself: "
-      f"{float(losses.invariance_loss(MASKS['true parts'], MASKS['true parts'])):.1f}")
+print(
+    f"points in the same segment in both views: {100 * np.mean(v1.argmax(1) == v2.argmax(1)):.0f} % "
+    f"by raw slot, "
+    f"{100 * aligned:.0f} % after matching; l_invariant of any hand-made mask with itself: "
+    f"{float(losses.invariance_loss(MASKS['true parts'], MASKS['true parts'])):.1f}"
+)
 
 # %% [markdown]
 # **Figure.** The same points in the two views (drawn where they are in frame 1): the untrained
@@ -272,8 +303,9 @@ frames4, flows4 = [f[None] for f in aug_pcs], [f[None] for f in aug_flows]
 _, terms = losses.ogc_unsup_loss(frames4, [m[None] for m in masks4], flows4, it=None)
 print("untrained network, four frames:", {k: round(v, 4) for k, v in terms.items()})
 hard = np.eye(K)[np.stack([pair["segm1"], pair["segm2"]])]  # the true parts as hard masks, both frames
-_, t_true = losses.ogc_unsup_loss([pc[None], pair["pc2"][None]], [hard[:1], hard[1:]],
-                                  [flow[None], pair["flow2"][None]], it=None)
+_, t_true = losses.ogc_unsup_loss(
+    [pc[None], pair["pc2"][None]], [hard[:1], hard[1:]], [flow[None], pair["flow2"][None]], it=None
+)
 sqrt_sizes = sum(np.sqrt(np.bincount(s)).sum() for s in (pair["segm1"], pair["segm2"]))
 print(f"true parts, two frames: rank {t_true['rank']:.2f} = sum of sqrt(points per part) {sqrt_sizes:.2f}")
 
@@ -301,29 +333,56 @@ M2 /= M2.sum(-1, keepdims=True)
 P, F = pc[None].astype(np.float64), flow[None].astype(np.float64)
 dev = {}
 if HAVE_TORCH:
+
     def against(ours, ours_grads, theirs, *tensors):
         val = theirs(*tensors)
         val.backward()
-        return max([abs(val.item() - float(ours))] + [np.abs(t.grad.numpy() - g[0]).max()
-                                                    for t, g in zip(tensors, ours_grads) if t.requires_grad])
+        return max(
+            [abs(val.item() - float(ours))]
+            + [np.abs(t.grad.numpy() - g[0]).max() for t, g in zip(tensors, ours_grads) if t.requires_grad]
+        )
 
     tp = torch.tensor(P[0])
     tm, tf = torch.tensor(M[0], requires_grad=True), torch.tensor(F[0], requires_grad=True)
-    dev["dynamic"] = against(losses.dynamic_loss(P, M, F), grad(losses.dynamic_loss, (1, 2))(P, M, F),
-                             lambda o, m: dynamic_eq(tp, o, m), tm, tf)
+    dev["dynamic"] = against(
+        losses.dynamic_loss(P, M, F),
+        grad(losses.dynamic_loss, (1, 2))(P, M, F),
+        lambda o, m: dynamic_eq(tp, o, m),
+        tm,
+        tf,
+    )
     tm = torch.tensor(M[0], requires_grad=True)
-    dev["smooth"] = against(losses.smooth_loss(P, M), [grad(lambda m: losses.smooth_loss(P, m))(M)],
-                            lambda o: smooth_eq(o, sapien_neighbourhoods(P[0])), tm)
+    dev["smooth"] = against(
+        losses.smooth_loss(P, M),
+        [grad(lambda m: losses.smooth_loss(P, m))(M)],
+        lambda o: smooth_eq(o, sapien_neighbourhoods(P[0])),
+        tm,
+    )
     tm = torch.tensor(M[0], requires_grad=True)
-    dev["invariance"] = against(losses.invariance_loss(M, M2), [grad(lambda m: losses.invariance_loss(m, M2))(M)],
-                                lambda o: invariance_eq(o, torch.tensor(M2[0])), tm)
+    dev["invariance"] = against(
+        losses.invariance_loss(M, M2),
+        [grad(lambda m: losses.invariance_loss(m, M2))(M)],
+        lambda o: invariance_eq(o, torch.tensor(M2[0])),
+        tm,
+    )
 GOLDEN = paths.tiny_data() / "golden" / "official"
 OPS = {"dynamic_loss", "smooth_loss", "knn_loss", "ballq_loss", "invariance_loss"}
-rows = [r for c in gformat.load_manifest(GOLDEN)["cases"] if c["op"] in OPS
-        for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))]
-print((f"the equations in PyTorch vs ogc_ref (values and gradients): max |difference| "
-       + ", ".join(f"{k} {v:.1e}" for k, v in dev.items()) + "; " if dev else "")
-      + f"official cases: {sum(r.ok for r in rows)} of {len(rows)} outputs agree")
+rows = [
+    r
+    for c in gformat.load_manifest(GOLDEN)["cases"]
+    if c["op"] in OPS
+    for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))
+]
+print(
+    (
+        "the equations in PyTorch vs ogc_ref (values and gradients): max |difference| "
+        + ", ".join(f"{k} {v:.1e}" for k, v in dev.items())
+        + "; "
+        if dev
+        else ""
+    )
+    + f"official cases: {sum(r.ok for r in rows)} of {len(rows)} outputs agree"
+)
 
 # %%
 assert len(rows) >= 30 and all(r.ok for r in rows), [r for r in rows if not r.ok]
@@ -332,7 +391,12 @@ t = table
 assert t["true parts"]["dynamic"] < 0.5 * t["merged lids"]["dynamic"]  # eq. 1 punishes merging two motions
 assert t["fragmented base"]["dynamic"] < 0.5 * t["merged lids"]["dynamic"]  # ... not fragmenting a rigid part
 assert t["one segment"]["dynamic"] == max(r["dynamic"] for r in t.values())
-assert t["fragmented base"]["smooth"] > t["true parts"]["smooth"] >= t["merged lids"]["smooth"] > t["one segment"]["smooth"]
+assert (
+    t["fragmented base"]["smooth"]
+    > t["true parts"]["smooth"]
+    >= t["merged lids"]["smooth"]
+    > t["one segment"]["smooth"]
+)
 assert winner[0] in ("true parts", "fragmented base") and winner[-1] == "one segment"
 assert inside.min() <= OGC_WEIGHTS[1] <= inside.max()  # the official weight lies in the window here
 assert l_inv > 0.05 and aligned > np.mean(v1.argmax(1) == v2.argmax(1))  # views differ; matching aligns slots

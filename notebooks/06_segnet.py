@@ -68,6 +68,7 @@ if HAVE_TORCH:
 # other two building blocks — one MLP layer of the backbone, and the attention of the decoder
 # ($\mathrm{softmax}(QK^\top/\sqrt{d})\,V$ per head, with learnt projections):
 
+
 # %%
 def mask_head(e, s, T=0.05):
     """(B, N, D) point embeddings, (B, K, D) object embeddings -> (B, N, K) soft masks."""
@@ -104,8 +105,10 @@ frame = ds.frames("test")[0]
 cfg = segnet.CONFIGS["sapien"]
 params = segnet.init(np.random.default_rng(0), cfg)
 mask, inter = segnet.apply(params, frame["pc"][None], cfg, return_intermediates=True)
-print(f"parameters: {sum(v.size for v in params.values()):,}   input: {frame['pc'][None].shape}   "
-      f"output masks: {mask.shape}")
+print(
+    f"parameters: {sum(v.size for v in params.values()):,}   input: {frame['pc'][None].shape}   "
+    f"output masks: {mask.shape}"
+)
 for k, v in inter.items():
     if not k.endswith("fps_idx") and "group_idx" not in k:
         print(f"  {k:40s} {tuple(np.shape(v))}")
@@ -131,15 +134,27 @@ print(f"CPU recipe: segnet {tc.segnet!r}, {n_lite:,} parameters, {tc.n_points or
 # from position-dependent noise to parts.
 
 # %%
-tr_cfg = dataclasses.replace(tc, epochs=EPOCHS, lr=3e-3, start_steps=[0, 24, 0], weights=[10.0, 0.1, 0.1],
-                             knn_radius=0.1, ball_q_radius=0.2, restarts=1, aug_transform_epoch=EPOCHS)
+tr_cfg = dataclasses.replace(
+    tc,
+    epochs=EPOCHS,
+    lr=3e-3,
+    start_steps=[0, 24, 0],
+    weights=[10.0, 0.1, 0.1],
+    knn_radius=0.1,
+    ball_q_radius=0.2,
+    restarts=1,
+    aug_transform_epoch=EPOCHS,
+)
 pairs = list(ds.pairs("train", flow="gt", max_objects=N_OBJECTS))
 frames = [{"pc": p["pc1"], "segm": p["segm1"]} for p in pairs]
 untrained = segnet.init(np.random.default_rng(tr_cfg.seed), lite)
 res = train.train_model(pairs, None, tr_cfg, show_progress=False)
-scores = {"untrained": inference.evaluate_model(untrained, lite, frames, n_points=tr_cfg.n_points),
-          "trained": inference.evaluate_model(res.params, res.net_cfg, frames, n_points=tr_cfg.n_points,
-                                              input_scale=res.input_scale)}
+scores = {
+    "untrained": inference.evaluate_model(untrained, lite, frames, n_points=tr_cfg.n_points),
+    "trained": inference.evaluate_model(
+        res.params, res.net_cfg, frames, n_points=tr_cfg.n_points, input_scale=res.input_scale
+    ),
+}
 hist = [h["train_loss"] for h in res.history]
 for k, v in scores.items():
     print(f"{k:10s} F1 {v['F1']:5.1f}  mIoU {v['mIoU']:5.1f}  RI {v['RI']:5.1f}")
@@ -148,9 +163,20 @@ rows = []
 for i in (0, len(pairs) - 1):  # the first and the last training pair's frame 1
     pc = frames[i]["pc"][None]
     m_un = inference.segment(untrained, lite, pc, n_points=tr_cfg.n_points)[0]
-    m_tr = inference.segment(res.params, res.net_cfg, pc, n_points=tr_cfg.n_points, input_scale=res.input_scale)[0]
-    rows.append((f"object {pairs[i]['name']}", pc[0],
-                 {"ground truth": frames[i]["segm"], "untrained": m_un.argmax(-1), "briefly trained": m_tr.argmax(-1)}))
+    m_tr = inference.segment(
+        res.params, res.net_cfg, pc, n_points=tr_cfg.n_points, input_scale=res.input_scale
+    )[0]
+    rows.append(
+        (
+            f"object {pairs[i]['name']}",
+            pc[0],
+            {
+                "ground truth": frames[i]["segm"],
+                "untrained": m_un.argmax(-1),
+                "briefly trained": m_tr.argmax(-1),
+            },
+        )
+    )
 viz.show_segmentation_grid(rows, dpi=100)
 fig, ax = plt.subplots(figsize=(4.5, 2.8))
 ax.plot(range(1, EPOCHS + 1), hist, "o-")
@@ -192,37 +218,64 @@ if HAVE_TORCH:
         ts = [torch.tensor(a, requires_grad=True) for a in arrays]
         t_out = torch_fn(*ts)
         (torch.tensor(Wt) * t_out).sum().backward()
-        return max([np.abs(t_out.detach().numpy() - out).max()] + [np.abs(t.grad.numpy() - gi).max()
-                                                                   for t, gi in zip(ts, g)])
+        return max(
+            [np.abs(t_out.detach().numpy() - out).max()]
+            + [np.abs(t.grad.numpy() - gi).max() for t, gi in zip(ts, g)]
+        )
 
-    dev["mask head"] = vs_torch(lambda e, s: nn.softmax(nn.l2_normalize(e) @ np.swapaxes(nn.l2_normalize(s), 1, 2)
-                                                        / 0.05), mask_head,
-                                rng.standard_normal((2, 50, 16)), rng.standard_normal((2, 8, 16)))
-    dev["MLP layer"] = vs_torch(nn.conv_gn, mlp_layer, rng.standard_normal((2, 50, 12)),
-                                rng.standard_normal((16, 12)), rng.uniform(0.5, 1.5, 16), 0.1 * rng.standard_normal(16))
+    dev["mask head"] = vs_torch(
+        lambda e, s: nn.softmax(nn.l2_normalize(e) @ np.swapaxes(nn.l2_normalize(s), 1, 2) / 0.05),
+        mask_head,
+        rng.standard_normal((2, 50, 16)),
+        rng.standard_normal((2, 8, 16)),
+    )
+    dev["MLP layer"] = vs_torch(
+        nn.conv_gn,
+        mlp_layer,
+        rng.standard_normal((2, 50, 12)),
+        rng.standard_normal((16, 12)),
+        rng.uniform(0.5, 1.5, 16),
+        0.1 * rng.standard_normal(16),
+    )
     E, H = 16, 4
-    p = {"in_proj_weight": 0.3 * rng.standard_normal((3 * E, E)), "in_proj_bias": 0.1 * rng.standard_normal(3 * E),
-         "out_proj.weight": 0.3 * rng.standard_normal((E, E)), "out_proj.bias": 0.1 * rng.standard_normal(E)}
+    p = {
+        "in_proj_weight": 0.3 * rng.standard_normal((3 * E, E)),
+        "in_proj_bias": 0.1 * rng.standard_normal(3 * E),
+        "out_proj.weight": 0.3 * rng.standard_normal((E, E)),
+        "out_proj.bias": 0.1 * rng.standard_normal(E),
+    }
     tp = {k: torch.tensor(v) for k, v in p.items()}
     q, kv = rng.standard_normal((2, 5, E)), rng.standard_normal((2, 30, E))
-    dev["attention"] = vs_torch(lambda a, b: nn.multi_head_attention(a, b, b, p, n_head=H),
-                                lambda a, b: attention(a, b, tp, H), q, kv)
+    dev["attention"] = vs_torch(
+        lambda a, b: nn.multi_head_attention(a, b, b, p, n_head=H), lambda a, b: attention(a, b, tp, H), q, kv
+    )
     mha = torch.nn.MultiheadAttention(E, H, batch_first=True, dtype=torch.float64)
     with torch.no_grad():
         for name, prm in mha.named_parameters():
             prm.copy_(tp[name])
     with torch.no_grad():
         tq, tkv = torch.tensor(q), torch.tensor(kv)
-        dev["vs torch.nn.MultiheadAttention"] = float((mha(tq, tkv, tkv, need_weights=False)[0]
-                                                       - attention(tq, tkv, tp, H)).abs().max())
+        dev["vs torch.nn.MultiheadAttention"] = float(
+            (mha(tq, tkv, tkv, need_weights=False)[0] - attention(tq, tkv, tp, H)).abs().max()
+        )
 GOLDEN = paths.tiny_data() / "golden" / "official"
-rows_g = [r for c in gformat.load_manifest(GOLDEN)["cases"] if c["op"] == "segnet"
-          for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))]
+rows_g = [
+    r
+    for c in gformat.load_manifest(GOLDEN)["cases"]
+    if c["op"] == "segnet"
+    for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))
+]
 worst = max(rows_g, key=lambda r: r.max_abs / max(r.atol, 1e-30))
-print((f"the stages in PyTorch vs ogc_ref (values and gradients): max |difference| {max(dev.values()):.1e}; "
-       if dev else "") + f"official MaskFormer3D: {sum(r.ok for r in rows_g)} of {len(rows_g)} outputs, "
-      f"intermediates and gradients agree (closest to its tolerance: {worst.key}, {worst.max_abs:.1e} "
-      f"against {worst.atol:.0e})")
+print(
+    (
+        f"the stages in PyTorch vs ogc_ref (values and gradients): max |difference| {max(dev.values()):.1e}; "
+        if dev
+        else ""
+    )
+    + f"official MaskFormer3D: {sum(r.ok for r in rows_g)} of {len(rows_g)} outputs, "
+    f"intermediates and gradients agree (closest to its tolerance: {worst.key}, {worst.max_abs:.1e} "
+    f"against {worst.atol:.0e})"
+)
 
 # %%
 assert len(rows_g) >= 100 and all(r.ok for r in rows_g), [r for r in rows_g if not r.ok]

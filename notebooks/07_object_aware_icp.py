@@ -78,7 +78,9 @@ def oa_icp_eq(p1, p2, m, o1, o2, n_iter, tau):
         target = (C / C.sum(1, keepdim=True).clamp(min=1e-10)) @ p2  # p1_i + m_i
         w = o1.T  # (K, N): each object's weights
         mu1, mu2 = w @ p1 / w.sum(1, keepdim=True), w @ target / w.sum(1, keepdim=True)
-        U, _, Vh = torch.linalg.svd(torch.einsum("kn,kni,knj->kij", w, p1 - mu1[:, None], target - mu2[:, None]))
+        U, _, Vh = torch.linalg.svd(
+            torch.einsum("kn,kni,knj->kij", w, p1 - mu1[:, None], target - mu2[:, None])
+        )
         d = torch.det(Vh.mT @ U.mT).sign()
         R = Vh.mT @ torch.diag_embed(torch.stack([torch.ones_like(d), torch.ones_like(d), d], -1)) @ U.mT
         moved = torch.einsum("kij,nj->kni", R, p1) + (mu2 - torch.einsum("kij,kj->ki", R, mu1))[:, None]
@@ -119,11 +121,16 @@ def refine(start, n_iter):
 
 kabsch_flow = icp.weighted_kabsch_flow(pc1, flow0, mask1)
 oa_flow = refine(flow0, N_ITER)
-res = {"initial": eval_flow(gt, flow0), "weighted Kabsch": eval_flow(gt, kabsch_flow),
-       f"object-aware ICP, {N_ITER} it.": eval_flow(gt, oa_flow)}
+res = {
+    "initial": eval_flow(gt, flow0),
+    "weighted Kabsch": eval_flow(gt, kabsch_flow),
+    f"object-aware ICP, {N_ITER} it.": eval_flow(gt, oa_flow),
+}
 print(f"{'':24s} {'EPE3D':>7s} {'AccS':>6s} {'AccR':>6s} {'Outl.':>6s}")
 for k, v in res.items():
-    print(f"{k:24s} {v['EPE3D']:7.4f} {100 * v['AccS']:6.1f} {100 * v['AccR']:6.1f} {100 * v['Outlier']:6.1f}")
+    print(
+        f"{k:24s} {v['EPE3D']:7.4f} {100 * v['AccS']:6.1f} {100 * v['AccR']:6.1f} {100 * v['Outlier']:6.1f}"
+    )
 
 # %% [markdown]
 # Weighted Kabsch removes the noise (one rigid motion per part averages it out) but keeps each
@@ -149,8 +156,12 @@ plt.ylabel("EPE3D")
 plt.legend(fontsize=8)
 plt.show()
 best = ITERS[int(np.argmin(curve))]
-print(f"from the biased flow: lowest EPE3D {min(curve):.4f} after {best} iterations, {curve[ITERS.index(N_ITER)]:.4f} "
-      f"after {N_ITER}, {curve[-1]:.4f} after {ITERS[-1]}; from the true flow: {from_truth[-1]:.4f} after {ITERS[-1]}")
+print(
+    f"from the biased flow: lowest EPE3D {min(curve):.4f} after {best} iterations, "
+    f"{curve[ITERS.index(N_ITER)]:.4f} "
+    f"after {N_ITER}, {curve[-1]:.4f} after {ITERS[-1]}; from the true flow: {from_truth[-1]:.4f} "
+    f"after {ITERS[-1]}"
+)
 
 # %% [markdown]
 # **Figure.** From the biased flow the error falls fast, reaches its lowest after a few
@@ -207,25 +218,41 @@ if HAVE_TORCH:
     dev["OA-ICP flow"] = np.abs(oa_icp_eq(*T, n_iter=N_ITER, tau=TAU).numpy() - oa_flow[0]).max()
     Wm = np.random.default_rng(2).standard_normal((1, pc2.shape[1], K))
     g_ours = grad(lambda m: np.sum(Wm * icp.interpolate_mask_by_flow(pc1[:1], pc2[:1], m, flow0[:1])))(
-        mask1[:1].astype(np.float64))
+        mask1[:1].astype(np.float64)
+    )
     tm = torch.tensor(mask1[0], dtype=torch.float64, requires_grad=True)
     (torch.tensor(Wm[0]) * tm[torch.cdist(T[1], T[0] + T[2]).argmin(1)]).sum().backward()
     dev["mask interpolation gradient"] = np.abs(tm.grad.numpy() - g_ours[0]).max()
 GOLDEN = paths.tiny_data() / "golden" / "official"
-rows = [r for c in gformat.load_manifest(GOLDEN)["cases"]
-        if c["op"] in {"object_aware_icp", "weighted_kabsch", "interpolate_mask_by_flow"}
-        for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))]
-print(("Algorithm 2 in PyTorch vs ogc_ref: max |difference| " + ", ".join(f"{k} {v:.1e}" for k, v in dev.items())
-       + "; " if dev else "") + f"official cases: {sum(r.ok for r in rows)} of {len(rows)} outputs agree")
+rows = [
+    r
+    for c in gformat.load_manifest(GOLDEN)["cases"]
+    if c["op"] in {"object_aware_icp", "weighted_kabsch", "interpolate_mask_by_flow"}
+    for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))
+]
+print(
+    (
+        "Algorithm 2 in PyTorch vs ogc_ref: max |difference| "
+        + ", ".join(f"{k} {v:.1e}" for k, v in dev.items())
+        + "; "
+        if dev
+        else ""
+    )
+    + f"official cases: {sum(r.ok for r in rows)} of {len(rows)} outputs agree"
+)
 
 # %%
 assert len(rows) >= 10 and all(r.ok for r in rows), [r for r in rows if not r.ok]
 assert not dev or (dev["OA-ICP flow"] < 1e-4 and dev["mask interpolation gradient"] < 1e-12), dev
 oa = res[f"object-aware ICP, {N_ITER} it."]
-assert oa["EPE3D"] < 0.8 * res["weighted Kabsch"]["EPE3D"] < 0.8 * res["initial"]["EPE3D"]  # ICP corrects the shift
+assert (
+    oa["EPE3D"] < 0.8 * res["weighted Kabsch"]["EPE3D"] < 0.8 * res["initial"]["EPE3D"]
+)  # ICP corrects the shift
 assert oa["Outlier"] > 0.5 and oa["AccR"] > res["initial"]["AccR"]  # outliers by the 10 % rule, yet better
 assert 0 < best < ITERS[-1] and curve[-1] > min(curve)  # an early minimum, then a slow rise ...
-assert from_truth[-1] > 0.5 * curve[-1] and from_truth[1] > 0  # ... towards a fixed point the true flow drifts to
+assert (
+    from_truth[-1] > 0.5 * curve[-1] and from_truth[1] > 0
+)  # ... towards a fixed point the true flow drifts to
 assert errs[-1].mean() < errs[0].mean()
 print("all checks passed")
 

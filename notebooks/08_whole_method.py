@@ -68,15 +68,24 @@ STAGE0 = "gt+noise:0.01" if FAST else "estimated"  # the flow of round 1
 ds = open_dataset("sapien_tiny")
 cfg = config.preset("tiny")
 rec = cfg.train
-print(f"network {rec.segnet!r} on {rec.n_points} points, K = {rec.n_slot}; {rec.epochs} epochs per round, "
-      f"batches of {rec.batch_size}, lr {rec.lr}")
-print(f"loss weights (dynamic, smooth, invariance) {rec.weights}; smoothness from sample {rec.start_steps[1]}, "
-      f"radii {rec.knn_radius} / {rec.ball_q_radius}; invariance in the last round from epoch "
-      f"{rec.aug_transform_epoch + 1}")
-print(f"R = {cfg.rounds} rounds; OA-ICP after round r: {cfg.icp_iters[:cfg.rounds - 1]} iterations, "
-      f"temperature {cfg.icp_temperature}, accept {cfg.icp_accept!r}; flow estimator preset {cfg.flow_preset!r}")
-print(f"length unit of the network (input_scale) {rec.input_scale} and of the estimator (flow_unit) {cfg.flow_unit} "
-      "(0: derived from the clouds, their RMS radius over units.REFERENCE_RADIUS)")
+print(
+    f"network {rec.segnet!r} on {rec.n_points} points, K = {rec.n_slot}; {rec.epochs} epochs per round, "
+    f"batches of {rec.batch_size}, lr {rec.lr}"
+)
+print(
+    f"loss weights (dynamic, smooth, invariance) {rec.weights}; smoothness from sample {rec.start_steps[1]}, "
+    f"radii {rec.knn_radius} / {rec.ball_q_radius}; invariance in the last round from epoch "
+    f"{rec.aug_transform_epoch + 1}"
+)
+print(
+    f"R = {cfg.rounds} rounds; OA-ICP after round r: {cfg.icp_iters[: cfg.rounds - 1]} iterations, "
+    f"temperature {cfg.icp_temperature}, accept {cfg.icp_accept!r}; flow estimator preset {cfg.flow_preset!r}"
+)
+print(
+    f"length unit of the network (input_scale) {rec.input_scale} and of the estimator (flow_unit) "
+    f"{cfg.flow_unit} "
+    "(0: derived from the clouds, their RMS radius over units.REFERENCE_RADIUS)"
+)
 
 # %% [markdown]
 # The recipe's sample counts (when the smoothness starts, when the learning rate decays) are
@@ -86,14 +95,20 @@ print(f"length unit of the network (input_scale) {rec.input_scale} and of the es
 # one with the lower validation loss (`ogc_ref.probe`, not in the paper); here every seed is
 # shown instead, and the same label-free choice is made at the end.
 
+
 # %%
 def at_budget(tc, n_pairs, epochs=None):
     """The recipe's TrainConfig for n_pairs training pairs and `epochs` epochs, one seed at a time."""
     epochs = epochs or tc.epochs
     f = n_pairs * epochs / (len(ds.pairs("train", view_sel=tc.view_sels)) * tc.epochs)
-    return dataclasses.replace(tc, epochs=epochs, restarts=1, start_steps=[round(s * f) for s in tc.start_steps],
-                               decay_step=max(1, round(tc.decay_step * f)),
-                               aug_transform_epoch=round(tc.aug_transform_epoch * epochs / tc.epochs))
+    return dataclasses.replace(
+        tc,
+        epochs=epochs,
+        restarts=1,
+        start_steps=[round(s * f) for s in tc.start_steps],
+        decay_step=max(1, round(tc.decay_step * f)),
+        aug_transform_epoch=round(tc.aug_transform_epoch * epochs / tc.epochs),
+    )
 
 
 # %% [markdown]
@@ -103,12 +118,26 @@ def at_budget(tc, n_pairs, epochs=None):
 work = Path(tempfile.mkdtemp(prefix="ogc_nb8_"))  # estimated flows go here, never into the bundled data
 if STAGE0 == "estimated":  # both directions of every training pair of the training and validation objects
     for split, n in (("train", N_TRAIN), ("val", N_VAL)):
-        q = flow.estimate_dataset(ds, split, STAGE0, flow_root=work, progress=False, max_objects=n,
-                                  preset=cfg.flow_preset, unit=cfg.flow_unit)
-        print(f"{split:5s}: {q['n_pairs']} flows, EPE3D {q['estimated']['EPE3D']:.4f} (zero flow "
-              f"{q['zero']['EPE3D']:.4f}), AccS {100 * q['estimated']['AccS']:.1f} %")
-TRAIN0 = iterative.flow_pairs(ds, "train", STAGE0, work, iterative.subset(ds, "train", N_TRAIN), view_sel=rec.view_sels)
-VAL0 = iterative.flow_pairs(ds, "val", STAGE0, work, iterative.subset(ds, "val", N_VAL), view_sel=rec.view_sels)
+        q = flow.estimate_dataset(
+            ds,
+            split,
+            STAGE0,
+            flow_root=work,
+            progress=False,
+            max_objects=n,
+            preset=cfg.flow_preset,
+            unit=cfg.flow_unit,
+        )
+        print(
+            f"{split:5s}: {q['n_pairs']} flows, EPE3D {q['estimated']['EPE3D']:.4f} (zero flow "
+            f"{q['zero']['EPE3D']:.4f}), AccS {100 * q['estimated']['AccS']:.1f} %"
+        )
+TRAIN0 = iterative.flow_pairs(
+    ds, "train", STAGE0, work, iterative.subset(ds, "train", N_TRAIN), view_sel=rec.view_sels
+)
+VAL0 = iterative.flow_pairs(
+    ds, "val", STAGE0, work, iterative.subset(ds, "val", N_VAL), view_sel=rec.view_sels
+)
 test_frames = list(ds.frames("test", max_objects=N_TEST))
 tc = at_budget(rec, len(TRAIN0), EPOCHS)
 print(f"{len(TRAIN0)} training pairs, {len(VAL0)} validation pairs, {len(test_frames)} test frames")
@@ -121,6 +150,7 @@ print(f"{len(TRAIN0)} training pairs, {len(VAL0)} validation pairs, {len(test_fr
 # which the recipe derives from the training clouds) and refines both flows of each pair. Every round trains
 # a fresh network from the same seed (as the official scripts do): rounds differ only by their
 # flow.
+
 
 # %%
 def oa_icp(res, pairs, n_iter, accept=cfg.icp_accept):
@@ -139,13 +169,29 @@ def oa_icp(res, pairs, n_iter, accept=cfg.icp_accept):
 def algorithm_1(seed, train_pairs, val_pairs, tc, test):
     rounds = []
     for r in range(1, cfg.rounds + 1):
-        res = train.train_model(train_pairs, val_pairs, dataclasses.replace(tc, seed=seed),  # stage 1
-                                invariance=(r == cfg.rounds), show_progress=False)
-        masks = inference.segment(res.params, res.net_cfg, np.stack([f["pc"] for f in test]),
-                                  n_points=res.n_points, input_scale=res.input_scale)
-        rounds.append({"res": res, "pairs": train_pairs, "flow": iterative.flow_quality(train_pairs),
-                       "test": inference.evaluate_segmentation(masks, np.stack([f["segm"] for f in test])),
-                       "segments": metrics.mask_statistics(masks)["segments"]})
+        res = train.train_model(
+            train_pairs,
+            val_pairs,
+            dataclasses.replace(tc, seed=seed),  # stage 1
+            invariance=(r == cfg.rounds),
+            show_progress=False,
+        )
+        masks = inference.segment(
+            res.params,
+            res.net_cfg,
+            np.stack([f["pc"] for f in test]),
+            n_points=res.n_points,
+            input_scale=res.input_scale,
+        )
+        rounds.append(
+            {
+                "res": res,
+                "pairs": train_pairs,
+                "flow": iterative.flow_quality(train_pairs),
+                "test": inference.evaluate_segmentation(masks, np.stack([f["segm"] for f in test])),
+                "segments": metrics.mask_statistics(masks)["segments"],
+            }
+        )
         if r < cfg.rounds:  # stage 2
             n_iter = cfg.icp_iters[r - 1]
             train_pairs, val_pairs = oa_icp(res, train_pairs, n_iter), oa_icp(res, val_pairs, n_iter)
@@ -167,26 +213,41 @@ runs = {seed: algorithm_1(seed, TRAIN0, VAL0, tc, test_frames) for seed in SEEDS
 # %%
 R = cfg.rounds
 f1 = np.array([[runs[s][r]["test"]["F1"] for r in range(R)] for s in SEEDS])  # (seeds, rounds)
-print(f"{'seed':>4s} {'round':>5s} {'F1':>6s} {'AP':>6s} {'Pre':>6s} {'Rec':>6s} | {'val loss':>8s} "
-      f"{'segments':>8s} {'gain':>5s}")
+print(
+    f"{'seed':>4s} {'round':>5s} {'F1':>6s} {'AP':>6s} {'Pre':>6s} {'Rec':>6s} | {'val loss':>8s} "
+    f"{'segments':>8s} {'gain':>5s}"
+)
 for s in SEEDS:
     for r, rd in enumerate(runs[s]):
         t, sel = rd["test"], rd["res"].selected
-        print(f"{s:4d} {r + 1:5d} {t['F1']:6.1f} {t['AP']:6.1f} {t['Pre']:6.1f} {t['Rec']:6.1f} | "
-              f"{sel['val_loss']:8.4f} {sel['segments']:8.2f} {sel['dynamic_gain']:5.2f}")
+        print(
+            f"{s:4d} {r + 1:5d} {t['F1']:6.1f} {t['AP']:6.1f} {t['Pre']:6.1f} {t['Rec']:6.1f} | "
+            f"{sel['val_loss']:8.4f} {sel['segments']:8.2f} {sel['dynamic_gain']:5.2f}"
+        )
 for r in range(R):
-    print(f"round {r + 1}: test F1 {f1[:, r].mean():.1f} ± {f1[:, r].std():.1f} (mean ± std over {len(SEEDS)} seeds, "
-          f"from {f1[:, r].min():.1f} to {f1[:, r].max():.1f})")
-chosen = min(SEEDS, key=lambda s: runs[s][0]["res"].selected["val_loss"])  # round 1: the same flow for all seeds
-print(f"the label-free choice (lowest round-1 validation loss): seed {chosen}, test F1 "
-      + ", ".join(f"{rd['test']['F1']:.1f}" for rd in runs[chosen]) + " after rounds " + ", ".join(map(str, range(1, R + 1))))
+    print(
+        f"round {r + 1}: test F1 {f1[:, r].mean():.1f} ± {f1[:, r].std():.1f} (mean ± std over "
+        f"{len(SEEDS)} seeds, "
+        f"from {f1[:, r].min():.1f} to {f1[:, r].max():.1f})"
+    )
+chosen = min(
+    SEEDS, key=lambda s: runs[s][0]["res"].selected["val_loss"]
+)  # round 1: the same flow for all seeds
+print(
+    f"the label-free choice (lowest round-1 validation loss): seed {chosen}, test F1 "
+    + ", ".join(f"{rd['test']['F1']:.1f}" for rd in runs[chosen])
+    + " after rounds "
+    + ", ".join(map(str, range(1, R + 1)))
+)
 
 fig, axes = plt.subplots(1, 2, figsize=(11, 3.3))
 for i, s in enumerate(SEEDS):
     for r, rd in enumerate(runs[s]):
         h = rd["res"].history
         style = dict(color=f"C{i}", ls="-" if r == 0 else "--", marker="o" if r == 0 else "s", ms=3)
-        axes[0].plot([x["epoch"] for x in h], [x["val_loss"] for x in h], label=f"seed {s}, round {r + 1}", **style)
+        axes[0].plot(
+            [x["epoch"] for x in h], [x["val_loss"] for x in h], label=f"seed {s}, round {r + 1}", **style
+        )
         axes[1].plot([x["epoch"] for x in h], [x["val_dynamic_gain"] for x in h], **style)
 axes[0].set_ylabel("validation loss")
 axes[1].set_ylabel("validation dynamic gain")
@@ -231,6 +292,7 @@ plt.show()
 # object's refined flow only where it lands closer to the next frame's surface than before
 # (`icp.keep_closer`, label-free; not in the paper).
 
+
 # %%
 def flow_errors(pairs):
     """End-point errors (N,) of the pairs' flow1, the base mask, and the error the moving parts would
@@ -238,7 +300,9 @@ def flow_errors(pairs):
     e, base, folded = [], [], []
     for p in pairs:
         b = p["segm1"] == np.bincount(p["segm1"]).argmax()
-        Rb, tb = kabsch.weighted_kabsch(p["pc1"][None], (p["pc1"] + p["gt_flow1"])[None], b[None].astype(np.float32))
+        Rb, tb = kabsch.weighted_kabsch(
+            p["pc1"][None], (p["pc1"] + p["gt_flow1"])[None], b[None].astype(np.float32)
+        )
         with_base = np.asarray(kabsch.apply_transform(Rb, tb, p["pc1"][None]))[0] - p["pc1"]
         e.append(np.linalg.norm(p["flow1"] - p["gt_flow1"], axis=1))
         folded.append(np.linalg.norm(with_base - p["gt_flow1"], axis=1))
@@ -249,7 +313,12 @@ def flow_errors(pairs):
 
 def flow_row(pairs):
     e, base, folded = flow_errors(pairs)
-    return {**iterative.flow_quality(pairs), "base": e[base].mean(), "moving": e[~base].mean(), "folded": folded}
+    return {
+        **iterative.flow_quality(pairs),
+        "base": e[base].mean(),
+        "moving": e[~base].mean(),
+        "folded": folded,
+    }
 
 
 n_iter = cfg.icp_iters[0]
@@ -257,17 +326,30 @@ stats = {(s, r): flow_row(rd["pairs"]) for s in SEEDS for r, rd in enumerate(run
 other = "closer" if cfg.icp_accept == "all" else "all"  # the other acceptance rule, on the same round-1 masks
 for s in SEEDS:
     stats[s, other] = flow_row(oa_icp(runs[s][0]["res"], TRAIN0, n_iter, accept=other))
-print(f"moving parts moved rigidly with their base would have a mean error of {stats[SEEDS[0], 0]['folded']:.4f}")
+print(
+    f"moving parts moved rigidly with their base would have a mean error of "
+    f"{stats[SEEDS[0], 0]['folded']:.4f}"
+)
 print(f"{'training flow':38s} {'EPE3D':>7s} {'AccS %':>7s} {'base':>7s} {'moving':>7s} | round 1's masks")
 for s in SEEDS:
-    for key, name in ((0, "stage 0"), (1, f"OA-ICP, accept {cfg.icp_accept!r} (round 2)"), (other, f"OA-ICP, accept {other!r}")):
+    for key, name in (
+        (0, "stage 0"),
+        (1, f"OA-ICP, accept {cfg.icp_accept!r} (round 2)"),
+        (other, f"OA-ICP, accept {other!r}"),
+    ):
         q = stats[s, key]
-        print(f"seed {s}: {name:30s} {q['EPE3D']:7.4f} {100 * q['AccS']:7.1f} {q['base']:7.4f} {q['moving']:7.4f}"
-              + (f" | {runs[s][0]['segments']:.2f} segments per test frame" if key == 0 else ""))
+        print(
+            f"seed {s}: {name:30s} {q['EPE3D']:7.4f} {100 * q['AccS']:7.1f} {q['base']:7.4f} "
+            f"{q['moving']:7.4f}"
+            + (f" | {runs[s][0]['segments']:.2f} segments per test frame" if key == 0 else "")
+        )
 
 pair_i = 0
 xy = viz.principal_plane(TRAIN0[pair_i]["pc1"])
-maps = [np.linalg.norm(rd["pairs"][pair_i]["flow1"] - rd["pairs"][pair_i]["gt_flow1"], axis=1) for rd in runs[chosen]]
+maps = [
+    np.linalg.norm(rd["pairs"][pair_i]["flow1"] - rd["pairs"][pair_i]["gt_flow1"], axis=1)
+    for rd in runs[chosen]
+]
 fig = plt.figure(figsize=(12, 3.4))
 grid = fig.add_gridspec(1, R + 3, width_ratios=[1] * R + [0.06, 0.45, 1.2], wspace=0.25)
 axes = [fig.add_subplot(grid[0, r]) for r in range(R)]
@@ -311,18 +393,26 @@ plt.show()
 # round 1's masks*: round 2 learns round 1's segmentation back from it. Round 2's test
 # segmentation, scored against round 1's instead of the ground truth:
 
+
 # %%
 def test_labels(res):
-    return inference.segment(res.params, res.net_cfg, np.stack([f["pc"] for f in test_frames]),
-                             n_points=res.n_points, input_scale=res.input_scale)
+    return inference.segment(
+        res.params,
+        res.net_cfg,
+        np.stack([f["pc"] for f in test_frames]),
+        n_points=res.n_points,
+        input_scale=res.input_scale,
+    )
 
 
 agree = {}
 for s in SEEDS:
     m1, m2 = (test_labels(rd["res"]) for rd in runs[s])
     agree[s] = inference.evaluate_segmentation(m2, m1.argmax(-1))["F1"]
-    print(f"seed {s}: round 2 against round 1 F1 {agree[s]:.1f} (against the ground truth: round 1 "
-          f"{runs[s][0]['test']['F1']:.1f}, round 2 {runs[s][1]['test']['F1']:.1f})")
+    print(
+        f"seed {s}: round 2 against round 1 F1 {agree[s]:.1f} (against the ground truth: round 1 "
+        f"{runs[s][0]['test']['F1']:.1f}, round 2 {runs[s][1]['test']['F1']:.1f})"
+    )
 
 # %% [markdown]
 # Scored against round 1, every seed's round-2 segmentation agrees far better than with the
@@ -340,17 +430,29 @@ for s in SEEDS:
 # %%
 val_frames = list(ds.pairs("val", view_sel=ds.test_view_sel, flow=STAGE0, flow_root=work, max_objects=N_VAL))
 if STAGE0 == "estimated":  # the test frames' flow to the next view, estimated as in stage 0
-    test_with_flow = [dict(p, flow1=flow.estimate(p["pc1"], p["pc2"], preset=cfg.flow_preset, unit=cfg.flow_unit))
-                      for p in ds.pairs("test", view_sel=ds.test_view_sel, max_objects=N_TEST)]
+    test_with_flow = [
+        dict(p, flow1=flow.estimate(p["pc1"], p["pc2"], preset=cfg.flow_preset, unit=cfg.flow_unit))
+        for p in ds.pairs("test", view_sel=ds.test_view_sel, max_objects=N_TEST)
+    ]
 else:
     test_with_flow = list(ds.pairs("test", view_sel=ds.test_view_sel, flow=STAGE0, max_objects=N_TEST))
 assert [p["name"] for p in test_with_flow] == [f["name"] for f in test_frames]  # the same frames, in order
-NAMES = {"ward_linkage": "WardLinkage", "dbscan": "DBSCAN", "traj_affinity": "TrajAffn", "ssc": "SSC",
-         "one_segment": "one segment"}
+NAMES = {
+    "ward_linkage": "WardLinkage",
+    "dbscan": "DBSCAN",
+    "traj_affinity": "TrajAffn",
+    "ssc": "SSC",
+    "one_segment": "one segment",
+}
 if FAST:
     NAMES.pop("ssc")
 segms = np.stack([p["segm1"] for p in test_with_flow])
-table, chosen_param, labels_of, segments = {}, {}, {}, {"ground truth": np.mean([len(np.unique(g)) for g in segms])}
+table, chosen_param, labels_of, segments = (
+    {},
+    {},
+    {},
+    {"ground truth": np.mean([len(np.unique(g)) for g in segms])},
+)
 for m, name in NAMES.items():
     par = {}
     if baselines.FREE_PARAM[m]:
@@ -370,13 +472,19 @@ cols = ["AP", "PQ", "F1", "Pre", "Rec", "mIoU", "RI"]
 order = sorted(table, key=lambda k: -table[k]["F1"])
 print(f"{'method':28s}" + "".join(f"{c:>7s}" for c in cols) + "  segments per frame")
 for k in order:
-    extra = f"  ± {table[k]['± F1']:.1f} F1 over seeds" if "± F1" in table[k] else f"  {chosen_param[k] or ''}"
+    extra = (
+        f"  ± {table[k]['± F1']:.1f} F1 over seeds" if "± F1" in table[k] else f"  {chosen_param[k] or ''}"
+    )
     print(f"{k:28s}" + "".join(f"{table[k][c]:7.1f}" for c in cols) + f"  {segments[k]:5.2f}" + extra)
 print(f"{'ground truth':28s}" + " " * 7 * len(cols) + f"  {segments['ground truth']:5.2f}")
 
 fig, ax = plt.subplots(figsize=(7.5, 3))
-ax.barh(range(len(order)), [table[k]["F1"] for k in order], xerr=[table[k].get("± F1", 0) for k in order],
-        color=["C3" if k.startswith("OGC") else "0.6" for k in order])
+ax.barh(
+    range(len(order)),
+    [table[k]["F1"] for k in order],
+    xerr=[table[k].get("± F1", 0) for k in order],
+    color=["C3" if k.startswith("OGC") else "0.6" for k in order],
+)
 ax.set_yticks(range(len(order)))
 ax.set_yticklabels(order, fontsize=8)
 ax.invert_yaxis()
@@ -404,10 +512,14 @@ for i in np.linspace(0, len(test_with_flow) - 1, 3).astype(int):  # three object
     cols_i = {"ground truth": p["segm1"]}
     for r, rd in enumerate(runs[chosen]):
         res = rd["res"]
-        m = inference.segment(res.params, res.net_cfg, p["pc1"][None], n_points=res.n_points, input_scale=res.input_scale)
+        m = inference.segment(
+            res.params, res.net_cfg, p["pc1"][None], n_points=res.n_points, input_scale=res.input_scale
+        )
         cols_i[f"OGC round {r + 1}, seed {chosen}"] = m[0].argmax(-1)
     res = runs[best_gain][-1]["res"]
-    m = inference.segment(res.params, res.net_cfg, p["pc1"][None], n_points=res.n_points, input_scale=res.input_scale)
+    m = inference.segment(
+        res.params, res.net_cfg, p["pc1"][None], n_points=res.n_points, input_scale=res.input_scale
+    )
     cols_i[f"OGC round {R}, seed {best_gain}"] = m[0].argmax(-1)
     cols_i[best_base] = labels_of[best_base][i]  # test_with_flow[i] is test_frames[i]
     rows.append((f"test {p['name']}, view {p['view_sel'][0]}", p["pc1"], cols_i))
@@ -447,18 +559,35 @@ viz.show_segmentation_grid(rows, dpi=100)
 # notebook 5).
 
 # %%
-small = {s: iterative.flow_pairs(ds, s, STAGE0, work, iterative.subset(ds, s, 1), view_sel=rec.view_sels)
-         for s in ("train", "val")}
+small = {
+    s: iterative.flow_pairs(ds, s, STAGE0, work, iterative.subset(ds, s, 1), view_sel=rec.view_sels)
+    for s in ("train", "val")
+}
 small_tc = dataclasses.replace(at_budget(rec, len(small["train"]), 2), aug_transform_epoch=1)
 mine = [rd["test"] for rd in algorithm_1(0, small["train"], small["val"], small_tc, test_frames[:8])]
-lib = iterative.run_ogc(ds, dataclasses.replace(cfg, train=small_tc), work / "runs", flow=STAGE0, flow_root=work,
-                        max_objects=1, test_frames=test_frames[:8], show_progress=False, icp_splits=("train", "val"))
+lib = iterative.run_ogc(
+    ds,
+    dataclasses.replace(cfg, train=small_tc),
+    work / "runs",
+    flow=STAGE0,
+    flow_root=work,
+    max_objects=1,
+    test_frames=test_frames[:8],
+    show_progress=False,
+    icp_splits=("train", "val"),
+)
 same = max(abs(a[k] - b["OGC"][k]) for a, b in zip(mine, lib) for k in a)
 GOLDEN = paths.tiny_data() / "golden" / "official"
-rows_g = [r for c in gformat.load_manifest(GOLDEN)["cases"] if c["op"] in {"ogc_unsup_loss", "augment_transform"}
-          for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))]
-print(f"the loop vs iterative.run_ogc: max |difference| of the test scores {same:.1e}; "
-      f"official cases: {sum(r.ok for r in rows_g)} of {len(rows_g)} outputs agree")
+rows_g = [
+    r
+    for c in gformat.load_manifest(GOLDEN)["cases"]
+    if c["op"] in {"ogc_unsup_loss", "augment_transform"}
+    for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))
+]
+print(
+    f"the loop vs iterative.run_ogc: max |difference| of the test scores {same:.1e}; "
+    f"official cases: {sum(r.ok for r in rows_g)} of {len(rows_g)} outputs agree"
+)
 
 # %%
 assert same < 1e-9 and len(rows_g) >= 10 and all(r.ok for r in rows_g), [r for r in rows_g if not r.ok]
@@ -478,8 +607,12 @@ if not FAST:  # the claims of the text, on the full run
     assert runs[c][-1]["res"].selected["epoch"] > inv_ep and gain[c, 1] < 0.05
     assert runs[c][1]["test"]["Pre"] == max(runs[s][r]["test"]["Pre"] for s in SEEDS for r in range(R))
     assert runs[c][0]["test"]["F1"] < runs[c][1]["test"]["F1"] <= table["one segment"]["F1"]
-    assert runs[c][1]["test"]["F1"] - runs[c][0]["test"]["F1"] > f1[:, 1].mean() - f1[:, 0].mean()  # > the rise
-    assert runs[chosen][0]["res"].selected["segments"] == min(runs[s][0]["res"].selected["segments"] for s in SEEDS)
+    assert (
+        runs[c][1]["test"]["F1"] - runs[c][0]["test"]["F1"] > f1[:, 1].mean() - f1[:, 0].mean()
+    )  # > the rise
+    assert runs[chosen][0]["res"].selected["segments"] == min(
+        runs[s][0]["res"].selected["segments"] for s in SEEDS
+    )
     for s in SEEDS:  # OA-ICP: EPE3D falls, on the moving parts; the base's error rises; AccS falls
         st0, st1, oth = stats[s, 0], stats[s, 1], stats[s, other]
         assert st1["EPE3D"] < st0["EPE3D"] and st1["AccS"] < st0["AccS"]
@@ -489,7 +622,9 @@ if not FAST:  # the claims of the text, on the full run
             assert oth["AccS"] > st1["AccS"] + 0.05 and oth["base"] < st1["base"]
             assert oth["EPE3D"] < st0["EPE3D"] and oth["EPE3D"] - st1["EPE3D"] < 0.002
     classical = ("WardLinkage", "DBSCAN", "TrajAffn", "SSC")
-    assert all(min(ogc["F1"], ogc1["F1"]) > table[k]["F1"] for k in classical)  # above the classical baselines
+    assert all(
+        min(ogc["F1"], ogc1["F1"]) > table[k]["F1"] for k in classical
+    )  # above the classical baselines
     assert table["one segment"]["F1"] >= max(ogc["F1"], ogc1["F1"])  # ... not above the floor
     assert all(agree[s] > runs[s][1]["test"]["F1"] + 15 for s in SEEDS)  # round 2 learns round 1 back
 print("all checks passed")

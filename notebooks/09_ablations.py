@@ -70,10 +70,16 @@ SEED = 0
 ds = open_dataset("sapien_tiny")
 rec = config.preset("tiny").train
 f = N_TRAIN * EPOCHS / (len(ds.names("train")) * rec.epochs)  # this run's samples / the recipe's
-base = dataclasses.replace(rec, epochs=EPOCHS, seed=SEED, restarts=1, min_dynamic_gain=0.0,
-                           start_steps=[round(s * f) for s in rec.start_steps],
-                           decay_step=max(1, round(rec.decay_step * f)),
-                           aug_transform_epoch=round(rec.aug_transform_epoch * EPOCHS / rec.epochs))
+base = dataclasses.replace(
+    rec,
+    epochs=EPOCHS,
+    seed=SEED,
+    restarts=1,
+    min_dynamic_gain=0.0,
+    start_steps=[round(s * f) for s in rec.start_steps],
+    decay_step=max(1, round(rec.decay_step * f)),
+    aug_transform_epoch=round(rec.aug_transform_epoch * EPOCHS / rec.epochs),
+)
 w_dyn, w_smooth, w_inv = base.weights
 VARIANTS = {
     "full": [w_dyn, w_smooth, w_inv],
@@ -84,12 +90,16 @@ VARIANTS = {
 train_pairs = list(ds.pairs("train", flow="gt", max_objects=N_TRAIN, view_sel=base.view_sels))
 val_pairs = list(ds.pairs("val", flow="gt", max_objects=N_VAL, view_sel=base.view_sels))
 test = list(ds.frames("test", max_objects=N_TEST))
-print(f"{len(train_pairs)} training pairs, {len(val_pairs)} validation pairs, {len(test)} test frames; "
-      f"{EPOCHS} epochs, invariance from epoch {base.aug_transform_epoch + 1}, smoothness from sample "
-      f"{base.start_steps[1]}; weights (dynamic, smooth, invariance) of the full loss {VARIANTS['full']}")
+print(
+    f"{len(train_pairs)} training pairs, {len(val_pairs)} validation pairs, {len(test)} test frames; "
+    f"{EPOCHS} epochs, invariance from epoch {base.aug_transform_epoch + 1}, smoothness from sample "
+    f"{base.start_steps[1]}; weights (dynamic, smooth, invariance) of the full loss {VARIANTS['full']}"
+)
 
-runs = {name: train.train_model(train_pairs, val_pairs, dataclasses.replace(base, weights=w), show_progress=False)
-        for name, w in VARIANTS.items()}
+runs = {
+    name: train.train_model(train_pairs, val_pairs, dataclasses.replace(base, weights=w), show_progress=False)
+    for name, w in VARIANTS.items()
+}
 
 # %% [markdown]
 # ## The table
@@ -103,8 +113,13 @@ segms = np.stack([t["segm"] for t in test])
 pcs = np.stack([t["pc"] for t in test])
 masks, table = {}, {}
 for name, res in runs.items():
-    masks[name] = inference.segment(res.params, res.net_cfg, pcs, n_points=res.n_points, input_scale=res.input_scale)
-    table[name] = {**inference.evaluate_segmentation(masks[name], segms), **metrics.mask_statistics(masks[name])}
+    masks[name] = inference.segment(
+        res.params, res.net_cfg, pcs, n_points=res.n_points, input_scale=res.input_scale
+    )
+    table[name] = {
+        **inference.evaluate_segmentation(masks[name], segms),
+        **metrics.mask_statistics(masks[name]),
+    }
 one = np.stack([baselines.labels_to_mask(baselines.one_segment(p), 1) for p in pcs])  # notebook 1's floor
 table["one segment"] = {**inference.evaluate_segmentation(one, segms), **metrics.mask_statistics(one)}
 gt_segments = np.mean([len(np.unique(s)) for s in segms])
@@ -149,30 +164,52 @@ from ogc_ref.data import augment_transform  # noqa: E402
 
 rng = np.random.default_rng(1)
 two = np.stack([augment_transform(np.stack([p, p]), None, rng)[0][[0, 2]] for p in pcs]).astype(np.float32)
-print(f"{'':14s}{'epoch':>6s}{'dynamic':>10s}{'smooth':>10s}{'segments':>10s}{'gain':>7s}{'invariance (test)':>19s}")
+print(
+    f"{'':14s}{'epoch':>6s}{'dynamic':>10s}{'smooth':>10s}"
+    f"{'segments':>10s}{'gain':>7s}{'invariance (test)':>19s}"
+)
 kept = {}
 for name, res in runs.items():
     h = res.history[res.selected["epoch"] - 1]
-    m1, m2 = (inference.segment(res.params, res.net_cfg, two[:, v], n_points=res.n_points, input_scale=res.input_scale)
-              for v in (0, 1))
-    kept[name] = {"dynamic": h["val_dynamic"], "smooth": h["val_smooth"], "segments": h["val_segments"],
-                  "gain": h["val_dynamic_gain"], "invariance": float(losses.invariance_loss(m1, m2))}
+    m1, m2 = (
+        inference.segment(
+            res.params, res.net_cfg, two[:, v], n_points=res.n_points, input_scale=res.input_scale
+        )
+        for v in (0, 1)
+    )
+    kept[name] = {
+        "dynamic": h["val_dynamic"],
+        "smooth": h["val_smooth"],
+        "segments": h["val_segments"],
+        "gain": h["val_dynamic_gain"],
+        "invariance": float(losses.invariance_loss(m1, m2)),
+    }
     k = kept[name]
-    print(f"{name:14s}{res.selected['epoch']:6d}{k['dynamic']:10.4f}{k['smooth']:10.4f}{k['segments']:10.2f}"
-          f"{k['gain']:7.2f}{k['invariance']:19.4f}")
+    print(
+        f"{name:14s}{res.selected['epoch']:6d}{k['dynamic']:10.4f}{k['smooth']:10.4f}{k['segments']:10.2f}"
+        f"{k['gain']:7.2f}{k['invariance']:19.4f}"
+    )
 
 unit = np.float32(runs["full"].input_scale)  # the recipe's length unit, derived from the training clouds
 val = stack_pairs(val_pairs, base.n_points)  # epoch 0: the untrained network every run starts from
 val = (val[0] / unit, val[1] / unit, val[2])
 untrained = segnet.init(np.random.default_rng(SEED), runs["full"].net_cfg)
-_, t0 = validation_loss(untrained, runs["full"].net_cfg, dataclasses.replace(base, weights=VARIANTS["full"]), *val)
-print(f"untrained: {t0['segments']:.2f} segments per validation cloud, the largest holding "
-      f"{100 * t0['largest']:.0f} % of its points; dynamic gain {t0['dynamic_gain']:.2f}")
+_, t0 = validation_loss(
+    untrained, runs["full"].net_cfg, dataclasses.replace(base, weights=VARIANTS["full"]), *val
+)
+print(
+    f"untrained: {t0['segments']:.2f} segments per validation cloud, the largest holding "
+    f"{100 * t0['largest']:.0f} % of its points; dynamic gain {t0['dynamic_gain']:.2f}"
+)
 fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
 for i, (name, res) in enumerate(runs.items()):
     ep = [0] + [h["epoch"] for h in res.history]
-    axes[0].plot(ep, [t0["segments"]] + [h["val_segments"] for h in res.history], "o-", ms=3, color=f"C{i}", label=name)
-    axes[1].plot(ep, [t0["dynamic_gain"]] + [h["val_dynamic_gain"] for h in res.history], "o-", ms=3, color=f"C{i}")
+    axes[0].plot(
+        ep, [t0["segments"]] + [h["val_segments"] for h in res.history], "o-", ms=3, color=f"C{i}", label=name
+    )
+    axes[1].plot(
+        ep, [t0["dynamic_gain"]] + [h["val_dynamic_gain"] for h in res.history], "o-", ms=3, color=f"C{i}"
+    )
 axes[0].axhline(gt_segments, color="0.5", ls=":", label="ground truth")
 axes[0].set_ylabel("segments per cloud (validation)")
 axes[1].set_ylabel("dynamic gain (validation)")
@@ -192,8 +229,11 @@ plt.show()
 # %%
 k = kept["full"]
 weighted = {"dynamic": w_dyn * k["dynamic"], "smooth": w_smooth * k["smooth"]}
-print(f"full loss: dynamic {w_dyn} x {k['dynamic']:.4f} = {weighted['dynamic']:.4f}, smoothness {w_smooth} x "
-      f"{k['smooth']:.4f} = {weighted['smooth']:.4f} ({weighted['smooth'] / weighted['dynamic']:.2f} of the dynamic term)")
+print(
+    f"full loss: dynamic {w_dyn} x {k['dynamic']:.4f} = {weighted['dynamic']:.4f}, smoothness {w_smooth} x "
+    f"{k['smooth']:.4f} = {weighted['smooth']:.4f} ({weighted['smooth'] / weighted['dynamic']:.2f} "
+    f"of the dynamic term)"
+)
 
 # %% [markdown]
 # ## What the outputs show
@@ -234,24 +274,45 @@ print(f"full loss: dynamic {w_dyn} x {k['dynamic']:.4f} = {weighted['dynamic']:.
 # `UnsupervisedOGCLoss` cases (`ogc_ref.golden`; its terms one by one in notebook 5).
 
 # %%
-aug_p, aug_f = augment_transform(np.stack([train_pairs[0]["pc1"], train_pairs[0]["pc2"]]),
-                                 np.stack([train_pairs[0]["flow1"], train_pairs[0]["flow2"]]),
-                                 np.random.default_rng(0))
+aug_p, aug_f = augment_transform(
+    np.stack([train_pairs[0]["pc1"], train_pairs[0]["pc2"]]),
+    np.stack([train_pairs[0]["flow1"], train_pairs[0]["flow2"]]),
+    np.random.default_rng(0),
+)
 res = runs["full"]
 fr = [aug_p[t][None].astype(np.float64) for t in range(4)]
 fl = [aug_f[t][None].astype(np.float64) for t in range(4)]
-ms = [inference.segment(res.params, res.net_cfg, p.astype(np.float32), input_scale=res.input_scale).astype(np.float64)
-      for p in fr]
-kw = dict(smooth=dict(knn=dict(k=base.knn_k, radius=base.knn_radius), ball_q=dict(k=base.ball_q_k, radius=base.ball_q_radius)))
+ms = [
+    inference.segment(res.params, res.net_cfg, p.astype(np.float32), input_scale=res.input_scale).astype(
+        np.float64
+    )
+    for p in fr
+]
+kw = dict(
+    smooth=dict(
+        knn=dict(k=base.knn_k, radius=base.knn_radius),
+        ball_q=dict(k=base.ball_q_k, radius=base.ball_q_radius),
+    )
+)
 _, t_full = losses.ogc_unsup_loss(fr, ms, fl, None, weights=tuple(VARIANTS["full"]), **kw)
-dev = max(abs(float(losses.ogc_unsup_loss(fr, ms, fl, None, weights=tuple(w), **kw)[0])
-              - sum(wi * t_full[k] for wi, k in zip(w, ("dynamic", "smooth", "invariance"))))
-          for w in VARIANTS.values())
+dev = max(
+    abs(
+        float(losses.ogc_unsup_loss(fr, ms, fl, None, weights=tuple(w), **kw)[0])
+        - sum(wi * t_full[k] for wi, k in zip(w, ("dynamic", "smooth", "invariance")))
+    )
+    for w in VARIANTS.values()
+)
 GOLDEN = paths.tiny_data() / "golden" / "official"
-rows_g = [r for c in gformat.load_manifest(GOLDEN)["cases"] if c["op"] == "ogc_unsup_loss"
-          for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))]
-print(f"each variant's loss vs the weighted sum of the terms: max |difference| {dev:.1e}; "
-      f"official cases: {sum(r.ok for r in rows_g)} of {len(rows_g)} outputs agree")
+rows_g = [
+    r
+    for c in gformat.load_manifest(GOLDEN)["cases"]
+    if c["op"] == "ogc_unsup_loss"
+    for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))
+]
+print(
+    f"each variant's loss vs the weighted sum of the terms: max |difference| {dev:.1e}; "
+    f"official cases: {sum(r.ok for r in rows_g)} of {len(rows_g)} outputs agree"
+)
 
 # %%
 assert dev < 1e-9 and len(rows_g) >= 4 and all(r.ok for r in rows_g), [r for r in rows_g if not r.ok]
@@ -262,10 +323,14 @@ same_as_one = [c for c in cols if c != "AP"]  # AP ranks the segments by the mas
 assert np.allclose([t["w/o dynamic"][c] for c in same_as_one], [t["one segment"][c] for c in same_as_one])
 if not FAST:  # the claims of the text, on the full run
     others = [n for n in runs if n != "w/o dynamic"]
-    assert t["w/o dynamic"]["largest"] > 0.99 and k["w/o dynamic"]["gain"] < 0.02  # collapsed, explains nothing
+    assert (
+        t["w/o dynamic"]["largest"] > 0.99 and k["w/o dynamic"]["gain"] < 0.02
+    )  # collapsed, explains nothing
     assert all(h["val_largest"] > 0.95 for h in runs["w/o dynamic"].history)  # at every epoch
     assert max(k["w/o dynamic"]["smooth"], k["w/o dynamic"]["invariance"]) < 0.01  # the shortcut: ~0 for both
-    assert all(t["w/o dynamic"]["Pre"] > t[n]["Pre"] and t["w/o dynamic"]["Rec"] < t[n]["Rec"] for n in others)
+    assert all(
+        t["w/o dynamic"]["Pre"] > t[n]["Pre"] and t["w/o dynamic"]["Rec"] < t[n]["Rec"] for n in others
+    )
     assert t["w/o smooth"]["segments"] > t["full"]["segments"] and t["w/o smooth"]["Pre"] < t["full"]["Pre"]
     assert abs(k["w/o smooth"]["dynamic"] / k["full"]["dynamic"] - 1) < 0.1  # the same dynamic loss
     assert k["w/o smooth"]["smooth"] == max(k[n]["smooth"] for n in runs)

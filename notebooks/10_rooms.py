@@ -31,7 +31,6 @@ import dataclasses
 import tempfile
 from pathlib import Path
 
-import matplotlib.pyplot as plt
 import numpy as np
 from IPython.display import Image, display
 
@@ -57,8 +56,11 @@ work = Path(tempfile.mkdtemp(prefix="ogc_nb10_"))
 pair = ds.pairs("train", flow="gt")[0]
 display(Image(filename=str(viz.plot_room_pair(pair, work / "room.png", dpi=100))))
 sizes = np.bincount(pair["segm1"])
-print(f"room {pair['name']}: {len(sizes)} objects, {len(pair['pc1'])} points, the largest object "
-      f"{100 * sizes.max() / sizes.sum():.0f} % of them; |flow| mean {np.linalg.norm(pair['flow1'], axis=1).mean():.3f}")
+print(
+    f"room {pair['name']}: {len(sizes)} objects, {len(pair['pc1'])} points, the largest object "
+    f"{100 * sizes.max() / sizes.sum():.0f} % of them; |flow| mean "
+    f"{np.linalg.norm(pair['flow1'], axis=1).mean():.3f}"
+)
 
 # %% [markdown]
 # ## The recipe for rooms
@@ -75,14 +77,19 @@ print(f"room {pair['name']}: {len(sizes)} objects, {len(pair['pc1'])} points, th
 # %%
 cfg = config.preset("tiny-ogcdr")
 rec = cfg.train
-print(f"network {rec.segnet!r} on {rec.n_points} points, K = {rec.n_slot}; {rec.epochs} epochs per round, lr {rec.lr}; "
-      f"smoothness radii {rec.knn_radius} / {rec.ball_q_radius}; R = {cfg.rounds}")
+print(
+    f"network {rec.segnet!r} on {rec.n_points} points, K = {rec.n_slot}; {rec.epochs} epochs per "
+    f"round, lr {rec.lr}; "
+    f"smoothness radii {rec.knn_radius} / {rec.ball_q_radius}; R = {cfg.rounds}"
+)
 room = pair["pc1"]
 sub = room[inference.fps_subsample(room, rec.n_points)]
 share = {}
-for name, pts, radius in ((f"{len(room)} points, radius 0.02 x sqrt(2048/{len(room)})", room, 0.02 * np.sqrt(2048 / len(room))),
-                          (f"{rec.n_points} points, the official radius 0.02", sub, 0.02),
-                          (f"{rec.n_points} points, the recipe's radius {rec.knn_radius}", sub, rec.knn_radius)):
+for name, pts, radius in (
+    (f"{len(room)} points, radius 0.02 x sqrt(2048/{len(room)})", room, 0.02 * np.sqrt(2048 / len(room))),
+    (f"{rec.n_points} points, the official radius 0.02", sub, 0.02),
+    (f"{rec.n_points} points, the recipe's radius {rec.knn_radius}", sub, rec.knn_radius),
+):
     d, _ = ops.knn(9, pts[None], pts[None])  # the point itself and its 8 nearest neighbours
     share[name] = float((d[0, :, 1:] < radius).mean())
     print(f"{name:48s}: {100 * share[name]:5.1f} % of the 8 nearest neighbours inside the radius")
@@ -99,26 +106,53 @@ dense_share, official_share, recipe_share = share.values()
 # %%
 if STAGE0 == "estimated":
     for split, n in (("train", N_TRAIN), ("val", N_VAL)):
-        q = flow.estimate_dataset(ds, split, STAGE0, flow_root=work, progress=False, max_objects=n,
-                                  preset=cfg.flow_preset, unit=cfg.flow_unit)
-        print(f"{split:5s}: {q['n_pairs']} flows, EPE3D {q['estimated']['EPE3D']:.4f} (zero flow "
-              f"{q['zero']['EPE3D']:.4f}), AccS {100 * q['estimated']['AccS']:.1f} %")
+        q = flow.estimate_dataset(
+            ds,
+            split,
+            STAGE0,
+            flow_root=work,
+            progress=False,
+            max_objects=n,
+            preset=cfg.flow_preset,
+            unit=cfg.flow_unit,
+        )
+        print(
+            f"{split:5s}: {q['n_pairs']} flows, EPE3D {q['estimated']['EPE3D']:.4f} (zero flow "
+            f"{q['zero']['EPE3D']:.4f}), AccS {100 * q['estimated']['AccS']:.1f} %"
+        )
 n_pairs = N_TRAIN * len(rec.view_sels)
 epochs = EPOCHS or rec.epochs
 f = n_pairs * epochs / (len(ds.names("train")) * len(rec.view_sels) * rec.epochs)
-tc = dataclasses.replace(rec, epochs=epochs, seed=SEED, restarts=1, start_steps=[round(s * f) for s in rec.start_steps],
-                         decay_step=max(1, round(rec.decay_step * f)),
-                         aug_transform_epoch=round(rec.aug_transform_epoch * epochs / rec.epochs))
+tc = dataclasses.replace(
+    rec,
+    epochs=epochs,
+    seed=SEED,
+    restarts=1,
+    start_steps=[round(s * f) for s in rec.start_steps],
+    decay_step=max(1, round(rec.decay_step * f)),
+    aug_transform_epoch=round(rec.aug_transform_epoch * epochs / rec.epochs),
+)
 test = list(ds.frames("test", max_objects=N_TEST))
-rounds = iterative.run_ogc(ds, dataclasses.replace(cfg, train=tc), work / "runs", flow=STAGE0, flow_root=work,
-                           test_frames=test, icp_splits=("train", "val"), show_progress=False,
-                           ids=ds.names("train")[:N_TRAIN] + ds.names("val")[:N_VAL])
+rounds = iterative.run_ogc(
+    ds,
+    dataclasses.replace(cfg, train=tc),
+    work / "runs",
+    flow=STAGE0,
+    flow_root=work,
+    test_frames=test,
+    icp_splits=("train", "val"),
+    show_progress=False,
+    ids=ds.names("train")[:N_TRAIN] + ds.names("val")[:N_VAL],
+)
 for r in rounds:
     icp = r.get("icp", {}).get("train")
-    print(f"round {r['round']}: training flow EPE3D {r['flow']['EPE3D']:.4f}, AccS {100 * r['flow']['AccS']:.1f} %; "
-          f"test F1 {r['OGC']['F1']:.1f}, Pre {r['OGC']['Pre']:.1f}, Rec {r['OGC']['Rec']:.1f}; "
-          f"{r['selected']['segments']:.2f} segments per validation room"
-          + (f"; OA-ICP: EPE3D {icp['before']['EPE3D']:.4f} -> {icp['after']['EPE3D']:.4f}" if icp else ""))
+    print(
+        f"round {r['round']}: training flow EPE3D {r['flow']['EPE3D']:.4f}, AccS "
+        f"{100 * r['flow']['AccS']:.1f} %; "
+        f"test F1 {r['OGC']['F1']:.1f}, Pre {r['OGC']['Pre']:.1f}, Rec {r['OGC']['Rec']:.1f}; "
+        f"{r['selected']['segments']:.2f} segments per validation room"
+        + (f"; OA-ICP: EPE3D {icp['before']['EPE3D']:.4f} -> {icp['after']['EPE3D']:.4f}" if icp else "")
+    )
 res = rounds[-1]["result"]
 
 # %% [markdown]
@@ -131,8 +165,13 @@ res = rounds[-1]["result"]
 # %%
 val_frames = list(ds.frames("val", max_objects=N_VAL))
 segms = np.stack([t["segm"] for t in test])
-masks = inference.segment(res.params, res.net_cfg, np.stack([t["pc"] for t in test]), n_points=res.n_points,
-                          input_scale=res.input_scale)
+masks = inference.segment(
+    res.params,
+    res.net_cfg,
+    np.stack([t["pc"] for t in test]),
+    n_points=res.n_points,
+    input_scale=res.input_scale,
+)
 table = {"OGC": rounds[-1]["OGC"]}
 labels = {"OGC": masks.argmax(-1)}
 for m, name in (("ward_linkage", "WardLinkage"), ("dbscan", "DBSCAN"), ("one_segment", "one segment")):
@@ -157,9 +196,14 @@ print(f"{'ground truth':12s}" + " " * 7 * len(cols) + f"{np.mean([len(np.unique(
 
 # %%
 best_base = max(("WardLinkage", "DBSCAN"), key=lambda k: table[k]["F1"])
-rows = [(f"test {test[i]['name']}, frame {test[i]['view']}", test[i]["pc"],
-         {"ground truth": test[i]["segm"], "OGC": labels["OGC"][i], best_base: labels[best_base][i]})
-        for i in np.linspace(0, len(test) - 1, 3).astype(int)]
+rows = [
+    (
+        f"test {test[i]['name']}, frame {test[i]['view']}",
+        test[i]["pc"],
+        {"ground truth": test[i]["segm"], "OGC": labels["OGC"][i], best_base: labels[best_base][i]},
+    )
+    for i in np.linspace(0, len(test) - 1, 3).astype(int)
+]
 viz.show_segmentation_grid(rows, dpi=100, view="top")
 
 # %% [markdown]
@@ -177,10 +221,12 @@ eps = baselines.select_params("dbscan", val_frames, cfg.baseline_candidates["dbs
 apart = []
 for t in test:
     objs = [t["pc"][t["segm"] == k] for k in np.unique(t["segm"])]
-    apart += [cKDTree(a).query(b)[0].min() > eps for i, a in enumerate(objs) for b in objs[i + 1:]]
+    apart += [cKDTree(a).query(b)[0].min() > eps for i, a in enumerate(objs) for b in objs[i + 1 :]]
 largest = np.mean([np.bincount(s).max() / len(s) for s in segms])
-print(f"DBSCAN radius {eps}: {100 * np.mean(apart):.0f} % of the object pairs lie farther apart; "
-      f"the largest object holds {100 * largest:.0f} % of a room's points on average")
+print(
+    f"DBSCAN radius {eps}: {100 * np.mean(apart):.0f} % of the object pairs lie farther apart; "
+    f"the largest object holds {100 * largest:.0f} % of a room's points on average"
+)
 
 # %% [markdown]
 # ## What the outputs show
@@ -209,14 +255,21 @@ print(f"DBSCAN radius {eps}: {100 * np.mean(apart):.0f} % of the object pairs li
 
 # %%
 assert all(np.isfinite(v) for t in table.values() for v in t.values())
-assert abs(recipe_share - dense_share) < 0.15 and official_share < 0.5 * recipe_share  # radii scale with the spacing
+assert (
+    abs(recipe_share - dense_share) < 0.15 and official_share < 0.5 * recipe_share
+)  # radii scale with the spacing
 if not FAST:  # the claims of the text, on the full run
     icp = rounds[0]["icp"]["train"]
-    assert icp["after"]["EPE3D"] < icp["before"]["EPE3D"] and rounds[1]["flow"]["AccS"] > rounds[0]["flow"]["AccS"]
+    assert (
+        icp["after"]["EPE3D"] < icp["before"]["EPE3D"]
+        and rounds[1]["flow"]["AccS"] > rounds[0]["flow"]["AccS"]
+    )
     assert rounds[1]["OGC"]["F1"] > rounds[0]["OGC"]["F1"]  # round 2 helps
     gt_seg = np.mean([len(np.unique(s)) for s in segms])
     assert segments["OGC"] < 0.65 * gt_seg  # about half as many segments as objects
-    assert min(table["DBSCAN"]["F1"], table["WardLinkage"]["F1"]) > table["OGC"]["F1"]  # the classical methods win
+    assert (
+        min(table["DBSCAN"]["F1"], table["WardLinkage"]["F1"]) > table["OGC"]["F1"]
+    )  # the classical methods win
     assert np.mean(apart) > 0.9  # islands
     assert table["one segment"]["F1"] < 10 and largest < 0.5
 print("all checks passed")

@@ -66,7 +66,8 @@ print(
 # ## The recipe for rooms
 #
 # `tiny-ogcdr` is the SAPIEN recipe of notebook 8 with the network on 256-point subsamples of
-# each room and its smoothness radii scaled to that density. The official OGC-DR radii (0.02 /
+# each room, in the rooms' own length unit (the official OGC-DR scale, not the SAPIEN objects'
+# reference radius), and its smoothness radii scaled to that density. The official OGC-DR radii (0.02 /
 # 0.04) are meant for 2048 points per room; with $N$ points on the same surfaces the $k$ nearest
 # neighbours of a point lie about $\sqrt{2048/N}$ times farther (surface spacing
 # $\sim 1/\sqrt{N}$), so the same neighbourhoods need radii that much larger: $\times 2.8$ at 256

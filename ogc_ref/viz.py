@@ -236,6 +236,26 @@ def plot_segmentation_grid(rows, out, *, dpi=120, point_size=6, view="principal"
     return out
 
 
+def show_segmentation_grid(rows, **kw) -> None:
+    """`plot_segmentation_grid` in a notebook: the grid is displayed (an IPython PNG image; nothing
+    is written to disk) and pyplot's backend stays the notebook's (the plot_* functions switch it
+    to Agg, after which a notebook's own `plt.show()` would show nothing, and switching back does
+    not restore IPython's figure display). kw: `plot_segmentation_grid`'s (dpi, point_size).
+    Returns None, so that a notebook cell ending with it shows the image only."""
+    import io
+
+    import matplotlib
+    from IPython.display import Image, display
+
+    buf, use = io.BytesIO(), matplotlib.use
+    matplotlib.use = lambda *args, **kwargs: None  # keep the backend while the grid is drawn
+    try:
+        plot_segmentation_grid(rows, buf, **kw)  # draws, saves, closes its figure
+    finally:
+        matplotlib.use = use
+    display(Image(data=buf.getvalue()))
+
+
 def _side_azimuth(pts):
     """The azimuth (degrees, matplotlib's, about the vertical) of a view across the longest
     horizontal extent of pts (N, 3), turned by 25 deg: a sofa or a bench is seen from its front
@@ -306,17 +326,26 @@ def plot_room_pair(pair, out, *, max_arrows=256, title=None, seed=0, dpi=110, po
     return out
 
 
-def notebook_setup(torch_threads=2, dpi=72):
-    """The settings every notebook starts from; returns (fast, have_torch).
+def notebook_setup(torch_threads=1, dpi=100, blas_threads=None):
+    """The settings every notebook starts from, silently; returns (fast, have_torch).
 
     fast: the environment's OGC_REF_FAST == "1" (the test suite's fast setting: fewer pairs,
     shorter runs). have_torch: torch is importable and OGC_REF_NO_TORCH is not "1" (which forces
     the golden-only verification path); torch then uses `torch_threads` threads (0: its default).
-    Figures are drawn at `dpi`, small enough for the committed .ipynb outputs.
+    blas_threads: every BLAS/OpenMP runtime of the kernel limited to that many threads (None: as
+    every ogc-ref command, `threads.limit_threads`: OGC_REF_BLAS_THREADS, else 1; 0 leaves them
+    alone), so that a notebook computes what the command line computes. Figures at `dpi`, their
+    markers and patches without antialiasing (sharp points, and a figure of a few thousand
+    points compresses to a sixth of its antialiased size).
+    Prints nothing: the notebooks' outputs speak of the method only.
     """
     import os
 
     fast = os.environ.get("OGC_REF_FAST", "0") == "1"
+    if blas_threads != 0:
+        from .threads import limit_threads
+
+        limit_threads(blas_threads)
     have_torch = False
     if os.environ.get("OGC_REF_NO_TORCH", "0") != "1":
         try:
@@ -329,6 +358,5 @@ def notebook_setup(torch_threads=2, dpi=72):
             pass
     import matplotlib  # rcParams only: the notebook keeps its own (inline) backend
 
-    matplotlib.rcParams.update({"figure.dpi": dpi, "savefig.dpi": dpi})
-    print("fast setting:", fast, "| verification:", "live torch + golden" if have_torch else "golden only")
+    matplotlib.rcParams.update({"figure.dpi": dpi, "savefig.dpi": dpi, "patch.antialiased": False})
     return fast, have_torch

@@ -83,10 +83,36 @@ def test_notebook_setup_reads_the_environment(monkeypatch, capsys):
 
     monkeypatch.setenv("OGC_REF_FAST", "1")
     monkeypatch.setenv("OGC_REF_NO_TORCH", "1")
-    assert notebook_setup(dpi=50) == (True, False)  # torch disabled even when installed
+    assert notebook_setup(dpi=50, blas_threads=0) == (True, False)  # torch disabled even when installed
     assert matplotlib.rcParams["figure.dpi"] == 50
-    assert "golden only" in capsys.readouterr().out
+    assert capsys.readouterr().out == ""  # silent: a notebook's outputs speak of the method only
     monkeypatch.setenv("OGC_REF_FAST", "0")
     monkeypatch.delenv("OGC_REF_NO_TORCH")
-    fast, have_torch = notebook_setup(torch_threads=0)
+    fast, have_torch = notebook_setup(torch_threads=0, blas_threads=0)
     assert not fast and have_torch == (importlib.util.find_spec("torch") is not None)
+
+
+def test_show_segmentation_grid_keeps_the_backend(monkeypatch):
+    pytest.importorskip("IPython")
+    inline = "module://matplotlib_inline.backend_inline"  # a notebook's backend
+    pytest.importorskip("matplotlib_inline")
+    import IPython.display
+    import matplotlib
+
+    from ogc_ref.viz import show_segmentation_grid
+
+    shown = []
+    monkeypatch.setattr(IPython.display, "display", shown.append)
+
+    rng = np.random.default_rng(0)
+    pc = rng.normal(size=(100, 3))
+    gt = (pc[:, 0] > 0).astype(int)
+    before = matplotlib.get_backend()
+    matplotlib.use(inline)  # another backend than the Agg that plot_segmentation_grid switches to
+    try:
+        assert show_segmentation_grid([("frame", pc, {"truth": gt, "pred": 1 - gt})], dpi=50) is None
+        assert matplotlib.get_backend() == inline
+    finally:
+        matplotlib.use(before)
+    (image,) = shown
+    assert image.data[:8] == b"\x89PNG\r\n\x1a\n" and len(image.data) > 1000

@@ -21,18 +21,15 @@ import time
 
 import numpy as np
 
-from ogc_ref import config, flow, inference, iterative, loop, train
+from ogc_ref import config, flow, inference, iterative, loop, metrics, train
 from ogc_ref.data import open_dataset
 from ogc_ref.threads import limit_threads
 
 
 def segment_stats(masks, segms):
     """Segments per frame, the largest segment's share of the points (argmax), true segments per frame."""
-    lab = masks.argmax(-1)
-    nseg = float(np.mean([len(np.unique(x)) for x in lab]))
-    share = float(np.mean([np.bincount(x).max() / len(x) for x in lab]))
-    ngt = float(np.mean([len(np.unique(s)) for s in segms]))
-    return nseg, share, ngt
+    st = metrics.mask_statistics(masks)
+    return st["segments"], st["largest"], float(np.mean([len(np.unique(s)) for s in segms]))
 
 
 def scores(params, net_cfg, tc, scale, pcs, segms):
@@ -41,14 +38,6 @@ def scores(params, net_cfg, tc, scale, pcs, segms):
     ev = inference.evaluate_segmentation(m, segms)
     nseg, share, ngt = segment_stats(m, segms)
     return {k: float(ev[k]) for k in ("F1", "Pre", "Rec", "AP")} | {"nseg": nseg, "share": share, "ngt": ngt}
-
-
-def run_unit(train_pairs, tc) -> float:
-    """The length unit train.train_model resolves for these pairs (input_scale 0: from the clouds)."""
-    if tc.input_scale:
-        return tc.input_scale
-    pcs = loop.stack_pairs(train_pairs, tc.n_points)[0]
-    return inference.cloud_scale(pcs.reshape((-1,) + pcs.shape[2:]))
 
 
 def main(argv=None):
@@ -77,7 +66,7 @@ def main(argv=None):
         frames = ds.frames("val")
         pcs = np.asarray([f["pc"] for f in frames], np.float32)
         segms = np.asarray([f["segm"] for f in frames], np.int64)
-        unit = run_unit(tr, tc)
+        unit = train.input_unit(loop.stack_pairs(tr, tc.n_points), tc)  # as train_model resolves it
         curve = []
 
         def on_epoch(rec, params):

@@ -23,7 +23,7 @@ from .config import TrainConfig, net_config, to_dict
 from .inference import cloud_scale
 from .loop import TrainState, effective_weights, fresh_state, stack_pairs, train_epochs
 
-__all__ = ["TrainResult", "train_model"]
+__all__ = ["TrainResult", "train_model", "input_unit"]
 
 
 # ----------------------------------------------------------------------------------------- a run
@@ -42,6 +42,14 @@ class TrainResult:
     # degenerate (label-free: `loop.validation_loss`); {} without validation pairs
     selected: dict = field(default_factory=dict)
     weights: list = field(default_factory=list)  # the loss weights trained with (TrainConfig.dynamic_unit)
+
+
+def input_unit(train, cfg: TrainConfig) -> float:
+    """The length unit a run trains in: cfg.input_scale, or with 0 `units.cloud_scale` of the
+    training clouds train[0] (S, T, N, 3) (the `stack_pairs` arrays, subsampled as trained)."""
+    if cfg.input_scale:
+        return cfg.input_scale
+    return cloud_scale(train[0].reshape((-1,) + train[0].shape[2:]))
 
 
 def _selected(state) -> dict:
@@ -105,7 +113,7 @@ def train_model(train_pairs, val_pairs, cfg: TrainConfig, *, out_dir=None, invar
         va = val_pairs if isinstance(val_pairs, tuple) else stack_pairs(val_pairs, cfg.n_points)
     net_cfg = net_config(cfg)
     # every length in the unit the network sees: clouds and flows divided by it (`input_scale`)
-    scale = cloud_scale(tr[0].reshape((-1,) + tr[0].shape[2:])) if cfg.input_scale == 0 else cfg.input_scale
+    scale = input_unit(tr, cfg)
     if scale != 1.0:
         tr = _in_unit(tr, scale)
         va = _in_unit(va, scale) if va is not None else None

@@ -99,16 +99,8 @@ print(
 # %%
 def at_budget(tc, n_pairs, epochs=None):
     """The recipe's TrainConfig for n_pairs training pairs and `epochs` epochs, one seed at a time."""
-    epochs = epochs or tc.epochs
-    f = n_pairs * epochs / (len(ds.pairs("train", view_sel=tc.view_sels)) * tc.epochs)
-    return dataclasses.replace(
-        tc,
-        epochs=epochs,
-        restarts=1,
-        start_steps=[round(s * f) for s in tc.start_steps],
-        decay_step=max(1, round(tc.decay_step * f)),
-        aug_transform_epoch=round(tc.aug_transform_epoch * epochs / tc.epochs),
-    )
+    full = len(ds.pairs("train", view_sel=tc.view_sels))  # the pairs the recipe's counts are written for
+    return dataclasses.replace(config.at_budget(tc, n_pairs, full, epochs), restarts=1)
 
 
 # %% [markdown]
@@ -116,27 +108,21 @@ def at_budget(tc, n_pairs, epochs=None):
 
 # %%
 work = Path(tempfile.mkdtemp(prefix="ogc_nb8_"))  # estimated flows go here, never into the bundled data
-if STAGE0 == "estimated":  # both directions of every training pair of the training and validation objects
-    for split, n in (("train", N_TRAIN), ("val", N_VAL)):
-        q = flow.estimate_dataset(
-            ds,
-            split,
-            STAGE0,
-            flow_root=work,
-            progress=False,
-            max_objects=n,
-            preset=cfg.flow_preset,
-            unit=cfg.flow_unit,
-        )
-        print(
-            f"{split:5s}: {q['n_pairs']} flows, EPE3D {q['estimated']['EPE3D']:.4f} (zero flow "
-            f"{q['zero']['EPE3D']:.4f}), AccS {100 * q['estimated']['AccS']:.1f} %"
-        )
+# both directions of every training pair of the training and validation objects (if estimated)
+objects = ds.names("train")[:N_TRAIN] + ds.names("val")[:N_VAL]
+FLOW0, _, q, _ = iterative.prepare_flow(
+    ds, dataclasses.replace(cfg, flow=STAGE0), work, ids=objects, splits=("train", "val"), show_progress=False
+)  # FLOW0: the flow_preds name the estimates are written under (STAGE0 itself when not estimated)
+for split, m in (q or {}).items():
+    print(
+        f"{split:5s}: {m['n_pairs']} flows, EPE3D {m['estimated']['EPE3D']:.4f} (zero flow "
+        f"{m['zero']['EPE3D']:.4f}), AccS {100 * m['estimated']['AccS']:.1f} %"
+    )
 TRAIN0 = iterative.flow_pairs(
-    ds, "train", STAGE0, work, iterative.subset(ds, "train", N_TRAIN), view_sel=rec.view_sels
+    ds, "train", FLOW0, work, iterative.subset(ds, "train", N_TRAIN), view_sel=rec.view_sels
 )
 VAL0 = iterative.flow_pairs(
-    ds, "val", STAGE0, work, iterative.subset(ds, "val", N_VAL), view_sel=rec.view_sels
+    ds, "val", FLOW0, work, iterative.subset(ds, "val", N_VAL), view_sel=rec.view_sels
 )
 test_frames = list(ds.frames("test", max_objects=N_TEST))
 tc = at_budget(rec, len(TRAIN0), EPOCHS)
@@ -428,7 +414,7 @@ for s in SEEDS:
 # notebook 1: every point in one segment.
 
 # %%
-val_frames = list(ds.pairs("val", view_sel=ds.test_view_sel, flow=STAGE0, flow_root=work, max_objects=N_VAL))
+val_frames = list(ds.pairs("val", view_sel=ds.test_view_sel, flow=FLOW0, flow_root=work, max_objects=N_VAL))
 if STAGE0 == "estimated":  # the test frames' flow to the next view, estimated as in stage 0
     test_with_flow = [
         dict(p, flow1=flow.estimate(p["pc1"], p["pc2"], preset=cfg.flow_preset, unit=cfg.flow_unit))
@@ -560,7 +546,7 @@ viz.show_segmentation_grid(rows, dpi=100)
 
 # %%
 small = {
-    s: iterative.flow_pairs(ds, s, STAGE0, work, iterative.subset(ds, s, 1), view_sel=rec.view_sels)
+    s: iterative.flow_pairs(ds, s, FLOW0, work, iterative.subset(ds, s, 1), view_sel=rec.view_sels)
     for s in ("train", "val")
 }
 small_tc = dataclasses.replace(at_budget(rec, len(small["train"]), 2), aug_transform_epoch=1)
@@ -569,7 +555,7 @@ lib = iterative.run_ogc(
     ds,
     dataclasses.replace(cfg, train=small_tc),
     work / "runs",
-    flow=STAGE0,
+    flow=FLOW0,
     flow_root=work,
     max_objects=1,
     test_frames=test_frames[:8],

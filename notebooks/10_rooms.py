@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 from IPython.display import Image, display
 
-from ogc_ref import baselines, config, flow, inference, iterative, ops, viz
+from ogc_ref import baselines, config, inference, iterative, ops, viz
 from ogc_ref.data import open_dataset
 
 # %% tags=["parameters"]
@@ -105,45 +105,31 @@ dense_share, official_share, recipe_share = share.values()
 # recipe's sample counts scaled to the rooms used here, as in notebook 8.
 
 # %%
-if STAGE0 == "estimated":
-    for split, n in (("train", N_TRAIN), ("val", N_VAL)):
-        q = flow.estimate_dataset(
-            ds,
-            split,
-            STAGE0,
-            flow_root=work,
-            progress=False,
-            max_objects=n,
-            preset=cfg.flow_preset,
-            unit=cfg.flow_unit,
-        )
-        print(
-            f"{split:5s}: {q['n_pairs']} flows, EPE3D {q['estimated']['EPE3D']:.4f} (zero flow "
-            f"{q['zero']['EPE3D']:.4f}), AccS {100 * q['estimated']['AccS']:.1f} %"
-        )
-n_pairs = N_TRAIN * len(rec.view_sels)
-epochs = EPOCHS or rec.epochs
-f = n_pairs * epochs / (len(ds.names("train")) * len(rec.view_sels) * rec.epochs)
+objects = ds.names("train")[:N_TRAIN] + ds.names("val")[:N_VAL]
+FLOW0, _, q, _ = iterative.prepare_flow(
+    ds, dataclasses.replace(cfg, flow=STAGE0), work, ids=objects, splits=("train", "val"), show_progress=False
+)  # FLOW0: the flow_preds name the estimates are written under (STAGE0 itself when not estimated)
+for split, m in (q or {}).items():
+    print(
+        f"{split:5s}: {m['n_pairs']} flows, EPE3D {m['estimated']['EPE3D']:.4f} (zero flow "
+        f"{m['zero']['EPE3D']:.4f}), AccS {100 * m['estimated']['AccS']:.1f} %"
+    )
 tc = dataclasses.replace(
-    rec,
-    epochs=epochs,
+    config.at_budget(rec, N_TRAIN * len(rec.view_sels), len(ds.names("train")) * len(rec.view_sels), EPOCHS),
     seed=SEED,
     restarts=1,
-    start_steps=[round(s * f) for s in rec.start_steps],
-    decay_step=max(1, round(rec.decay_step * f)),
-    aug_transform_epoch=round(rec.aug_transform_epoch * epochs / rec.epochs),
 )
 test = list(ds.frames("test", max_objects=N_TEST))
 rounds = iterative.run_ogc(
     ds,
     dataclasses.replace(cfg, train=tc),
     work / "runs",
-    flow=STAGE0,
+    flow=FLOW0,
     flow_root=work,
     test_frames=test,
     icp_splits=("train", "val"),
     show_progress=False,
-    ids=ds.names("train")[:N_TRAIN] + ds.names("val")[:N_VAL],
+    ids=objects,
 )
 for r in rounds:
     icp = r.get("icp", {}).get("train")

@@ -362,12 +362,13 @@ def _item_flows(task):
     return est, time.perf_counter() - t0
 
 
-def _dataset_tasks(dataset, split, max_objects, cfg):
+def _dataset_tasks(dataset, split, max_objects, ids, cfg):
     """What `estimate_dataset` computes, read here in this thread (the lazy pair sequence is not
     thread-safe): (rows, fwd, tasks for `_item_flows`, truth [(item name, {(i, j): gt flow})])."""
     rows = [tuple(map(int, s)) for s in dataset.flow_pred_view_sel]
     fwd = [s for s in rows if s[0] < s[1] or (s[1], s[0]) not in rows]
-    pairs = dataset.pairs(split, view_sel=[list(s) for s in fwd], flow="gt", max_objects=max_objects)
+    pairs = dataset.pairs(split, view_sel=[list(s) for s in fwd], flow="gt", max_objects=max_objects,
+                          ids=ids)
     tasks, truth = [], []
     for item in range(len(pairs) // max(len(fwd), 1)):
         # the workers get the points, the metrics here the ground truth
@@ -383,8 +384,8 @@ def _dataset_tasks(dataset, split, max_objects, cfg):
     return rows, fwd, tasks, truth
 
 
-def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max_objects=None, jobs=1,
-                     **cfg):
+def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max_objects=None, ids=None,
+                     jobs=1, **cfg):
     """Estimate every view pair of a split and write them as flow_preds/<name> (official layout).
 
     dataset: an `ogc_ref.data.Dataset`.  split: 'train' | 'val' | 'test'.  name: flow_preds name.
@@ -406,7 +407,7 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
 
     check_positive("jobs", jobs, integer=True)
     _config(dict(cfg))  # a bad preset or field fails here, before any work
-    rows, fwd, tasks, truth = _dataset_tasks(dataset, split, max_objects, cfg)
+    rows, fwd, tasks, truth = _dataset_tasks(dataset, split, max_objects, ids, cfg)
     bar = Progress(len(tasks) * len(rows), desc=f"flow {split}", enabled=progress)
     written: dict = {}
     gts, ests, secs = [], [], 0.0

@@ -23,7 +23,8 @@ from .loop import invariance_epoch
 from .progress import Progress
 from .train import train_model
 
-__all__ = ["subset", "flow_pairs", "flow_quality", "refine_flows", "round_config", "train_sup", "run_ogc"]
+__all__ = ["subset", "flow_pairs", "flow_quality", "prepare_flow", "refine_flows", "round_config",
+           "train_sup", "run_ogc"]
 
 
 def subset(ds, split, max_objects=None, ids=None) -> dict:
@@ -54,6 +55,53 @@ def flow_pairs(ds, split, flow, flow_root, sel, view_sel=None):
         a["gt_flow1"] = g["flow1"]
         out.append(a)
     return out
+
+
+def prepare_flow(ds, cfg: ExperimentConfig, flow_root, *, max_objects=None, ids=None,
+                 splits=("train", "val", "test"), flow_cfg=None, show_progress=True, jobs=1, log=None):
+    """Stage 0 of Algorithm 1: the spec of round 1's training flow, estimated without labels if needed.
+
+    cfg.flow "estimated": the estimator's predictions, named cfg.flow_name, are reused from
+    flow_root or from the dataset's own flow_preds/ when every object of `splits` has one (or from
+    the set `flow.ESTIMATED` that `ogc-ref flow` writes into flow_root), otherwise estimated now into
+    flow_root by `jobs` worker processes (the flows do not depend on it). Any other cfg.flow ("gt",
+    "zero", a flow_preds name) is returned as it is. flow_cfg: the estimator's settings (default
+    cfg.flow_preset and cfg.flow_unit). Returns (spec, flow_root, {split: estimate_dataset's
+    metrics} of the splits estimated now, or None, seconds).
+    """
+    from . import flow as F
+
+    log = log or (lambda *a: None)
+    if cfg.flow != "estimated":
+        return cfg.flow, flow_root, None, 0.0
+    name = cfg.flow_name
+
+    def complete(root, split, set_name=name):
+        names = ds.names(split, **subset(ds, split, max_objects, ids))
+        return (Path(root) / f"{set_name}.json").is_file() and all(
+            ds.flow_pred_path(set_name, n, root).is_file() for n in names)
+
+    own = ds.root / "flow_preds"
+    if all(complete(own, s) for s in splits) and Path(flow_root) != own:
+        log(f"flow: using the dataset's own {name!r} predictions in {own}")
+        return name, own, None, 0.0
+    if name != F.ESTIMATED and all(complete(flow_root, s, F.ESTIMATED) for s in splits):
+        log(f"flow: using the {F.ESTIMATED!r} predictions in {flow_root} (written by `ogc-ref flow`)")
+        return F.ESTIMATED, Path(flow_root), None, 0.0
+    t0 = time.perf_counter()
+    metrics = {}
+    flow_cfg = flow_cfg or {"preset": cfg.flow_preset, "unit": cfg.flow_unit}
+    for split in splits:
+        sel = subset(ds, split, max_objects, ids)
+        if not ds.names(split, **sel):
+            continue
+        if complete(flow_root, split):
+            log(f"flow: reusing {name!r} predictions of the {split} split in {flow_root}")
+            continue
+        log(f"flow: estimating scene flow for the {split} split (no labels used)")
+        metrics[split] = F.estimate_dataset(ds, split, name, flow_root=flow_root, progress=show_progress,
+                                            jobs=jobs, **sel, **flow_cfg)
+    return name, Path(flow_root), metrics, time.perf_counter() - t0
 
 
 def _refine_chunk(task):

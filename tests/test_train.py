@@ -307,6 +307,25 @@ def test_prepare_flow_uses_the_jobs_it_is_given(ds, tmp_path, monkeypatch):
     assert seen == [1, min(4, os.cpu_count() or 1)]
 
 
+def test_prepare_flow_estimates_the_objects_it_is_given(ds, tmp_path):
+    # stage 0 on a selection (ids across splits) estimates those objects only, each as it would alone
+    from ogc_ref import flow as F
+
+    cfg = config.preset("tiny")
+    ids = [ds.names("train")[1], ds.names("val")[0]]
+    spec, root, metrics, _ = iterative.prepare_flow(ds, cfg, tmp_path, ids=ids, splits=("train", "val"),
+                                                    show_progress=False)
+    assert (spec, root, sorted(metrics)) == (cfg.flow_name, tmp_path, ["train", "val"])
+    written = sorted(p.stem for p in (tmp_path / cfg.flow_name).glob("*.npy"))
+    assert written == sorted(ids)
+    assert metrics["train"]["n_pairs"] == len(ds.flow_pred_view_sel)
+    alone = F.estimate_dataset(ds, "val", "alone", flow_root=tmp_path, progress=False, max_objects=1,
+                               preset=cfg.flow_preset, unit=cfg.flow_unit)
+    assert alone["estimated"] == metrics["val"]["estimated"]
+    # a second call finds them complete and estimates nothing
+    assert iterative.prepare_flow(ds, cfg, tmp_path, ids=ids, splits=("train", "val"))[2] == {}
+
+
 def test_icp_and_eval_commands_on_a_checkpoint(ds, tmp_path, capsys):
     from ogc_ref import segnet
     from ogc_ref.cli import main

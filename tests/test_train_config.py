@@ -86,6 +86,21 @@ def test_presets_and_paper_values():
         C.preset("nope")
 
 
+def test_at_budget_keeps_the_run_shape():
+    tc = C.preset("tiny").train
+    same = C.at_budget(tc, 120, 120)
+    assert (same.start_steps, same.decay_step, same.aug_transform_epoch) == (tc.start_steps, tc.decay_step,
+                                                                            tc.aug_transform_epoch)
+    # a quarter of the pairs for twice the epochs: half the samples, the invariance epoch doubled
+    b = C.at_budget(tc, 30, 120, 2 * tc.epochs)
+    assert b.epochs == 2 * tc.epochs and b.aug_transform_epoch == 2 * tc.aug_transform_epoch
+    assert b.start_steps == [round(s / 2) for s in tc.start_steps]
+    assert b.decay_step == round(tc.decay_step / 2)
+    assert C.at_budget(tc, 1, 10**9).decay_step == 1  # never 0: the schedule divides by it
+    with pytest.raises(ValueError, match="n_pairs"):
+        C.at_budget(tc, 0, 120)
+
+
 def test_config_roundtrip(tmp_path):
     cfg = C.apply_overrides(C.preset("tiny"), ["train.epochs=3", "rounds=3", "flow=gt+noise:0.01"])
     path = tmp_path / "cfg.json"

@@ -187,63 +187,11 @@ def log(msg):
     print(msg, file=sys.stderr, flush=True)
 
 
-def prepare_flow(
-    ds, cfg, flow_root, *, max_objects=None, ids=None, show_progress=True, splits=None, flow_cfg=None,
-    jobs=None,
-):
-    """The round-1 training flow spec. `estimated` -> the scene-flow estimator's predictions, named
-    cfg.flow_name, reused from flow_root or the dataset's own flow_preds/ if present (or the set
-    `ogc-ref flow --out estimated` wrote into flow_root), otherwise estimated now into flow_root
-    by `jobs` worker processes (default: up to 4, one per core).
-    Returns (spec, flow_root, metrics per split or None, seconds)."""
-    import time
-
+def prepare_flow(ds, cfg, flow_root, *, jobs=None, **kw):
+    """`iterative.prepare_flow` with the commands' worker default (`flow_jobs`) and their log."""
     from ogc_ref import iterative
 
-    if cfg.flow != "estimated":
-        return cfg.flow, flow_root, None, 0.0
-    name = cfg.flow_name
-    splits = splits or ("train", "val", "test")
-
-    def complete_as(root, split, set_name):
-        sel = iterative.subset(ds, split, max_objects, ids)
-        names = ds.names(split, **sel)
-        return (Path(root) / f"{set_name}.json").is_file() and all(
-            ds.flow_pred_path(set_name, n, root).is_file() for n in names
-        )
-
-    def complete(root, split):
-        return complete_as(root, split, name)
-
-    own = ds.root / "flow_preds"
-    if all(complete(own, s) for s in splits) and Path(flow_root) != own:
-        log(f"flow: using the dataset's own {name!r} predictions in {own}")
-        return name, own, None, 0.0
-    from ogc_ref import flow as F
-
-    # `ogc-ref flow --out estimated` (flow.ESTIMATED, what flow.flow_source("estimated") reads)
-    # wrote the estimator's flows under another name: use them rather than estimate again
-    if name != F.ESTIMATED and all(complete_as(flow_root, s, F.ESTIMATED) for s in splits):
-        log(f"flow: using the {F.ESTIMATED!r} predictions in {flow_root} (written by `ogc-ref flow`)")
-        return F.ESTIMATED, Path(flow_root), None, 0.0
-
-    t0 = time.perf_counter()
-    metrics = {}
-    flow_cfg = flow_cfg or {"preset": cfg.flow_preset, "unit": cfg.flow_unit}
-    for split in splits:
-        sel = iterative.subset(ds, split, max_objects, ids)
-        if not ds.names(split, **sel):
-            continue
-        if complete(flow_root, split):
-            log(f"flow: reusing {name!r} predictions of the {split} split in {flow_root}")
-            continue
-        log(f"flow: estimating scene flow for the {split} split (no labels used)")
-        # objects in parallel: the flows do not depend on the number of workers
-        metrics[split] = F.estimate_dataset(
-            ds, split, name, flow_root=flow_root, progress=show_progress, max_objects=max_objects,
-            jobs=flow_jobs(jobs), **flow_cfg
-        )
-    return name, Path(flow_root), metrics, time.perf_counter() - t0
+    return iterative.prepare_flow(ds, cfg, flow_root, jobs=flow_jobs(jobs), log=log, **kw)
 
 
 # ------------------------------------------------------------------------------------------ command

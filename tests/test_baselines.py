@@ -181,7 +181,8 @@ def test_baselines_command(tmp_path, capsys):
     assert "TrajAffn" in capsys.readouterr().out
     assert main([*args, "--methods", "OneSegment"]) == 0
     one = json.loads((tmp_path / "baselines.json").read_text())["methods"]["OneSegment"]
-    assert one["param"] == {} and one["selection"] == []
+    (none, val_f1), = one["selection"]  # nothing to choose: only its val score
+    assert one["param"] == {} and none is None and 0 < val_f1 <= 100
     assert main([*args, "--methods", "Kmeans"]) == 2  # unknown method: refused
     assert "Kmeans" in capsys.readouterr().err
 

@@ -35,8 +35,8 @@ def run_baselines(
 ):
     """{paper name: {"param": {name: value}, "selection": [[value, F1 on val], ...], "test": metrics %,
     "seconds": s}} for the four baselines and the trivial one-segment answer (`OneSegment`, nothing
-    to select). The motion baselines get the flow `spec` (the estimated flow, as the paper feeds
-    them FlowStep3D's)."""
+    to select: its selection is [[None, F1 on val]]). The motion baselines get the flow `spec` (the
+    estimated flow, as the paper feeds them FlowStep3D's)."""
     from ogc_ref import baselines as B
     from ogc_ref import config, iterative
     from ogc_ref.progress import Progress
@@ -58,6 +58,8 @@ def run_baselines(
             cands = (candidates or config.ExperimentConfig().baseline_candidates)[m]
             best, table = B.select_params(m, val, cands, **kw) if val else (cands[0], [])
             kw[free] = best
+        elif val:  # nothing to choose: its val score, as the others report theirs at each candidate
+            table = [(None, B.evaluate(m, val, **kw))]
         bar.update()
         res = B.evaluate(m, test, **kw)
         bar.close()

@@ -21,7 +21,7 @@ import numpy
 from . import checkpoint, probe
 from .config import TrainConfig, net_config, to_dict
 from .inference import cloud_scale
-from .loop import TrainState, effective_weights, fresh_state, stack_pairs, train_epochs
+from .loop import TrainState, effective_weights, fresh_state, invariance_epoch, stack_pairs, train_epochs
 
 __all__ = ["TrainResult", "train_model", "input_unit"]
 
@@ -58,7 +58,7 @@ def _selected(state) -> dict:
         return {}
     rec = state.history[state.best_epoch - 1]
     keys = {"val_loss": "val_loss", "val_dynamic_gain": "dynamic_gain", "val_segments": "segments",
-            "val_largest": "largest", "degenerate": "degenerate"}
+            "val_largest": "largest", "degenerate": "degenerate", "invariance": "invariance"}
     return {"epoch": state.best_epoch, **{v: rec[k] for k, v in keys.items() if k in rec}}
 
 
@@ -151,6 +151,10 @@ def train_model(train_pairs, val_pairs, cfg: TrainConfig, *, out_dir=None, invar
     state = train_epochs(state, tr, va, run_cfg, until=cfg.epochs, invariance=invariance,
                          callbacks=callbacks, desc=desc, show_progress=show_progress)
     selected = _selected(state)
+    inv_from = invariance_epoch(run_cfg, invariance)
+    if inv_from is not None and selected and not selected["invariance"]:
+        log(f"{desc}: warning: every epoch with the invariance loss (from epoch {inv_from}) is degenerate "
+            f"(collapsed): kept epoch {selected['epoch']}, the best before it joined")
     if selected.get("degenerate"):
         log(f"{desc}: warning: every epoch is degenerate (collapsed): the kept epoch {selected['epoch']} "
             f"explains {100 * selected['dynamic_gain']:.0f} % of what one rigid motion leaves of the "

@@ -491,6 +491,24 @@ def test_all_degenerate_keeps_the_lowest_loss_and_warns(data, monkeypatch):
     assert any("warning: every epoch is degenerate" in m for m in msgs)
 
 
+def test_a_collapse_when_the_invariance_loss_joins_keeps_the_epoch_before(data, monkeypatch):
+    tr, va = data
+    # the invariance loss joins at epoch 3 and every epoch with it collapses (lower loss, no gain)
+    table = {1: (0.30, 0.30), 2: (0.20, 0.40), 3: (0.10, 0.0), 4: (0.05, 0.01)}
+    _fake_validation(monkeypatch, lambda seed, e: table[e])
+    msgs = []
+    res = T.train_model(tr, va, _cfg(epochs=4, aug_transform_epoch=2, seed=1), show_progress=False,
+                        log=msgs.append)
+    assert [h["invariance"] for h in res.history] == [False, False, True, True]
+    assert res.selected["epoch"] == 2 and not res.selected["degenerate"] and not res.selected["invariance"]
+    assert any("every epoch with the invariance loss (from epoch 3) is degenerate" in m for m in msgs)
+    # an epoch with the invariance loss that is not degenerate is kept, at any loss (official reset)
+    table[4] = (0.25, 0.30)
+    _fake_validation(monkeypatch, lambda seed, e: table[e])
+    res = T.train_model(tr, va, _cfg(epochs=4, aug_transform_epoch=2, seed=1), show_progress=False)
+    assert res.selected["epoch"] == 4 and res.selected["invariance"]
+
+
 def test_probe_prefers_a_seed_that_is_not_degenerate(data, monkeypatch):
     tr, va = data
     # seed 7 collapses to the lowest loss; seed 8 learns parts at a higher loss

@@ -42,15 +42,25 @@ def probe_seeds(tr, va, cfg: TrainConfig, *, invariance=True, jobs=1, desc="trai
             st = fresh_state(s, net_cfg)
             tried.append(train_epochs(st, tr, va, cfg, until=until, invariance=invariance, callbacks=[line],
                                       desc=f"{desc} seed {s}", show_progress=show_progress))
-    # the same rule as the best epoch (loop.train_epochs): no degenerate seed over one that is not
-    chosen = min(tried, key=lambda st: (st.best_degenerate, st.best_val))
-    chosen.restarts = [{"seed": st.seed, "val_loss": st.best_val, "degenerate": st.best_degenerate}
-                       for st in tried]
+    # the same rule as the best epoch (loop.train_epochs): no degenerate seed over one that is not,
+    # then the loss with the invariance term if the kept epoch has it (best_val; inf if every
+    # epoch with it collapsed), then the kept epoch's own loss
+    chosen = min(tried, key=lambda st: (st.best_degenerate, st.best_val, _kept(st)["val_loss"]))
+    chosen.restarts = [{"seed": st.seed, "val_loss": _kept(st)["val_loss"], "degenerate": st.best_degenerate,
+                        "invariance": _kept(st)["invariance"]} for st in tried]
+    inv = any(h["invariance"] for h in chosen.history)  # the probe's epochs reach the invariance loss
     log(f"{desc}: seed {chosen.seed} chosen after {until} epochs (validation loss"
         + ("; degenerate seeds last" if any(r["degenerate"] for r in chosen.restarts) else "") + "): "
         + ", ".join(f"{r['seed']}: {r['val_loss']:.4f}" + (" degenerate" if r["degenerate"] else "")
+                    + (" (before the invariance loss)" if inv and not r["invariance"] else "")
                     for r in chosen.restarts))
     return chosen
+
+
+def _kept(st: TrainState) -> dict:
+    """The validation loss of the epoch a probed seed keeps, and whether it had the invariance loss."""
+    rec = st.history[st.best_epoch - 1] if st.best_epoch else {}
+    return {"val_loss": rec.get("val_loss", st.best_val), "invariance": rec.get("invariance", False)}
 
 
 _JOB = {}  # in a probe worker: (train, val, cfg, invariance) of its probe, set once

@@ -509,6 +509,21 @@ def test_a_collapse_when_the_invariance_loss_joins_keeps_the_epoch_before(data, 
     assert res.selected["epoch"] == 4 and res.selected["invariance"]
 
 
+def test_probe_between_seeds_that_collapse_with_the_invariance_loss(data, monkeypatch):
+    tr, va = data
+    # both seeds collapse when it joins (epoch 3): the lower loss before it decides (seed 8)
+    tables = {7: {1: (0.30, 0.3), 2: (0.25, 0.3), 3: (0.10, 0.0)},
+              8: {1: (0.30, 0.3), 2: (0.20, 0.3), 3: (0.12, 0.0)}}
+    _fake_validation(monkeypatch, lambda seed, e: tables[seed][e])
+    msgs = []
+    cfg = _cfg(epochs=3, aug_transform_epoch=2, seed=7, restarts=2, restart_epochs=3)
+    res = T.train_model(tr, va, cfg, show_progress=False, log=msgs.append)
+    kept = [(r["seed"], r["val_loss"], r["invariance"]) for r in res.restarts]
+    assert kept == [(7, 0.25, False), (8, 0.20, False)]
+    assert res.selected["epoch"] == 2 and res.history[1]["val_loss"] == 0.20  # seed 8's run
+    assert any("8: 0.2000 (before the invariance loss)" in m for m in msgs)
+
+
 def test_probe_prefers_a_seed_that_is_not_degenerate(data, monkeypatch):
     tr, va = data
     # seed 7 collapses to the lowest loss; seed 8 learns parts at a higher loss

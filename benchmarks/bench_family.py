@@ -72,8 +72,8 @@ def bench_set(name, data, runs, overrides, jobs):
                     "test": json.loads((sup / "summary.json").read_text())["test"]},
     }
     for m, b in json.loads(base.read_text())["methods"].items():
-        # the val F1 at the chosen parameter (OneSegment, with none: its only row)
-        chosen = [f1 for c, f1 in b["selection"] if (c in b["param"].values() if b["param"] else c is None)]
+        # the val F1 at the chosen parameter (OneSegment has none: its one row is [None, F1])
+        chosen = [f1 for c, f1 in b["selection"] if c in (list(b["param"].values()) or [None])]
         res[m] = {"val": {"F1": chosen[0]} if chosen else None, "test": b["test"]}
     return res
 

@@ -99,8 +99,10 @@ def prepare_flow(ds, cfg: ExperimentConfig, flow_root, *, max_objects=None, ids=
             log(f"flow: reusing {name!r} predictions of the {split} split in {flow_root}")
             continue
         log(f"flow: estimating scene flow for the {split} split (no labels used)")
-        metrics[split] = F.estimate_dataset(ds, split, name, flow_root=flow_root, progress=show_progress,
-                                            jobs=jobs, **sel, **flow_cfg)
+        m = metrics[split] = F.estimate_dataset(ds, split, name, flow_root=flow_root, progress=show_progress,
+                                                jobs=jobs, **sel, **flow_cfg)
+        log(f"flow {split}: {m['n_pairs']} flows, EPE3D {m['estimated']['EPE3D']:.4f} (zero flow "
+            f"{m['zero']['EPE3D']:.4f}), AccS {100 * m['estimated']['AccS']:.1f} %")
     return name, Path(flow_root), metrics, time.perf_counter() - t0
 
 

@@ -300,7 +300,8 @@ def test_prepare_flow_uses_the_jobs_it_is_given(ds, tmp_path, monkeypatch):
     from ogc_ref.cli.train import prepare_flow
 
     seen = []
-    monkeypatch.setattr(F, "estimate_dataset", lambda *a, jobs, **k: seen.append(jobs) or {})
+    quality = {"n_pairs": 0, "estimated": {"EPE3D": 0.0, "AccS": 0.0}, "zero": {"EPE3D": 0.0}}
+    monkeypatch.setattr(F, "estimate_dataset", lambda *a, jobs, **k: seen.append(jobs) or quality)
     cfg = config.preset("tiny")
     prepare_flow(ds, cfg, tmp_path / "a", max_objects=1, show_progress=False, splits=("val",), jobs=1)
     prepare_flow(ds, cfg, tmp_path / "b", max_objects=1, show_progress=False, splits=("val",))
@@ -313,8 +314,11 @@ def test_prepare_flow_estimates_the_objects_it_is_given(ds, tmp_path):
 
     cfg = config.preset("tiny")
     ids = [ds.names("train")[1], ds.names("val")[0]]
+    msgs = []
     spec, root, metrics, _ = iterative.prepare_flow(ds, cfg, tmp_path, ids=ids, splits=("train", "val"),
-                                                    show_progress=False)
+                                                    show_progress=False, log=msgs.append)
+    epe = metrics["val"]["estimated"]["EPE3D"]
+    assert any(m.startswith(f"flow val: {len(ds.flow_pred_view_sel)} flows, EPE3D {epe:.4f}") for m in msgs)
     assert (spec, root, sorted(metrics)) == (cfg.flow_name, tmp_path, ["train", "val"])
     written = sorted(p.stem for p in (tmp_path / cfg.flow_name).glob("*.npy"))
     assert written == sorted(ids)

@@ -16,6 +16,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
+import numbers
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,7 +35,78 @@ __all__ = [
     "load",
     "apply_overrides",
     "net_config",
+    "ConfigError",
 ]
+
+
+class ConfigError(ValueError):
+    """A config field of the wrong type or out of range; `path` is its dotted name (train.epochs)."""
+
+    def __init__(self, path: str, problem: str):
+        self.path, self.problem = path, problem
+        super().__init__(f"{path} {problem}")
+
+    def within(self, section: str) -> ConfigError:
+        return ConfigError(f"{section}.{self.path}", self.problem)
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, numbers.Integral) and not isinstance(v, bool)
+
+
+def _is_num(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _int(name, v, lo=None):
+    if not _is_int(v) or (lo is not None and v < lo):
+        raise ConfigError(name, f"must be an integer{f' >= {lo}' if lo is not None else ''}, got {v!r}")
+
+
+def _num(name, v, lo=None, *, above=False, hi=None):
+    rng = (f" > {lo}" if above else f" >= {lo}") if lo is not None else ""
+    rng += f" and <= {hi}" if hi is not None else ""
+    if not _is_num(v) or (lo is not None and (v <= lo if above else v < lo)) or (hi is not None and v > hi):
+        raise ConfigError(name, f"must be a finite number{rng}, got {v!r}")
+
+
+def _choice(name, v, choices):
+    if v not in choices:
+        raise ConfigError(name, f"must be one of {sorted(choices)}, got {v!r}")
+
+
+def _nums(name, v, n=None, lo=0):
+    """A list of `n` finite numbers >= lo."""
+    if not (isinstance(v, list | tuple) and (n is None or len(v) == n) and v
+            and all(_is_num(x) and x >= lo for x in v)):
+        size = f"{n} " if n is not None else "non-empty list of "
+        raise ConfigError(name, f"must be a list of {size}finite numbers >= {lo}, got {v!r}")
+
+
+def _ints(name, v, lo):
+    if not (isinstance(v, list | tuple) and v and all(_is_int(x) and x >= lo for x in v)):
+        raise ConfigError(name, f"must be a non-empty list of integers >= {lo}, got {v!r}")
+
+
+def _pairs(name, v):
+    """View pairs [[i, j], ...]: two different view indices >= 0 each."""
+    ok = isinstance(v, list | tuple) and v and all(
+        isinstance(p, list | tuple) and len(p) == 2 and all(_is_int(i) and i >= 0 for i in p) and p[0] != p[1]
+        for p in v)
+    if not ok:
+        raise ConfigError(name, "must be a non-empty list of view pairs [i, j] (integers >= 0, i != j), "
+                                f"got {v!r}")
+
+
+def _dict(name, v):
+    if not isinstance(v, dict):
+        raise ConfigError(name, f"must be a JSON object, got {v!r}")
+
+
+def _name(name, v):
+    """A flow_preds name: one path component, so that it stays inside its flow_root."""
+    if not isinstance(v, str) or not v or v in (".", "..") or "/" in v or "\\" in v or "\0" in v:
+        raise ConfigError(name, f"must be a plain name (no '/', not '.' or '..'), got {v!r}")
 
 
 @dataclass
@@ -99,6 +172,53 @@ class TrainConfig:
     restart_epochs: int = 5  # epochs each probed network trains before the choice
     val_batch_size: int = 32  # batch size for validation / inference (no effect on results)
 
+    def __post_init__(self):
+        _validate_train(self)
+
+
+# Integer fields of TrainConfig and their least value; float fields, their least value and
+# whether it is excluded. The rest are checked one by one in `_validate_train`.
+_TRAIN_INTS = {"n_slot": 1, "seed": 0, "epochs": 1, "batch_size": 1, "decay_step": 1, "n_points": 0,
+               "smooth_ramp": 0, "aug_transform_epoch": 0, "dynamic_loss_norm": 1, "knn_k": 1,
+               "knn_loss_norm": 1, "ball_q_k": 1, "ball_q_loss_norm": 1, "invariance_loss_norm": 1,
+               "restarts": 1, "restart_epochs": 1, "val_batch_size": 1}
+_TRAIN_NUMS = {"lr": (0, True), "lr_clip": (0, False), "weight_decay": (0, False), "input_scale": (0, False),
+               "aug_scale_low": (0, True), "aug_scale_high": (0, True), "dynamic_unit": (0, False),
+               "smooth_w_knn": (0, False), "smooth_w_ball_q": (0, False), "knn_radius": (0, True),
+               "ball_q_radius": (0, True)}
+
+
+def _validate_train(c: TrainConfig):
+    """Every field's type and range: a config that passes can train (the loop trusts it)."""
+    for k, lo in _TRAIN_INTS.items():
+        _int(k, getattr(c, k), lo)
+    for k, (lo, above) in _TRAIN_NUMS.items():
+        _num(k, getattr(c, k), lo, above=above)
+    _num("lr_decay", c.lr_decay, 0, above=True, hi=1)
+    _num("min_dynamic_gain", c.min_dynamic_gain)
+    _choice("objective", c.objective, {"unsup", "sup"})
+    _choice("sup_ce", c.sup_ce, {"bce", "focal"})
+    if c.aug_scale_low > c.aug_scale_high:
+        raise ConfigError("aug_scale_low",
+                          f"must be <= aug_scale_high ({c.aug_scale_high!r}), got {c.aug_scale_low!r}")
+    _pairs("view_sels", c.view_sels)
+    # OGC weighs [dynamic, smooth, invariance], OGC_sup [ce, dice]
+    _nums("weights", c.weights, 3 if c.objective == "unsup" else 2)
+    _ints("start_steps", c.start_steps, 0)
+    if len(c.start_steps) != 3:
+        raise ConfigError("start_steps",
+                          f"must list 3 sample counts (dynamic, smooth, invariance), got {c.start_steps!r}")
+    _nums("aug_degree_range", c.aug_degree_range, 3)
+    _nums("aug_shift_range", c.aug_shift_range, 3)
+    _dict("segnet_overrides", c.segnet_overrides)
+    if not isinstance(c.segnet, str):
+        raise ConfigError("segnet", f"must be a network preset name, got {c.segnet!r}")
+    try:
+        net_config(c)
+    except (ValueError, TypeError) as e:  # SegNetConfig's own checks, or an override of the wrong type
+        field_name = "segnet" if "unknown segnet config" in str(e) else "segnet_overrides"
+        raise ConfigError(field_name, f"is not a valid network: {e}") from None
+
 
 def _sup_default() -> TrainConfig:
     return TrainConfig(objective="sup", batch_size=128, weights=[2.0, 0.0])
@@ -136,6 +256,41 @@ class ExperimentConfig:
     icp_view_sels: list = field(
         default_factory=lambda: [[0, 1], [1, 0], [1, 2], [2, 1], [2, 3], [3, 2]]
     )  # pairs whose flow OA-ICP refines (official oa_icp.py)
+
+    def __post_init__(self):
+        _validate_experiment(self)
+
+
+def _validate_experiment(c: ExperimentConfig):
+    from .data.base import parse_flow_spec
+    from .flow import PRESETS as FLOW_PRESETS
+
+    for k in ("train", "sup"):
+        if not isinstance(getattr(c, k), TrainConfig):
+            raise ConfigError(k, f"must be a TrainConfig (a JSON object of its fields), "
+                                 f"got {getattr(c, k)!r}")
+    _int("rounds", c.rounds, 1)
+    _ints("icp_iters", c.icp_iters, 1)
+    _num("icp_temperature", c.icp_temperature, 0, above=True)
+    _choice("icp_accept", c.icp_accept, {"all", "closer"})
+    if c.flow != "estimated":
+        try:
+            kind, _ = parse_flow_spec(c.flow)
+        except ValueError as e:
+            raise ConfigError("flow", f"is not a flow spec: {e}") from None
+        if kind == "preds":
+            _name("flow", c.flow)
+    _choice("flow_preset", c.flow_preset, set(FLOW_PRESETS))
+    _num("flow_unit", c.flow_unit, 0)
+    _name("flow_name", c.flow_name)
+    _dict("baseline_candidates", c.baseline_candidates)
+    for k, v in c.baseline_candidates.items():
+        _nums(f"baseline_candidates.{k}", v, lo=0)
+    _dict("baseline_kwargs", c.baseline_kwargs)
+    for k, v in c.baseline_kwargs.items():
+        _dict(f"baseline_kwargs.{k}", v)
+    _int("baseline_val_frames", c.baseline_val_frames, 0)
+    _pairs("icp_view_sels", c.icp_view_sels)
 
 
 def _paper_sapien() -> ExperimentConfig:
@@ -272,7 +427,13 @@ def from_dict(cls, d: dict):
     if unknown:
         raise ValueError(f"unknown {cls.__name__} field(s) {sorted(unknown)}; known: {sorted(names)}")
     nested = _NESTED if cls is ExperimentConfig else {}
-    return cls(**{k: from_dict(nested[k], v) if k in nested else v for k, v in d.items()})
+    kw = {}
+    for k, v in d.items():
+        try:
+            kw[k] = from_dict(nested[k], v) if k in nested else v
+        except ConfigError as e:
+            raise e.within(k) from None
+    return cls(**kw)
 
 
 def save(path, cfg) -> Path:

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import atomic
+
 _EPOCH = (1980, 1, 1, 0, 0, 0)
 
 PICKLE_REFUSED = (
@@ -30,10 +32,9 @@ def write_npz(path, arrays: dict, *, compress=True, allow_pickle=False):
 
     arrays: name -> array (object arrays need allow_pickle=True, as the SAPIEN `trans`).
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     method = zipfile.ZIP_DEFLATED if compress else zipfile.ZIP_STORED
-    with zipfile.ZipFile(path, "w", compression=method) as zf:
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", compression=method) as zf:
         for name, arr in arrays.items():
             buf = io.BytesIO()
             np.lib.format.write_array(buf, np.asanyarray(arr), allow_pickle=allow_pickle)
@@ -41,18 +42,17 @@ def write_npz(path, arrays: dict, *, compress=True, allow_pickle=False):
             info.compress_type = method
             info.external_attr = 0o644 << 16
             zf.writestr(info, buf.getvalue())
+    atomic.write_bytes(path, out.getvalue())
 
 
 def write_npy(path, arr):
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.save(path, np.asarray(arr), allow_pickle=False)
+    buf = io.BytesIO()
+    np.save(buf, np.asarray(arr), allow_pickle=False)
+    atomic.write_bytes(path, buf.getvalue())
 
 
 def write_json(path, obj):
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(obj) + "\n")
+    atomic.write_text(path, json.dumps(obj) + "\n")
 
 
 def read_json(path):

@@ -23,16 +23,19 @@ from __future__ import annotations
 
 import io
 import json
+import math
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy
 
-from . import atomic
+from . import atomic, interop
 from .config import TrainConfig, from_dict, net_config, to_dict
 from .optim import tree_flatten, tree_unflatten
 
-__all__ = ["Checkpoint", "save", "load", "export_official"]
+__all__ = ["Checkpoint", "CheckpointError", "save", "load", "resolve", "export_official"]
 
 FORMAT = "ogc-ref-checkpoint/1"
 
@@ -90,12 +93,71 @@ def save(path, params, cfg: TrainConfig | None = None, *, net_cfg=None, n_points
     return path
 
 
+class CheckpointError(ValueError):
+    """A checkpoint file that cannot be used: empty, torn, foreign or holding non-finite values."""
+
+
+def resolve(path) -> tuple[Path, str | None]:
+    """The checkpoint file `path` names, and a note when it is not `path` itself.
+
+    A file is itself. A folder: its best.npz (a round's folder, R2/); else the folder of a whole
+    run (`ogc-ref train --out`, `ogc-ref demo --out`): the best.npz of its last round R{r}/ (or
+    ogc/R{r}/), or of sup/ (`train --supervised`). The note names the file taken."""
+    path = Path(path)
+    if not path.is_dir():
+        return path, None
+    if (path / "best.npz").is_file():
+        return path / "best.npz", None
+    for base in (path, path / "ogc"):
+        rounds = sorted((int(d.name[1:]), d) for d in base.glob("R*")
+                        if d.name[1:].isdigit() and (d / "best.npz").is_file())
+        if rounds:
+            r, d = rounds[-1]
+            return d / "best.npz", f"{path} is a run folder: took its last round, R{r} ({d / 'best.npz'})"
+    if (path / "sup" / "best.npz").is_file():
+        return path / "sup" / "best.npz", f"{path} is an OGC_sup run folder: took {path / 'sup' / 'best.npz'}"
+    raise FileNotFoundError(f"no checkpoint in {path}: neither {path / 'best.npz'} nor the R{{r}}/best.npz "
+                            "of a run folder")
+
+
+_ZIP_MAGIC = b"PK\x03\x04"
+
+
+def _read_npz(path: Path) -> dict:
+    """Every array of the .npz `path`, with a CheckpointError that says what is wrong with it."""
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"{path}: empty checkpoint file (0 bytes)")
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if head != _ZIP_MAGIC:
+        raise CheckpointError(
+            f"{path} is not an ogc-ref checkpoint: not an .npz archive (it starts with {head!r}); official "
+            f"PyTorch checkpoints must end in {' or '.join(interop.PTH_SUFFIXES)}")
+    try:
+        with numpy.load(path, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, EOFError, zlib.error) as e:  # an archive cut short or damaged
+        raise CheckpointError(f"{path}: torn or truncated checkpoint (its .npz archive is incomplete: "
+                              f"{e})") from None
+    except ValueError as e:  # a complete archive with pickled (object) arrays: not written by ogc-ref
+        raise CheckpointError(f"{path} is not an ogc-ref checkpoint: {e}") from None
+
+
+def _check_finite(path: Path, flat: dict) -> None:
+    bad = [(k, int((~numpy.isfinite(v)).sum())) for k, v in flat.items()
+           if v.dtype.kind == "f" and not numpy.all(numpy.isfinite(v))]
+    if bad:
+        k, n = bad[0]
+        raise CheckpointError(f"{path}: bad checkpoint: {k} holds {n} NaN/inf value(s)"
+                              + (f" ({len(bad)} arrays in all)" if len(bad) > 1 else ""))
+
+
 def load(path, segnet=None) -> Checkpoint:
-    """Read a checkpoint: ogc-ref's own (.npz; a run folder means its best.npz), or an official
+    """Read a checkpoint: ogc-ref's own (.npz, or a folder: `resolve`), or an official
     PyTorch one (.pth / .pth.tar, needs torch) whose network is `segnet` ("sapien", "ogcdr",
     "kitti" or an official YAML config) or else the YAML beside it (`ogc-ref export` writes one).
-    An official network sees whole clouds (n_points 0), as the official scripts feed them."""
-    from . import interop
+    An official network sees whole clouds (n_points 0), as the official scripts feed them.
+    An empty, torn, foreign or non-finite file raises CheckpointError (a ValueError) naming it."""
     from . import segnet as segnet_module
 
     if interop.is_official(path):
@@ -106,38 +168,48 @@ def load(path, segnet=None) -> Checkpoint:
             f"segnet (--segnet) names the network of an official checkpoint "
             f"({' or '.join(interop.PTH_SUFFIXES)}); {path} carries its own"
         )
-    path = Path(path)
-    if path.is_dir():
-        path = path / "best.npz"
+    path, _ = resolve(path)
     if not path.is_file():
         raise FileNotFoundError(f"no checkpoint at {path}")
-    try:
-        with numpy.load(path, allow_pickle=False) as z:
-            flat = {k: z[k] for k in z.files}
-    except (ValueError, OSError) as e:  # not an .npz, or a pickled one: refuse with the reason
-        raise ValueError(f"{path} is not an ogc-ref checkpoint (.npz without pickles): {e}; official "
-                         f"PyTorch checkpoints must end in {' or '.join(interop.PTH_SUFFIXES)}") from None
+    flat = _read_npz(path)
     if "__meta__" not in flat:
-        raise ValueError(f"{path} is not an ogc-ref checkpoint (no __meta__ entry)")
-    meta = json.loads(bytes(flat.pop("__meta__")).decode())
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{path}: unknown checkpoint format {meta.get('format')!r} (expected {FORMAT!r})")
-    cfg = from_dict(TrainConfig, meta["config"]) if meta.get("config") is not None else None
-    if "segnet" in meta:
-        net_cfg = segnet_module.SegNetConfig.from_json(json.dumps(meta["segnet"]))
-    elif cfg is not None:
-        net_cfg = net_config(cfg)
-    else:
-        raise ValueError(f"{path}: the checkpoint names neither its network nor its training config")
-    n_points = int(meta.get("n_points", cfg.n_points if cfg is not None else 0))
-    input_scale = float(meta.get("input_scale", 1.0))
+        raise CheckpointError(f"{path} is not an ogc-ref checkpoint (no __meta__ entry)")
+    try:
+        meta = json.loads(bytes(flat.pop("__meta__")).decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{path}: damaged checkpoint: its __meta__ is not JSON ({e})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        got = meta.get("format") if isinstance(meta, dict) else meta
+        raise CheckpointError(f"{path}: unknown checkpoint format {got!r} (expected {FORMAT!r})")
+    _check_finite(path, flat)
+    try:
+        cfg = from_dict(TrainConfig, meta["config"]) if meta.get("config") is not None else None
+        if "segnet" in meta:
+            net_cfg = segnet_module.SegNetConfig.from_json(json.dumps(meta["segnet"]))
+            net_cfg.validate()
+        elif cfg is not None:
+            net_cfg = net_config(cfg)
+        else:
+            raise CheckpointError(f"{path}: the checkpoint names neither its network nor its training config")
+        n_points = int(meta.get("n_points", cfg.n_points if cfg is not None else 0))
+        input_scale = float(meta.get("input_scale", 1.0))
+    except CheckpointError:
+        raise
+    except (ValueError, TypeError) as e:  # a __meta__ edited by hand or from another version
+        raise CheckpointError(f"{path}: damaged checkpoint: its __meta__ does not describe a network "
+                              f"({e})") from None
+    if not (input_scale > 0 and math.isfinite(input_scale)) or n_points < 0:
+        raise CheckpointError(f"{path}: damaged checkpoint: input_scale {input_scale}, n_points {n_points}")
+    state = meta.get("state", {})
+    if not isinstance(state, dict):
+        raise CheckpointError(f"{path}: damaged checkpoint: its training state is {type(state).__name__}")
     like = segnet_module.init(numpy.random.default_rng(0), net_cfg)
     params = _unflatten(path, like, flat, "params/")
     opt_state = None
     if "opt_step" in meta:
         opt_state = {"step": meta["opt_step"], "m": _unflatten(path, like, flat, "opt/m/"),
                      "v": _unflatten(path, like, flat, "opt/v/")}
-    return Checkpoint(params, net_cfg, n_points, input_scale, cfg, opt_state, meta.get("state", {}))
+    return Checkpoint(params, net_cfg, n_points, input_scale, cfg, opt_state, state)
 
 
 def export_official(src, out, yaml_out=None) -> dict:
@@ -145,8 +217,6 @@ def export_official(src, out, yaml_out=None) -> dict:
     checkpoint `out` (.pth / .pth.tar) and its YAML fragment (`interop.write_official`; default
     beside `out`). Returns write_official's dict; ValueError, nothing written, when the network has
     no official counterpart (e.g. `lite`) or torch is missing."""
-    from . import interop
-
     if interop.is_official(src):
         raise ValueError(f"{src} is already an official checkpoint (src: an ogc-ref .npz or run folder)")
     ck = load(src)
@@ -169,5 +239,5 @@ def _unflatten(path, like, flat, prefix):
                 ", ".join(f"{k}: {numpy.shape(got[k])} vs {numpy.shape(want[k])}" for k in bad[:5]),
             ) if s
         )
-        raise ValueError(f"{path}: {prefix}* does not match its network config ({detail})")
+        raise CheckpointError(f"{path}: {prefix}* does not match its network config ({detail})")
     return tree_unflatten(like, got)

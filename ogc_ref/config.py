@@ -36,6 +36,7 @@ __all__ = [
     "apply_overrides",
     "net_config",
     "ConfigError",
+    "differences",
 ]
 
 
@@ -434,6 +435,19 @@ def from_dict(cls, d: dict):
         except ConfigError as e:
             raise e.within(k) from None
     return cls(**kw)
+
+
+def differences(old: dict, new: dict, prefix: str = "") -> list[str]:
+    """The fields in which two `to_dict` configs differ, as "train.epochs 2 -> 3" (nested
+    sections by dotted name; a field only one of them has shows as missing)."""
+    out = []
+    for k in list(old) + [k for k in new if k not in old]:
+        a, b = old.get(k, "(missing)"), new.get(k, "(missing)")
+        if isinstance(a, dict) and isinstance(b, dict) and k in _NESTED:
+            out += differences(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k} {json.dumps(a)} -> {json.dumps(b)}")
+    return out
 
 
 def save(path, cfg) -> Path:

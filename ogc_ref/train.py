@@ -76,13 +76,31 @@ def _saver(out_dir: Path, cfg: TrainConfig, input_scale: float):
 
 
 def _resumed(out_dir: Path, cfg: TrainConfig) -> TrainState:
-    ck = checkpoint.load(out_dir / "current.npz")
-    if ck.config is None or to_dict(ck.config) != to_dict(cfg):
-        raise ValueError(f"cannot resume {out_dir}: its checkpoint was trained with a different config")
+    from .config import differences
+
+    try:
+        ck = checkpoint.load(out_dir / "current.npz")
+        best = checkpoint.load(out_dir / "best.npz").params if (out_dir / "best.npz").exists() else ck.params
+    except checkpoint.CheckpointError as e:
+        raise checkpoint.CheckpointError(f"cannot resume {out_dir}: {e}; remove {out_dir} to train that "
+                                         "run again") from None
+    if ck.config is None:
+        raise checkpoint.CheckpointError(f"cannot resume {out_dir}: its current.npz holds no training config")
+    diff = differences(to_dict(ck.config), to_dict(cfg))
+    if diff:
+        raise ValueError(f"cannot resume {out_dir}: its checkpoint was trained with another config "
+                         f"(checkpoint -> now: {'; '.join(diff)})")
     st = dict(ck.state)
+    missing = sorted({"rng", "epoch", "samples", "skipped", "best_val", "history"} - set(st))
+    if missing:
+        raise checkpoint.CheckpointError(f"cannot resume {out_dir}: {out_dir / 'current.npz'} lacks the "
+                                         f"training state {missing}")
     rng = numpy.random.default_rng(st.get("seed", cfg.seed))
-    rng.bit_generator.state = st.pop("rng")
-    best = checkpoint.load(out_dir / "best.npz").params if (out_dir / "best.npz").exists() else ck.params
+    try:
+        rng.bit_generator.state = st.pop("rng")
+    except (TypeError, ValueError, KeyError) as e:  # numpy refuses a state of another generator
+        raise checkpoint.CheckpointError(f"cannot resume {out_dir}: the RNG state in current.npz is damaged "
+                                         f"({e})") from None
     best_val = math.inf if st["best_val"] is None else st["best_val"]
     return TrainState(params=ck.params, opt=ck.opt_state, rng=rng, seed=st.get("seed", cfg.seed),
                       epoch=st["epoch"], samples=st["samples"], skipped=st["skipped"], best_val=best_val,

@@ -80,6 +80,10 @@ def add_parser(sub):
     )
     r.set_defaults(func=_synth_room)
 
+    from . import data_render
+
+    data_render.add_parsers(dsub, _split_flags)
+
     i = dsub.add_parser("info", help="layout, split sizes, shapes and label counts of a dataset")
     i.add_argument("data", help="dataset folder or bundled set name (sapien_tiny, ogcdr_tiny)")
     i.add_argument(
@@ -110,6 +114,9 @@ def _synth(module_name, args) -> int:
     """Run `ogc_ref.data.<module_name>.generate` with the split sizes and the command's settings."""
     import importlib
 
+    from . import _guard
+
+    _guard.output_dir(args.out, what="OUT", fresh=True)  # a set is never mixed with an older one
     gen = importlib.import_module(f"ogc_ref.data.{module_name}")
     kw = {k: getattr(args, k) for k in _SETTINGS if hasattr(args, k)}
     splits = gen.generate(

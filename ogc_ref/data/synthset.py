@@ -25,19 +25,21 @@ def check_counts(n_train, n_val, n_test) -> dict:
     return {k: int(v) for k, v in counts.items()}
 
 
-def write_set(out_dir, make_object, *, seed, counts, readme=None) -> dict:
+def write_set(out_dir, make_object, *, seed, counts, readme=None, with_index=False) -> dict:
     """Write ROOT/data/%06d.npz for every split and ROOT/meta.json; returns the meta dict.
 
     make_object(rng) -> dict with pc (V, N, 3) float32, segm (V, N) int64 and trans
-    {'cam': (V, 4, 4), p: (V, 4, 4)}; counts: {'train': n, 'val': n, 'test': n};
+    {'cam': (V, 4, 4), p: (V, 4, 4)}; with_index: make_object(rng, k) also gets the object's
+    place k in its split; counts: {'train': n, 'val': n, 'test': n};
     readme: text of ROOT/README.md, or None for none.
     """
     out = Path(out_dir)
     meta = {}
     for split, n in counts.items():
         ids = [SPLIT_OFFSET[split] + k for k in range(int(n))]
-        for i in ids:
-            obj = make_object(np.random.default_rng([int(seed), i]))
+        for k, i in enumerate(ids):
+            rng = np.random.default_rng([int(seed), i])
+            obj = make_object(rng, k) if with_index else make_object(rng)
             tr = np.empty((), dtype=object)
             tr[()] = obj["trans"]
             fileio.write_npz(

@@ -1,0 +1,51 @@
+"""`ogc-ref data render-sapien|render-rooms`: real URDF / SDF models rendered as depth scans on
+a CPU (pybullet, the `render` extra), written in the official SAPIEN and OGC-DR layouts."""
+
+from __future__ import annotations
+
+import sys
+
+
+def add_parsers(dsub, split_flags):
+    s = dsub.add_parser(
+        "render-sapien",
+        help="articulated URDF/SDF models rendered as 4 depth scans each, official SAPIEN layout",
+        description="Per object: a model (in turn), 1-3 visible revolute/prismatic joints moving over "
+        "4 sequential scans (the paper's part counts), the other joints at a random state, one random "
+        "viewpoint with per-scan camera jitter, N pixels of each 200x200 depth image back-projected, "
+        "every link labelled by its nearest moving-joint ancestor. Needs pybullet "
+        '(pip install -e ".[render]"). Deterministic: the same arguments give the same bytes.',
+    )
+    split_flags(s, 60, 10, 24)
+    s.add_argument(
+        "--urdf", nargs="+", action="extend", default=[], metavar="FILE",
+        help="model files (.urdf, or .sdf with one articulated model); a relative path that does not "
+        "exist is looked up in pybullet_data (e.g. kuka_iiwa/model.urdf)",
+    )  # fmt: skip
+    s.add_argument("--urdf-dir", help="a folder of PartNet-Mobility objects: reads DIR/*/mobility.urdf")
+    s.add_argument("--image-size", type=int, default=200, help="pixels of each square depth image")
+    s.set_defaults(func=_render_sapien)
+
+
+def _render_sapien(args) -> int:
+    from ogc_ref.synth import bullet, render_sapien
+
+    try:
+        models = list(args.urdf)
+        if args.urdf_dir:
+            models += [str(m) for m in render_sapien.find_models(urdf_dir=args.urdf_dir)]
+        meta = render_sapien.generate(
+            args.out,
+            models,
+            seed=args.seed,
+            n_train=args.n_train,
+            n_val=args.n_val,
+            n_test=args.n_test,
+            n_points=args.n_points,
+            image_size=args.image_size,
+        )
+    except bullet.MissingDependency as e:  # the optional extra: one line saying how to get it
+        print(f"ogc-ref data render-sapien: error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in meta.items()))
+    return 0

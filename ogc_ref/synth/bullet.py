@@ -1,0 +1,239 @@
+"""A URDF or SDF model in a pybullet server of its own: joints, link poses, depth scans.
+
+Frames. The world is pybullet's (z up for the models it ships). A camera frame has its origin at
+the point the camera looks at, x right and y up in the image and z towards the camera (OpenGL's
+eye axes, shifted by the viewing distance), as in `ogc_ref.data.views`; `cam` (4, 4) is
+camera-to-world. A pixel of the depth buffer d at normalised device coordinates (u, v) lies at
+distance z = 2 f n / (f + n - (2 d - 1)(f - n)) in front of the eye, at eye coordinates
+(u z tan(fov/2), v z tan(fov/2), -z) for a square image.
+
+Labels. With ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX a pixel holds body + ((link + 1) << 24),
+link -1 being the base, and -1 where no body is seen.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REVOLUTE, PRISMATIC = 0, 1  # pybullet's joint types (FIXED is 4; spherical and planar are not driven)
+NEAR, FAR = 0.01, 100.0  # clip planes, in the model's units: wide, as depth is read in float32
+
+
+class MissingDependency(ImportError):
+    """pybullet is not installed; the message says how to install it."""
+
+
+def require():
+    """The pybullet module, or MissingDependency naming the extra that installs it."""
+    try:
+        with quiet((1, 2)):
+            import pybullet
+    except ImportError:  # the optional dependency: say how to get it, once, and stop
+        raise MissingDependency(
+            'rendering needs pybullet: pip install -e ".[render]" (or pip install pybullet)'
+        ) from None
+    return pybullet
+
+
+def data_path() -> Path:
+    """The folder of the models pybullet ships (`pybullet_data`)."""
+    require()
+    import pybullet_data
+
+    return Path(pybullet_data.getDataPath())
+
+
+@contextlib.contextmanager
+def quiet(fds=(1,)):
+    """pybullet's C code prints its build banner (on stderr, at import) and loader notes (on
+    stdout); they are not this program's output. Its failures still arrive as exceptions or
+    return codes."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = {fd: os.dup(fd) for fd in fds}
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        for fd in fds:
+            os.dup2(devnull, fd)
+        yield
+    finally:
+        sys.stdout.flush()
+        _libc_flush()  # C's buffers, while they still point at devnull
+        for fd, old in saved.items():
+            os.dup2(old, fd)
+            os.close(old)
+        os.close(devnull)
+
+
+def quat_to_matrix(q) -> np.ndarray:
+    """Rotation (3, 3) float64 of a unit quaternion (x, y, z, w), pybullet's order."""
+    x, y, z, w = np.asarray(q, np.float64)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def _pose(pos, orn) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = quat_to_matrix(orn)
+    T[:3, 3] = pos
+    return T
+
+
+class Model:
+    """One model, loaded with a fixed base, in a pybullet server of its own (so that a render
+    sees this model alone). `joints`: every revolute or prismatic joint, as dicts with index,
+    name, type, lo, hi (lo > hi in the file: unlimited); `parent[l]` is the parent link of
+    link l (-1 the base). Close it (or use `with`) to free the server."""
+
+    def __init__(self, path):
+        p = require()
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"{self.path}: no such model file")
+        if self.path.suffix.lower() not in (".urdf", ".sdf"):
+            raise ValueError(f"{self.path}: expected a .urdf or .sdf file")
+        self.p = p
+        with quiet():
+            self.cid = p.connect(p.DIRECT)
+        try:
+            self.body = self._load()
+        except BaseException:
+            p.disconnect(self.cid)
+            raise
+        n = p.getNumJoints(self.body, physicsClientId=self.cid)
+        self.parent, self.joints = {}, []
+        for j in range(n):
+            info = p.getJointInfo(self.body, j, physicsClientId=self.cid)
+            self.parent[j] = int(info[16])
+            if info[2] in (REVOLUTE, PRISMATIC):
+                self.joints.append(
+                    {
+                        "index": j,
+                        "name": info[1].decode(),
+                        "type": "revolute" if info[2] == REVOLUTE else "prismatic",
+                        "lo": float(info[8]),
+                        "hi": float(info[9]),
+                    }
+                )
+        self.n_links = n
+
+    def _load(self):
+        p = self.p
+        # a missing mesh is only a warning to pybullet (the link renders as nothing), so the
+        # meshes are checked first
+        _check_meshes(self.path)
+        sdf = self.path.suffix.lower() == ".sdf"
+        try:
+            with quiet():
+                if sdf:
+                    bodies = p.loadSDF(str(self.path), physicsClientId=self.cid)
+                else:
+                    body = p.loadURDF(str(self.path), useFixedBase=True, physicsClientId=self.cid)
+        except p.error as e:  # pybullet's one exception type: the file did not parse or load
+            raise ValueError(f"{self.path}: pybullet cannot load it ({e})") from None
+        if sdf:
+            bodies = [b for b in bodies if p.getNumJoints(b, physicsClientId=self.cid) > 0] or list(bodies)
+            if len(bodies) != 1:
+                raise ValueError(f"{self.path}: expected one articulated model, found {len(bodies)}")
+            body = bodies[0]
+        if body < 0:
+            raise ValueError(f"{self.path}: pybullet cannot load it")
+        return body
+
+    def close(self):
+        if self.cid is not None:
+            self.p.disconnect(self.cid)
+            self.cid = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def set_state(self, q: dict):
+        """Joint index -> position (radians or model units)."""
+        for j, v in q.items():
+            self.p.resetJointState(self.body, int(j), float(v), physicsClientId=self.cid)
+
+    def link_pose(self, link) -> np.ndarray:
+        """Link-to-world pose (4, 4) float64 of link `link` (-1: the base) at the current state."""
+        p = self.p
+        if link < 0:
+            return _pose(*p.getBasePositionAndOrientation(self.body, physicsClientId=self.cid))
+        s = p.getLinkState(self.body, int(link), computeForwardKinematics=True, physicsClientId=self.cid)
+        return _pose(s[4], s[5])
+
+    def aabb(self):
+        """(lo, hi) (3,) of the union of every link's axis-aligned box at the current state."""
+        boxes = [
+            self.p.getAABB(self.body, link, physicsClientId=self.cid) for link in range(-1, self.n_links)
+        ]
+        return np.min([b[0] for b in boxes], 0), np.max([b[1] for b in boxes], 0)
+
+    def scan(self, cam, dist, *, fov=40.0, size=200):
+        """Depth scan from a camera `dist` in front of the origin of `cam` (4, 4, camera-to-world),
+        looking at it. Returns points (M, 3) float64 in the camera frame and their link (M,) int
+        (-1 the base), one per pixel that sees the model."""
+        p = self.p
+        eye = cam.copy()
+        eye[:3, 3] = cam[:3, 3] + dist * cam[:3, 2]
+        view = np.linalg.inv(eye)
+        proj = p.computeProjectionMatrixFOV(fov, 1.0, NEAR, FAR)
+        _, _, _, depth, seg = p.getCameraImage(
+            size,
+            size,
+            view.T.reshape(-1).tolist(),  # column-major, as OpenGL
+            proj,
+            renderer=p.ER_TINY_RENDERER,
+            flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
+            physicsClientId=self.cid,
+        )
+        depth = np.asarray(depth, np.float64).reshape(size, size)
+        seg = np.asarray(seg, np.int64).reshape(size, size)
+        hit = (seg >= 0) & ((seg & 0xFFFFFF) == self.body)
+        r, c = np.nonzero(hit)
+        d = depth[r, c]
+        z = 2 * FAR * NEAR / (FAR + NEAR - (2 * d - 1) * (FAR - NEAR))
+        t = np.tan(np.deg2rad(fov) / 2)
+        u = 2 * (c + 0.5) / size - 1
+        v = 1 - 2 * (r + 0.5) / size
+        pts = np.stack([u * z * t, v * z * t, dist - z], 1)
+        return pts, (seg[r, c] >> 24) - 1
+
+
+def _libc_flush():
+    import ctypes
+
+    ctypes.CDLL(None).fflush(None)
+
+
+def _check_meshes(path: Path):
+    """FileNotFoundError naming the first mesh file a URDF or SDF refers to that is not there
+    (pybullet only warns, and renders the link as nothing)."""
+    import re
+
+    text = path.read_text(errors="replace")
+    urdf = re.findall(r'<mesh\b[^>]*\bfilename\s*=\s*"([^"]+)"', text)
+    sdf = [
+        u for m in re.findall(r"<mesh>(.*?)</mesh>", text, re.S) for u in re.findall(r"<uri>\s*([^<\s]+)\s*</uri>", m)
+    ]
+    for ref in urdf + sdf:
+        if "://" in ref and not ref.startswith("file://"):
+            ref = ref.split("://", 1)[1]  # package://pkg/... : pybullet resolves it from the model's folder
+            candidates = [path.parent / ref, path.parent / ref.split("/", 1)[-1]]
+        else:
+            ref = ref.removeprefix("file://")
+            candidates = [path.parent / ref]
+        if not any(c.is_file() for c in candidates):
+            raise FileNotFoundError(f"{path}: mesh {ref!r} not found (looked for {candidates[0]})")

@@ -31,7 +31,7 @@ def test_quick_start_is_the_two_lines_ci_runs():
         for n in (1, 2)
     ]
     assert "ogc-ref demo" in lines[0]
-    assert "[test]" in lines[1] and "ruff check ." in lines[1] and lines[1].endswith("pytest")
+    assert "[test,render]" in lines[1] and "ruff check ." in lines[1] and lines[1].endswith("pytest")
 
 
 def test_readme_method_example_runs(tmp_path, monkeypatch):

@@ -12,7 +12,19 @@ import os
 import sys
 import time
 
-__all__ = ["Progress", "progress", "format_seconds"]
+__all__ = ["Progress", "progress", "format_seconds", "end_line"]
+
+# the stream of a bar whose line is not finished (no newline yet), or None
+_open_line = None
+
+
+def end_line() -> None:
+    """Finish a bar's line left open by an error, so that the error message starts a line."""
+    global _open_line
+    if _open_line is not None:
+        _open_line.write("\n")
+        _open_line.flush()
+        _open_line = None
 
 
 def format_seconds(s: float) -> str:
@@ -69,9 +81,11 @@ class Progress:
             line = f"{self.desc} {self.n} {format_seconds(el)}"
         if self.postfix:
             line += " " + " ".join(f"{k}={_fmt(v)}" for k, v in self.postfix.items())
+        global _open_line
         end = "\n" if final else ""
         self.stream.write("\r" + line[:160].ljust(80) + end)
         self.stream.flush()
+        _open_line = None if final else self.stream
 
     def close(self):
         self._render(final=True)

@@ -112,6 +112,11 @@ def _stop(pool):
 
 
 def _init_worker(initializer, initargs):
+    import signal
+
+    # Ctrl-C reaches every process of the terminal's group: the parent alone handles it (it ends
+    # the workers, `_stop`), so a worker does not print a traceback of its own
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     limit_threads()
     if initializer is not None:
         initializer(*initargs)

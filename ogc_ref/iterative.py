@@ -40,6 +40,9 @@ def flow_quality(pairs) -> dict:
     """Flow metrics (official eval_flow, pooled over points) of pairs that carry gt_flow1 and flow1."""
     from .metrics import eval_flow
 
+    if not len(pairs):
+        raise ValueError("no pairs to measure the flow of (an empty split, or --max-objects / --ids select "
+                         "no object of it)")
     gt = numpy.concatenate([p["gt_flow1"] for p in pairs])[None]
     pred = numpy.concatenate([p["flow1"] for p in pairs])[None]
     return eval_flow(gt, pred, epe_norm_thresh=0.01)
@@ -139,9 +142,12 @@ def refine_flows(params, net_cfg, ds, split, flow_in, flow_out, *, n_iter, tempe
     chunks are the same as with jobs=1, and so are the flows, bit for bit (at the workers' BLAS
     thread limit in this process too: `threads.limit_threads`).
     """
+    from ._validate import check_positive
     from .metrics import eval_flow
     from .threads import ordered_map
 
+    check_positive("temperature", temperature)  # before any work: object_aware_icp would refuse it mid-way
+    check_positive("n_iter", n_iter, integer=True)
     sel = sel or {}
     rows = [list(r) for r in (view_sel or ds.flow_pred_view_sel)]
     pairs = flow_pairs(ds, split, flow_in, flow_root, sel, view_sel=rows)

@@ -106,13 +106,21 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    from ogc_ref import config
+    from ogc_ref import atomic, config
+    from ogc_ref.paths import resolve_data
+
+    from . import _guard
 
     cfg = config.apply_overrides(config.preset("tiny"), [f"flow={json.dumps(args.flow)}"])
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = Path(args.out) if str(args.out).strip() else None
+    path = Path(args.json) if args.json else (out / "baselines.json" if out is not None else None)
     ds = open_data(args)
-    ids = read_ids(args.ids)
+    ids = read_ids(args.ids, ds)
+    _guard.output_dir(out, what="--out", inputs=[resolve_data(args.data)])
+    _guard.output_file(path, what="--json", inputs=[resolve_data(args.data)])
+    if args.flow_root:
+        _guard.output_dir(args.flow_root, what="--flow-root", inputs=[ds.root])
+    out.mkdir(parents=True, exist_ok=True)
     methods = None
     if args.methods:
         methods = [m.strip() for m in args.methods.split(",") if m.strip()]
@@ -148,8 +156,8 @@ def run(args) -> int:
             + " ".join(f"{k} {m[k]:5.1f}" for k in ("AP", "PQ", "F1", "Pre", "Rec", "mIoU", "RI"))
             + f"   ({r['param']})"
         )
-    path = Path(args.json) if args.json else out / "baselines.json"
-    path.write_text(
+    atomic.write_text(
+        path,
         json.dumps({"dataset": str(ds.root), "split": "test", "flow": spec, "methods": res}, indent=1) + "\n"
     )
     return 0

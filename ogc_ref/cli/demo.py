@@ -22,9 +22,11 @@ from .train import (
     add_config_args,
     add_data_args,
     add_jobs_arg,
+    add_overwrite_arg,
     jobs_from,
     log,
     prepare_flow,
+    resume_hint,
     run_rounds,
     start_run,
 )
@@ -84,6 +86,7 @@ def add_parser(sub):
         "with the tiny-ogcdr preset, Table 2 (--data and --preset override either)",
     )
     p.add_argument("--resume", action="store_true", help="continue an interrupted demo from its checkpoints")
+    add_overwrite_arg(p)
     p.add_argument("--no-baselines", action="store_true", help="skip the classical baselines")
     p.add_argument("--no-sup", action="store_true", help="skip OGC_sup")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -95,7 +98,7 @@ def add_parser(sub):
     )
     add_data_args(p, default_data=None)
     add_config_args(p, default_preset=None)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, resume_hint=resume_hint)
     return p
 
 
@@ -104,7 +107,7 @@ def _pct(m):
 
 
 def run(args) -> int:
-    from ogc_ref import iterative
+    from ogc_ref import atomic, iterative
 
     t_all = time.perf_counter()
     spec_ds = DATASETS[args.dataset]
@@ -181,8 +184,8 @@ def run(args) -> int:
     stages["report"] = time.perf_counter() - t0
     results["stage_seconds"] = {k: round(v, 2) for k, v in stages.items()}
     results["seconds"] = round(time.perf_counter() - t_all, 2)
-    (out / "results.json").write_text(json.dumps(results, indent=1) + "\n")
-    (out / "results.md").write_text(results_markdown(results))
+    atomic.write_text(out / "results.json", json.dumps(results, indent=1) + "\n")
+    atomic.write_text(out / "results.md", results_markdown(results))
     print((out / "results.md").read_text())
     return 0
 

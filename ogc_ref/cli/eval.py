@@ -4,9 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
-from pathlib import Path
 
-from .train import add_checkpoint_args, add_data_args, open_data, read_ids
+from .train import add_checkpoint_args, add_data_args, int_at_least, load_checkpoint, open_data, read_ids
 
 
 def add_parser(sub):
@@ -25,7 +24,8 @@ def add_parser(sub):
     p.add_argument("--split", default="test", choices=["train", "val", "test"], help="split (default: test)")
     p.add_argument("--json", default=None, metavar="OUT", help="also write the metrics to this JSON file")
     p.add_argument(
-        "--batch-size", type=int, default=32, help="frames per forward pass (no effect on results)"
+        "--batch-size", type=int_at_least(1), default=32,
+        help="frames per forward pass (no effect on results)"
     )
     add_data_args(p, flow_root_help=None)  # single frames: no flow
     p.set_defaults(func=run)
@@ -33,12 +33,17 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    from ogc_ref import checkpoint, inference, iterative
+    from ogc_ref import atomic, inference, iterative
 
-    ck = checkpoint.load(args.checkpoint, args.segnet)
+    from . import _guard
+
+    if args.json:
+        _guard.output_file(args.json, what="--json", inputs=[args.checkpoint, args.data])
+    ck = load_checkpoint(args.checkpoint, args.segnet)
     params, net_cfg, n_points = ck.params, ck.net_cfg, ck.n_points
     ds = open_data(args)
-    frames = ds.frames(args.split, **iterative.subset(ds, args.split, args.max_objects, read_ids(args.ids)))
+    sel = iterative.subset(ds, args.split, args.max_objects, read_ids(args.ids, ds))
+    frames = ds.frames(args.split, **sel)
     if not len(frames):
         raise ValueError(f"no frames in split {args.split!r} of {ds.root} (after --max-objects/--ids)")
     m = inference.evaluate_model(params, net_cfg, frames, args.batch_size, n_points, ck.input_scale)
@@ -54,6 +59,5 @@ def run(args) -> int:
             "n_frames": len(frames),
             "metrics": m,
         }
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=1) + "\n")
+        atomic.write_text(args.json, json.dumps(out, indent=1) + "\n")
     return 0

@@ -24,7 +24,8 @@ def add_parser(sub):
         "--checkpoint",
         required=True,
         metavar="CKPT",
-        help="an ogc-ref checkpoint .npz (a training checkpoint such as R2/best.npz, or its run folder)",
+        help="an ogc-ref checkpoint .npz (a training checkpoint such as R2/best.npz), a round's folder, or "
+        "the run folder of `train --out` (its last round)",
     )
     p.add_argument("--out", required=True, metavar="MODEL.pth", help="the .pth or .pth.tar to write")
     p.add_argument(
@@ -38,9 +39,19 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    from ogc_ref import checkpoint, official_config
+    from ogc_ref import checkpoint, interop, official_config
 
-    r = checkpoint.export_official(args.checkpoint, args.out, args.yaml)
+    from . import _guard
+    from .train import log
+
+    src = args.checkpoint
+    if not interop.is_official(src):
+        src, note = checkpoint.resolve(src)
+        if note:
+            log(note)
+    _guard.output_file(args.out, what="--out", inputs=[src])
+    _guard.output_file(args.yaml or interop.yaml_beside(args.out), what="--yaml", inputs=[src])
+    r = checkpoint.export_official(src, args.out, args.yaml)
     model_file, dataset = official_config.OFFICIAL[r["segnet"]]
     print(f"wrote {r['pth']} ({r['n_params']:,} parameters, the network of {model_file})")
     print(f"wrote {r['yaml']} (dataset: '{dataset}' and the segnet: block for the official config)")

@@ -9,9 +9,8 @@ the zero flow, and the seconds per pair. The progress bar (with ETA) is `ogc_ref
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
-from .train import flow_jobs
+from .train import flow_jobs, int_at_least
 
 
 def add_parser(subparsers):
@@ -19,16 +18,17 @@ def add_parser(subparsers):
     p.add_argument("--data", required=True, help="dataset folder or bundled set name (sapien_tiny)")
     p.add_argument("--split", default="train", help="train | val | test")
     p.add_argument("--out", required=True, help="flow_preds name to write")
-    p.add_argument("--flow-root", default=None, help="where flow_preds/ go (default DATA/flow_preds)")
+    p.add_argument("--flow-root", default=None,
+                   help="where flow_preds/ go (default DATA/flow_preds; required for a bundled set)")
     p.add_argument("--json", default=None, help="write the metrics as JSON here")
     p.add_argument("--allow-pickle", action="store_true", help="allow the pickled SAPIEN 'trans'")
-    p.add_argument("--max-objects", type=int, default=None, help="only the first N objects")
+    p.add_argument("--max-objects", type=int_at_least(1), default=None, help="only the first N objects")
     p.add_argument("--preset", default="default", help="FlowConfig preset (see ogc_ref.flow.PRESETS)")
     p.add_argument("--unit", type=float, default=1.0, metavar="U",
                    help="length unit of the estimator: 1 = the data as it is (default); 0 = each pair's own "
                    "(its RMS radius over 0.35), for objects at another scale than SAPIEN's unit box")
     p.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bar")
-    p.add_argument("--jobs", type=int, default=None, metavar="N",
+    p.add_argument("--jobs", type=int_at_least(1), default=None, metavar="N",
                    help="worker processes, one object each at a time (default: one per core, at most 4; "
                    "the flows do not depend on it)")
     p.set_defaults(func=run)
@@ -40,10 +40,17 @@ def _pct(m):
 
 
 def run(args) -> int:
-    from ogc_ref import flow
+    from ogc_ref import atomic, flow
     from ogc_ref.data import open_dataset
 
+    from . import _guard
+
+    _guard.check_name(args.out, "--out")
+    if args.json:
+        _guard.output_file(args.json, what="--json", inputs=[args.data])
     ds = open_dataset(args.data, allow_pickle=args.allow_pickle, flow_root=args.flow_root)
+    _guard.output_dir(ds.flow_root, what="--flow-root" if args.flow_root else
+                      "DATA/flow_preds (the flow root without --flow-root)", inputs=[ds.root])
     res = flow.estimate_dataset(
         ds, args.split, args.out, flow_root=args.flow_root, progress=not args.quiet,
         max_objects=args.max_objects, preset=args.preset, unit=args.unit, jobs=flow_jobs(args.jobs),
@@ -56,6 +63,5 @@ def run(args) -> int:
         print(f"{k:10s} {m['EPE3D']:8.4f} {m['AccS']:7.2f} {m['AccR']:7.2f} {m['Outlier']:7.2f}")
     print(f"{res['n_pairs']} pairs, {res['seconds_per_pair']:.2f} s per pair; wrote {res['path']}")
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+        atomic.write_text(args.json, json.dumps(out, indent=2) + "\n")
     return 0

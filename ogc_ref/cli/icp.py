@@ -6,7 +6,17 @@ import argparse
 import json
 from pathlib import Path
 
-from .train import add_checkpoint_args, add_data_args, add_jobs_arg, flow_jobs, log, open_data, read_ids
+from .train import (
+    add_checkpoint_args,
+    add_data_args,
+    add_jobs_arg,
+    flow_jobs,
+    int_at_least,
+    load_checkpoint,
+    log,
+    open_data,
+    read_ids,
+)
 
 
 def add_parser(sub):
@@ -31,7 +41,8 @@ def add_parser(sub):
     )
     p.add_argument("--out-name", required=True, metavar="NAME", help="name of the refined flow_preds set")
     p.add_argument(
-        "--iters", type=int, default=20, help="ICP iterations (official: 20/10/5 after round 1/2/3)"
+        "--iters", type=int_at_least(1), default=20,
+        help="ICP iterations (official: 20/10/5 after round 1/2/3)"
     )
     p.add_argument("--temperature", type=float, default=0.01, help="soft-correspondence temperature")
     p.add_argument(
@@ -57,21 +68,31 @@ def add_parser(sub):
 
 
 def run(args) -> int:
-    from ogc_ref import checkpoint, iterative
+    from ogc_ref import atomic, iterative
+    from ogc_ref._validate import check_positive
+    from ogc_ref.data.base import parse_flow_spec
 
-    if args.iters < 1:
-        raise ValueError(f"--iters must be >= 1, got {args.iters}")
+    from . import _guard
+
+    check_positive("--temperature", args.temperature)
     jobs = flow_jobs(args.jobs)
-    ck = checkpoint.load(args.checkpoint, args.segnet)  # its n_points: see refine_flows below
-    params, net_cfg = ck.params, ck.net_cfg
-    ds = open_data(args)
-    ids = read_ids(args.ids)
-    flow_root = Path(args.flow_root) if args.flow_root else None
-    if flow_root is None:
+    if not args.flow_root:
         raise ValueError(
             "--flow-root DIR is required (refined flows are never written into the dataset "
             "folder unless you pass it explicitly)"
         )
+    flow_root = Path(args.flow_root)
+    _guard.check_name(args.out_name, "--out-name")
+    if parse_flow_spec(args.flow)[0] == "preds" and args.out_name == args.flow:
+        raise ValueError(f"--out-name {args.out_name!r} is the input flow (--flow): its flows are never "
+                         f"overwritten; name the refined set otherwise (e.g. {args.flow}_R1)")
+    if args.json:
+        _guard.output_file(args.json, what="--json", inputs=[args.checkpoint])
+    ck = load_checkpoint(args.checkpoint, args.segnet)  # its n_points: see refine_flows below
+    params, net_cfg = ck.params, ck.net_cfg
+    ds = open_data(args)
+    ids = read_ids(args.ids, ds)
+    _guard.output_dir(flow_root, what="--flow-root", inputs=[ds.root])
     splits = ["train", "val", "test"] if args.split == "all" else [args.split]
     res = {}
     for split in splits:
@@ -103,5 +124,5 @@ def run(args) -> int:
         )
     print(f"refined flows written to {flow_root / args.out_name}")
     if args.json:
-        Path(args.json).write_text(json.dumps(res, indent=1) + "\n")
+        atomic.write_text(args.json, json.dumps(res, indent=1) + "\n")
     return 0

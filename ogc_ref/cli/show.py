@@ -27,14 +27,29 @@ def add_parser(sub):
         help="3d: three 3-D panels; room: the frames and the flow seen from above, and each object in 3-D "
         "(viz.plot_room_pair); auto: room for OGC-DR data, 3d otherwise",
     )
-    p.add_argument("--out", default="pair.png", help="output PNG")
+    p.add_argument("--out", default="pair.png",
+                   help="output image (PNG; .pdf, .svg ... by its suffix; no suffix: .png is added)")
     p.set_defaults(func=_run)
 
 
 def _run(args) -> int:
+    from pathlib import Path
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
     from ogc_ref.data import open_dataset
     from ogc_ref.viz import plot_pair, plot_room_pair
 
+    from . import _guard
+
+    out = Path(args.out)
+    if not out.suffix:  # matplotlib would add .png itself, and the message would name another file
+        out = out.with_name(out.name + ".png")
+    kinds = FigureCanvasAgg.get_supported_filetypes()
+    if out.suffix[1:].lower() not in kinds:
+        raise ValueError(f"--out {args.out}: unknown image type {out.suffix!r}; choose from "
+                         f"{', '.join('.' + k for k in sorted(kinds))}")
+    _guard.output_file(out, what="--out", inputs=[args.data])
     ds = open_dataset(args.data, allow_pickle=args.allow_pickle, flow_root=args.flow_root)
     pairs = ds.pairs(args.split, view_sel=[args.view_sel] if args.view_sel else None, flow=args.flow)
     if not -len(pairs) <= args.index < len(pairs):
@@ -43,8 +58,8 @@ def _run(args) -> int:
     room = args.view == "room" or (args.view == "auto" and ds.kind == "ogcdr")
     (plot_room_pair if room else plot_pair)(
         pair,
-        args.out,
+        out,
         title=f"{ds.kind} {args.split} #{args.index}: {pair['name']} view_sel {pair['view_sel']}",
     )
-    print(f"wrote {args.out}")
+    print(f"wrote {out}")
     return 0

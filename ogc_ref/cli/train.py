@@ -6,6 +6,7 @@ Also holds the argument helpers the other training-side commands share (icp, eva
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -15,6 +16,22 @@ DEFAULT_DATA = "sapien_tiny"
 
 
 # ------------------------------------------------------------------------------------ shared helpers
+def int_at_least(lo: int):
+    """An argparse type: an integer >= lo, refused at parsing with the allowed range."""
+
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {lo}, got {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {lo}, got {v}")
+        return v
+
+    parse.__name__ = f"integer >= {lo}"
+    return parse
+
+
 _FLOW_ROOT_HELP = "where estimated/refined flows are written and read (default: OUT/flow_preds)"
 
 
@@ -34,7 +51,7 @@ def add_data_args(p: argparse.ArgumentParser, *, default_data=DEFAULT_DATA, flow
     )
     g.add_argument(
         "--max-objects",
-        type=int,
+        type=int_at_least(1),
         default=None,
         metavar="N",
         help="use only the first N objects of each split (quick experiments)",
@@ -55,8 +72,9 @@ def add_checkpoint_args(p: argparse.ArgumentParser):
         "--checkpoint",
         required=True,
         metavar="CKPT",
-        help="a checkpoint .npz written by `ogc-ref train` (or its run folder: uses best.npz), or an "
-        "official PyTorch checkpoint .pth/.pth.tar (needs torch)",
+        help="a checkpoint .npz written by `ogc-ref train`, a round's folder (its best.npz) or the "
+        "run folder of `train --out` (its last round's best.npz), or an official PyTorch checkpoint "
+        ".pth/.pth.tar (needs torch)",
     )
     p.add_argument(
         "--segnet",
@@ -65,6 +83,17 @@ def add_checkpoint_args(p: argparse.ArgumentParser):
         help="network of an official .pth: sapien, ogcdr, kitti, or the official YAML config it was "
         "trained with (default: the YAML beside it, MODEL.yaml, as `ogc-ref export` writes)",
     )
+
+
+def load_checkpoint(path, segnet=None):
+    """`checkpoint.load` of --checkpoint, saying which file a run folder gave (`checkpoint.resolve`)."""
+    from ogc_ref import checkpoint, interop
+
+    if not interop.is_official(path):
+        path, note = checkpoint.resolve(path)
+        if note:
+            log(note)
+    return checkpoint.load(path, segnet)
 
 
 def config_presets():
@@ -98,11 +127,13 @@ def add_config_args(p: argparse.ArgumentParser, *, default_preset="tiny"):
         "train.weights=[10,0.1,0] --set rounds=1 (see --print-config for all fields)",
     )
     g.add_argument("--print-config", action="store_true", help="print the resulting configuration and exit")
-    g.add_argument("--seed", type=int, default=None, help="random seed of OGC and OGC_sup training")
-    g.add_argument("--epochs", type=int, default=None, help="training epochs per round (OGC and OGC_sup)")
+    g.add_argument("--seed", type=int_at_least(0), default=None,
+                   help="random seed of OGC and OGC_sup training")
+    g.add_argument("--epochs", type=int_at_least(1), default=None,
+                   help="training epochs per round (OGC and OGC_sup)")
     g.add_argument(
         "--rounds",
-        type=int,
+        type=int_at_least(1),
         default=None,
         metavar="R",
         help="rounds of the iterative optimisation (Algorithm 1; default 2)",
@@ -141,13 +172,13 @@ def build_config(args):
         if getattr(args, flag, False):
             w[i] = 0.0
     ov.append(f"train.weights={json.dumps(w)}")
-    cfg = config.apply_overrides(cfg, ov)
-    if cfg.rounds < 1:
-        raise ValueError(f"--rounds must be >= 1, got {cfg.rounds}")
-    return cfg
+    return config.apply_overrides(cfg, ov)
 
 
-def read_ids(path):
+def read_ids(path, ds):
+    """The object ids of --ids (None without it); every one must be in some split of `ds`."""
+    from ogc_ref._validate import first_few
+
     if path is None:
         return None
     p = Path(path)
@@ -156,6 +187,14 @@ def read_ids(path):
     ids = [ln.strip() for ln in p.read_text().splitlines() if ln.strip() and not ln.startswith("#")]
     if not ids:
         raise ValueError(f"--ids: {p} lists no ids")
+    known = set()
+    for split in ("train", "val", "test"):
+        with contextlib.suppress(FileNotFoundError):  # a set without this split
+            known.update(ds.names(split))
+    unknown = [i for i in ids if i not in known]
+    if unknown:
+        raise ValueError(f"--ids: {p} names {len(unknown)} object id(s) that are in no split of {ds.root}: "
+                         f"{first_few(unknown)}")
     return ids
 
 
@@ -169,18 +208,79 @@ def open_data(args):
 def start_run(args):
     """The common start of `train` and `demo`: config, output folder (with config.json), data, ids.
 
+    Everything is checked before anything is written (`_guard.output_dir`): the config, the data,
+    and that OUT is new or empty, or the run of this config with --resume, or --overwrite.
     Returns None after printing the configuration when --print-config is given.
     """
-    from ogc_ref import config
+    from ogc_ref import atomic, config
+    from ogc_ref.paths import resolve_data
+
+    from . import _guard
 
     cfg = build_config(args)
     if args.print_config:
         print(json.dumps(config.to_dict(cfg), indent=2))
         return None
-    out = Path(args.out)
+    ds = open_data(args)
+    ids = read_ids(args.ids, ds)
+    out = Path(args.out) if str(args.out).strip() else None
+    inputs = [resolve_data(args.data), args.config, args.ids]
+    _guard.output_dir(out, what="--out", inputs=inputs, record=False)
+    if out.is_dir() and any(out.iterdir()):
+        _existing_run(out, cfg, args)
+    _guard.output_dir(out, what="--out", inputs=inputs, keep=resumable)
+    if getattr(args, "flow_root", None):
+        _guard.output_dir(args.flow_root, what="--flow-root", inputs=[ds.root])
     out.mkdir(parents=True, exist_ok=True)
-    config.save(out / "config.json", cfg)
-    return cfg, out, open_data(args), read_ids(args.ids)
+    atomic.write_text(out / "config.json", json.dumps(config.to_dict(cfg), indent=2) + "\n")
+    return cfg, out, ds, ids
+
+
+def _existing_run(out: Path, cfg, args) -> None:
+    """OUT holds something: go on only with --resume into the run of the same config, or with
+    --overwrite (a run folder is then emptied, so that no file of the old run mixes in)."""
+    import shutil
+
+    from ogc_ref import config
+
+    is_run = (out / "config.json").is_file()
+    if args.resume:
+        if not is_run:
+            raise ValueError(f"--resume: {out} is not an ogc-ref run (no config.json)")
+        try:
+            old = config.to_dict(config.load(out / "config.json"))
+        except ValueError as e:
+            raise ValueError(f"--resume: {e}") from None
+        diff = config.differences(old, config.to_dict(cfg))
+        if diff:
+            raise ValueError(f"--resume: {out} is a run of another config (run -> now: {'; '.join(diff)}); "
+                             f"resume it with its own settings (--config {out}/config.json), or --overwrite")
+        return
+    if args.overwrite:
+        if is_run:
+            for q in out.iterdir():
+                shutil.rmtree(q) if q.is_dir() and not q.is_symlink() else q.unlink()
+        return
+    what = "an ogc-ref run" if is_run else "not empty (and not an ogc-ref run)"
+    raise ValueError(f"--out {out} is {what}: --resume continues the run, --overwrite replaces it, or choose "
+                     "another folder")
+
+
+def resumable(out: Path) -> bool:
+    """Whether a failed run in `out` wrote a checkpoint that `--resume` continues from."""
+    return any(out.rglob("current.npz"))
+
+
+def resume_hint(out: Path) -> str:
+    """The end of the one line of a failed or interrupted run that kept its checkpoints."""
+    cur = max(out.rglob("current.json"), key=lambda p: p.stat().st_mtime, default=None)
+    where = ""
+    if cur is not None:
+        try:
+            where = f" after epoch {json.loads(cur.read_text())['state']['epoch']} of {cur.parent}"
+        except (OSError, ValueError, KeyError, TypeError):  # the readable copy is damaged: the .npz rules
+            where = f" from {cur.parent}"
+    return f"; {out} keeps its checkpoints: --resume continues{where}"
 
 
 def log(msg):
@@ -219,6 +319,7 @@ def add_parser(sub):
         action="store_true",
         help="continue from OUT's last checkpoints (same result as an uninterrupted run)",
     )
+    add_overwrite_arg(p)
     p.add_argument("--no-test", action="store_true", help="skip the test-split evaluation after each round")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     add_jobs_arg(p, "processes for the seeds probed by train.restarts (default: 2 on a machine with 2 "
@@ -226,8 +327,14 @@ def add_parser(sub):
                  "with any number")
     add_data_args(p)
     add_config_args(p)
-    p.set_defaults(func=run)
+    p.set_defaults(func=run, resume_hint=resume_hint)
     return p
+
+
+def add_overwrite_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--overwrite", action="store_true",
+                   help="train into a non-empty OUT anyway (an earlier run there is removed first); without "
+                   "it such an OUT is refused unless --resume continues the run of the same config")
 
 
 def run_rounds(args, ds, cfg, out_dir, spec, flow_root, ids, test, jobs, show):
@@ -242,7 +349,7 @@ def run_rounds(args, ds, cfg, out_dir, spec, flow_root, ids, test, jobs, show):
 
 
 def add_jobs_arg(p: argparse.ArgumentParser, help: str) -> None:
-    p.add_argument("--jobs", type=int, default=None, metavar="N", help=help)
+    p.add_argument("--jobs", type=int_at_least(1), default=None, metavar="N", help=help)
 
 
 def job_count(jobs, most: int) -> int:
@@ -269,7 +376,7 @@ def flow_jobs(jobs=None) -> int:
 def run(args) -> int:
     import time
 
-    from ogc_ref import inference, iterative
+    from ogc_ref import atomic, inference, iterative
 
     jobs = jobs_from(args)
     started = start_run(args)
@@ -305,7 +412,7 @@ def run(args) -> int:
         if test is not None:
             summary["test"] = rounds[-1].get("OGC")
     summary["seconds"] = time.perf_counter() - t0
-    (out / "summary.json").write_text(json.dumps(summary, indent=1, default=str) + "\n")
+    atomic.write_text(out / "summary.json", json.dumps(summary, indent=1, default=str) + "\n")
     if summary.get("test"):
         m = summary["test"]
         print(" ".join(f"{k} {m[k]:.1f}" for k in ("AP", "PQ", "F1", "Pre", "Rec", "mIoU", "RI")))

@@ -35,9 +35,11 @@ def write_bytes(path, data: bytes) -> Path:
         with os.fdopen(fd, "wb") as f:
             _write_all(f, data)
         os.replace(tmp, path)
-    except BaseException:  # any failure, Ctrl-C included: remove the partial file, then re-raise
+    except BaseException as e:  # any failure, Ctrl-C included: remove the partial file, then re-raise
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(e, OSError) and e.filename is None:  # a full disk says which file it stopped
+            raise OSError(e.errno, e.strerror or str(e), str(path)) from e
         raise
     return path
 

@@ -71,8 +71,11 @@ def quiet(fds=(1,)):
 
 
 def quat_to_matrix(q) -> np.ndarray:
-    """Rotation (3, 3) float64 of a unit quaternion (x, y, z, w), pybullet's order."""
-    x, y, z, w = np.asarray(q, np.float64)
+    """Rotation (3, 3) float64 of a quaternion (x, y, z, w), pybullet's order, normalised first:
+    pybullet's are unit only to float32 precision, and the official loader (pyquaternion)
+    checks that a pose's rotation is orthogonal to 1e-8."""
+    q = np.asarray(q, np.float64)
+    x, y, z, w = q / np.linalg.norm(q)
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],

@@ -281,6 +281,7 @@ def _draw(rng, model, info, cfg):
         "cams": cams,
         "parts": {p + 1: poses[p] for p in range(len(anchors))},
         "moving": [names[j] for j in moving],
+        "states": states,
     }
 
 
@@ -304,13 +305,14 @@ def normalise(obj, rng):
     cams[:, :3, 3] += cams[:, :3, :3] @ o
     trans = {"cam": cams}
     trans.update({p: similar(T) for p, T in obj["parts"].items()})
-    return {"pc": (pc - o).astype(np.float32), "segm": obj["segm"], "trans": trans}
+    return {"pc": (pc - o).astype(np.float32), "segm": obj["segm"], "trans": trans, "similarity": (s, c)}
 
 
 def make_object(rng, model, info, cfg: RenderConfig):
     """One object of `model` (a bullet.Model; info: its `survey`): dict pc (V, N, 3) float32,
     segm (V, N) int64 part ids 1..P, trans {'cam': (V, 4, 4), p: (V, 4, 4)}, moving (joint
-    names)."""
+    names), states (per view, joint index -> position) and similarity (s, c): stored world
+    coordinates are s (x - c) of the model's (x)."""
     if not info["visible"]:
         raise ValueError(
             f"{model.path}: no revolute or prismatic joint moves anything visible "
@@ -320,7 +322,7 @@ def make_object(rng, model, info, cfg: RenderConfig):
         obj = _draw(rng, model, info, cfg)
         if obj is not None:
             out = normalise(obj, rng)
-            out["moving"] = obj["moving"]
+            out["moving"], out["states"] = obj["moving"], obj["states"]
             return out
     raise ValueError(
         f"{model.path}: {cfg.max_tries} draws left some part under {cfg.min_part_frac:.0%} of a scan's points"

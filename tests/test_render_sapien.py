@@ -98,8 +98,9 @@ def test_flow_puts_every_part_on_the_model_surface_of_the_next_view():
 def test_same_arguments_same_bytes(rendered, tmp_path):
     root, _ = rendered
     render_sapien.generate(tmp_path / "again", MODELS, seed=3, n_train=4, n_val=2, n_test=0)
+    again = tmp_path / "again"
     files = sorted(p.relative_to(root) for p in root.rglob("*") if p.is_file())
-    assert files == sorted(p.relative_to(tmp_path / "again") for p in (tmp_path / "again").rglob("*") if p.is_file())
+    assert files == sorted(p.relative_to(again) for p in again.rglob("*") if p.is_file())
     for f in files:
         if f.name != "README.md":  # it names the output folder
             assert (root / f).read_bytes() == (tmp_path / "again" / f).read_bytes(), f
@@ -119,7 +120,8 @@ def test_official_loader_reads_a_rendered_set(rendered):
 
     root, _ = rendered
     sels = [[0, 1], [1, 2], [2, 3], [1, 0]]
-    off = official.load(str(OGC_SRC))("datasets.dataset_sapien").SapienDataset(str(root), split="train", view_sels=sels)
+    loader = official.load(str(OGC_SRC))("datasets.dataset_sapien").SapienDataset
+    off = loader(str(root), split="train", view_sels=sels)
     ours = open_dataset(root, allow_pickle=True).pairs("train", view_sel=sels)
     assert len(off) == len(ours) == 16
     for k in range(len(off)):
@@ -148,10 +150,13 @@ def _urdf(tmp_path, body, name="m.urdf"):
 
 
 DOOR_AND_WHEEL = """\
-    <link name="door"><visual><origin xyz="0.2 0 0"/><geometry><box size="0.4 0.02 0.3"/></geometry></visual></link>
+    <link name="door"><visual><origin xyz="0.2 0 0"/>
+      <geometry><box size="0.4 0.02 0.3"/></geometry></visual></link>
     <joint name="hinge" type="revolute"><parent link="base"/><child link="door"/>
-      <origin xyz="-0.3 0.21 0"/><axis xyz="0 0 1"/><limit lower="0" upper="1.6" effort="1" velocity="1"/></joint>
-    <link name="wheel"><visual><origin rpy="1.5708 0 0"/><geometry><cylinder radius="0.12" length="0.05"/></geometry></visual></link>
+      <origin xyz="-0.3 0.21 0"/><axis xyz="0 0 1"/>
+      <limit lower="0" upper="1.6" effort="1" velocity="1"/></joint>
+    <link name="wheel"><visual><origin rpy="1.5708 0 0"/>
+      <geometry><cylinder radius="0.12" length="0.05"/></geometry></visual></link>
     <joint name="axle" type="continuous"><parent link="base"/><child link="wheel"/>
       <origin xyz="0.1 -0.235 0"/><axis xyz="0 1 0"/></joint>
     """

@@ -229,7 +229,9 @@ def _check_meshes(path: Path):
     text = path.read_text(errors="replace")
     urdf = re.findall(r'<mesh\b[^>]*\bfilename\s*=\s*"([^"]+)"', text)
     sdf = [
-        u for m in re.findall(r"<mesh>(.*?)</mesh>", text, re.S) for u in re.findall(r"<uri>\s*([^<\s]+)\s*</uri>", m)
+        u
+        for m in re.findall(r"<mesh>(.*?)</mesh>", text, re.S)
+        for u in re.findall(r"<uri>\s*([^<\s]+)\s*</uri>", m)
     ]
     for ref in urdf + sdf:
         if "://" in ref and not ref.startswith("file://"):

@@ -66,15 +66,16 @@ def _free(lo, ext, boxes, xz_range=None):
     return ok
 
 
-def _first_frame(rng, objs, xz_range):
+def _first_frame(rng, objs, xz_range, aabb=F.aabb):
     """Poses (K, 4, 4) of frame 0, or None when an object finds no free place. The MAX_TRIES
     candidate places of an object are drawn at once and the first free one is kept: the same
-    law as drawing them one by one until one is free."""
+    law as drawing them one by one until one is free. aabb(obj, T) -> (lo, hi) of an object
+    posed by T."""
     yaws = rng.uniform(0, 360, len(objs)) * DEG
     poses, boxes = [], []
     for prims, yaw in zip(objs, yaws):
         R = G.rot((0, 1, 0), yaw)
-        lo, hi = F.aabb(prims, G.make_T(R))
+        lo, hi = aabb(prims, G.make_T(R))
         ext = (hi - lo)[[0, 2]]
         loc0 = -xz_range / 2 + WALL + rng.uniform(0, 1, (MAX_TRIES, 2)) * (xz_range - ext - 2 * WALL)
         ok = np.flatnonzero(_free(loc0, ext, boxes))
@@ -97,7 +98,7 @@ def _turn(rng):
     return G.rot(axis, angle * DEG)
 
 
-def _next_frame(rng, objs, poses, xz_range):
+def _next_frame(rng, objs, poses, xz_range, aabb=F.aabb):
     """One try at the next frame: (poses (K, 4, 4), complete). Every object is turned and stood
     on the floor, then shifted in order (the first free one of MAX_TRIES shifts drawn at once);
     when one finds no free place the try stops there and,
@@ -106,7 +107,7 @@ def _next_frame(rng, objs, poses, xz_range):
     new, ext = [], []
     for prims, T in zip(objs, poses):
         R = _turn(rng) @ T[:3, :3]
-        lo, hi = F.aabb(prims, G.make_T(R))
+        lo, hi = aabb(prims, G.make_T(R))
         new.append(G.make_T(R, [T[0, 3], GROUND_LEVEL - lo[1], T[2, 3]]))
         ext.append((lo, hi))
     boxes = []
@@ -139,20 +140,9 @@ def draw_room(rng, *, n_frames=4, n_objects=None):
         r = rng.uniform(*XZ_GROUND_RANGE)
         xz_range = np.array([1.0, r]) if rng.uniform() < 0.5 else np.array([r, 1.0])
         wall_height = rng.uniform(*WALL_HEIGHT)
-        poses = _first_frame(rng, objs, xz_range)
-        if poses is None:
-            continue
-        seq, tries, fails, cur, n = [poses], [], 0, poses, 0
-        while len(seq) < n_frames and fails <= MAX_FAILED_FRAMES:
-            cur, complete = _next_frame(rng, objs, cur, xz_range)
-            n += 1
-            if complete:
-                seq.append(cur)
-                tries.append(n)
-                n = 0
-            else:
-                fails += 1
-        if len(seq) == n_frames:
+        moved = move(rng, objs, xz_range, n_frames)
+        if moved is not None:
+            seq, tries = moved
             return {
                 "objs": objs,
                 "categories": [c for _, c, _ in built],
@@ -164,6 +154,29 @@ def draw_room(rng, *, n_frames=4, n_objects=None):
                 "tries": np.array(tries, np.int64),
                 "redrawn": redrawn,
             }
+
+
+def move(rng, objs, xz_range, n_frames, aabb=F.aabb):
+    """Place the objects on the floor and move them over n_frames frames (official
+    build_ogcdr.py): (poses (F, K, 4, 4), tries (F - 1,)), or None when the room must be drawn
+    again (an object finds no place in frame 0, or more than MAX_FAILED_FRAMES tries fail).
+    aabb(obj, T) -> (lo, hi): the box of an object posed by T."""
+    poses = _first_frame(rng, objs, xz_range, aabb)
+    if poses is None:
+        return None
+    seq, tries, fails, cur, n = [poses], [], 0, poses, 0
+    while len(seq) < n_frames and fails <= MAX_FAILED_FRAMES:
+        cur, complete = _next_frame(rng, objs, cur, xz_range, aabb)
+        n += 1
+        if complete:
+            seq.append(cur)
+            tries.append(n)
+            n = 0
+        else:
+            fails += 1
+    if len(seq) < n_frames:
+        return None
+    return np.array(seq), np.array(tries, np.int64)
 
 
 def background(xz_range, wall_height):

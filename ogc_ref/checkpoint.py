@@ -131,7 +131,8 @@ def _read_npz(path: Path) -> dict:
         head = f.read(4)
     if head != _ZIP_MAGIC:
         raise CheckpointError(
-            f"{path} is not an ogc-ref checkpoint: not an .npz archive (it starts with {head!r}); official "
+            f"{path} is not an ogc-ref checkpoint (.npz without pickles): not an .npz archive (it starts "
+            f"with {head!r}); official "
             f"PyTorch checkpoints must end in {' or '.join(interop.PTH_SUFFIXES)}")
     try:
         with numpy.load(path, allow_pickle=False) as z:
@@ -140,7 +141,7 @@ def _read_npz(path: Path) -> dict:
         raise CheckpointError(f"{path}: torn or truncated checkpoint (its .npz archive is incomplete: "
                               f"{e})") from None
     except ValueError as e:  # a complete archive with pickled (object) arrays: not written by ogc-ref
-        raise CheckpointError(f"{path} is not an ogc-ref checkpoint: {e}") from None
+        raise CheckpointError(f"{path} is not an ogc-ref checkpoint (.npz without pickles): {e}") from None
 
 
 def _check_finite(path: Path, flat: dict) -> None:

@@ -88,7 +88,7 @@ def _resumed(out_dir: Path, cfg: TrainConfig) -> TrainState:
         raise checkpoint.CheckpointError(f"cannot resume {out_dir}: its current.npz holds no training config")
     diff = differences(to_dict(ck.config), to_dict(cfg))
     if diff:
-        raise ValueError(f"cannot resume {out_dir}: its checkpoint was trained with another config "
+        raise ValueError(f"cannot resume {out_dir}: its checkpoint was trained with a different config "
                          f"(checkpoint -> now: {'; '.join(diff)})")
     st = dict(ck.state)
     missing = sorted({"rng", "epoch", "samples", "skipped", "best_val", "history"} - set(st))

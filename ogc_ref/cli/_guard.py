@@ -56,14 +56,15 @@ def _check_target(path, what: str, inputs) -> tuple[Path, Path]:
         if inp is not None and str(inp) and _inside(Path(inp).expanduser().resolve(), p):
             raise OutputError(f"{what} {path} is (or holds) {inp}, an input of this command, which is never "
                               "overwritten")
-    # the first folder that exists must be a folder we may create entries in
-    anc = p.parent if not p.exists() else p
+    # the nearest folder that exists must be one we may create entries in (an existing file is
+    # replaced by a new one beside it: atomic writes), unless the target is an existing folder
+    anc = p.parent
     while not anc.exists():
         anc = anc.parent
     if not anc.is_dir():
         raise OutputError(f"{what} {path}: {anc} is a file, not a folder")
-    if not os.access(anc if anc != p else p.parent, os.W_OK | os.X_OK):
-        raise PermissionError(errno.EACCES, "not writable", str(anc if anc != p else p.parent))
+    if not p.is_dir() and not os.access(anc, os.W_OK | os.X_OK):
+        raise PermissionError(errno.EACCES, "not writable", str(anc))
     return p, anc
 
 

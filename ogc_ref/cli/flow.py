@@ -28,7 +28,7 @@ def add_parser(subparsers):
                    help="length unit of the estimator: 1 = the data as it is (default); 0 = each pair's own "
                    "(its RMS radius over 0.35), for objects at another scale than SAPIEN's unit box")
     p.add_argument("--quiet", "--no-progress", dest="quiet", action="store_true", help="no progress bar")
-    p.add_argument("--jobs", type=int_at_least(1), default=None, metavar="N",
+    p.add_argument("--jobs", type=int, default=None, metavar="N",
                    help="worker processes, one object each at a time (default: one per core, at most 4; "
                    "the flows do not depend on it)")
     p.set_defaults(func=run)

@@ -349,7 +349,7 @@ def run_rounds(args, ds, cfg, out_dir, spec, flow_root, ids, test, jobs, show):
 
 
 def add_jobs_arg(p: argparse.ArgumentParser, help: str) -> None:
-    p.add_argument("--jobs", type=int_at_least(1), default=None, metavar="N", help=help)
+    p.add_argument("--jobs", type=int, default=None, metavar="N", help=help)  # job_count checks it
 
 
 def job_count(jobs, most: int) -> int:

@@ -26,6 +26,50 @@ def add_parsers(dsub, split_flags):
     s.add_argument("--image-size", type=int, default=200, help="pixels of each square depth image")
     s.set_defaults(func=_render_sapien)
 
+    r = dsub.add_parser(
+        "render-rooms",
+        help="rooms of real object meshes moving rigidly, rendered as depth scans, official OGC-DR layout",
+        description="4-8 objects of pybullet_data (random_urdfs, duck, teddy, mug) per room, sized, placed "
+        "and "
+        "moved over 4 frames as the official build_ogcdr.py does; points from 8 scans around the room "
+        "(--sampling surface, OGC-DR-like) or one fixed camera's scan (--sampling scan, OGC-DRSV-like). "
+        'Needs pybullet (pip install -e ".[render]"). Deterministic.',
+    )
+    r.add_argument("out", help="output folder (created)")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--n-train", type=int, default=20)
+    r.add_argument("--n-val", type=int, default=4)
+    r.add_argument("--n-test", type=int, default=8)
+    r.add_argument("--n-points", type=int, default=2048, help="points per frame (OGC-DR: 2048)")
+    r.add_argument("--sampling", choices=["surface", "scan"], default="surface")
+    r.add_argument(
+        "--objects", nargs="+", action="extend", metavar="FILE",
+        help="URDF models to draw from (paths, or names in pybullet_data); "
+        "default: random_urdfs, duck, teddy, mug",
+    )  # fmt: skip
+    r.set_defaults(func=_render_rooms)
+
+
+def _render_rooms(args) -> int:
+    from ogc_ref.synth import bullet, render_rooms
+
+    try:
+        lists = render_rooms.generate(
+            args.out,
+            seed=args.seed,
+            n_train=args.n_train,
+            n_val=args.n_val,
+            n_test=args.n_test,
+            n_points=args.n_points,
+            sampling=args.sampling,
+            objects=args.objects,
+        )
+    except bullet.MissingDependency as e:  # the optional extra: one line saying how to get it
+        print(f"ogc-ref data render-rooms: error: {e}", file=sys.stderr)
+        return 2
+    print(f"wrote {args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in lists.items()))
+    return 0
+
 
 def _render_sapien(args) -> int:
     from ogc_ref.synth import bullet, render_sapien

@@ -242,6 +242,30 @@ def make_room(rng, *, n_points=2048, n_frames=4, n_objects=None, keep_background
     return {**room, "pc": np.stack(pcs), "segm": np.stack(segms)}
 
 
+def write_rooms(out, make_room, *, seed, counts) -> dict:
+    """Write the official OGC-DR layout: room k of a split is make_room(default_rng([seed,
+    split offset + k])) (a dict with pc (F, N, 3), segm (F, N), pose (F, K, 4, 4)), named
+    KK_XXXXXX (K objects, its id); returns {split: [scene names]}."""
+    out = Path(out)
+    lists = {}
+    for split, n in counts.items():
+        names = []
+        for k in range(n):
+            rid = SPLIT_OFFSET[split] + k
+            room = make_room(np.random.default_rng([int(seed), rid]))
+            name = f"{room['pose'].shape[1]:02d}_{rid:06d}"
+            for f in range(room["pose"].shape[0]):
+                d = out / "data" / name
+                fileio.write_npy(d / f"pc_{f:02d}.npy", room["pc"][f].astype(np.float32))
+                fileio.write_npy(d / f"segm_{f:02d}.npy", room["segm"][f].astype(np.int16))
+                fileio.write_npy(d / f"pose_{f:02d}.npy", room["pose"][f].astype(np.float64))
+            names.append(name)
+        (out / "data").mkdir(parents=True, exist_ok=True)
+        (out / "data" / f"{split}.lst").write_text("".join(n + "\n" for n in names))
+        lists[split] = names
+    return lists
+
+
 def generate(
     out_dir,
     *,
@@ -263,27 +287,11 @@ def generate(
     counts = synthset.check_counts(n_train, n_val, n_test)
     n_points = synthset.check_n_points(n_points)
     out = Path(out_dir)
-    lists = {}
-    for split, n in counts.items():
-        names = []
-        for k in range(n):
-            rid = SPLIT_OFFSET[split] + k
-            room = make_room(
-                np.random.default_rng([int(seed), rid]),
-                n_points=n_points,
-                n_frames=n_frames,
-                keep_background=bool(keep_background),
-            )
-            name = f"{room['pose'].shape[1]:02d}_{rid:06d}"
-            for f in range(n_frames):
-                d = out / "data" / name
-                fileio.write_npy(d / f"pc_{f:02d}.npy", room["pc"][f].astype(np.float32))
-                fileio.write_npy(d / f"segm_{f:02d}.npy", room["segm"][f].astype(np.int16))
-                fileio.write_npy(d / f"pose_{f:02d}.npy", room["pose"][f].astype(np.float64))
-            names.append(name)
-        (out / "data").mkdir(parents=True, exist_ok=True)
-        (out / "data" / f"{split}.lst").write_text("".join(n + "\n" for n in names))
-        lists[split] = names
+
+    def make(rng):
+        return make_room(rng, n_points=n_points, n_frames=n_frames, keep_background=bool(keep_background))
+
+    lists = write_rooms(out, make, seed=seed, counts=counts)
     if readme:
         args = f"--seed {seed} --n-train {n_train} --n-val {n_val} --n-test {n_test} --n-points {n_points}"
         args += " --keep-background" if keep_background else ""

@@ -134,7 +134,7 @@ class Model:
         p = self.p
         # a missing mesh is only a warning to pybullet (the link renders as nothing), so the
         # meshes are checked first
-        _check_meshes(self.path)
+        mesh_files(self.path)
         sdf = self.path.suffix.lower() == ".sdf"
         try:
             with quiet():
@@ -188,31 +188,115 @@ class Model:
         """Depth scan from a camera `dist` in front of the origin of `cam` (4, 4, camera-to-world),
         looking at it. Returns points (M, 3) float64 in the camera frame and their link (M,) int
         (-1 the base), one per pixel that sees the model."""
-        p = self.p
-        eye = cam.copy()
-        eye[:3, 3] = cam[:3, 3] + dist * cam[:3, 2]
-        view = np.linalg.inv(eye)
-        proj = p.computeProjectionMatrixFOV(fov, 1.0, NEAR, FAR)
-        _, _, _, depth, seg = p.getCameraImage(
-            size,
-            size,
-            view.T.reshape(-1).tolist(),  # column-major, as OpenGL
-            proj,
-            renderer=p.ER_TINY_RENDERER,
-            flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
-            physicsClientId=self.cid,
+        pts, body, link = depth_scan(self.p, self.cid, cam, dist, fov=fov, size=size)
+        keep = body == self.body
+        return pts[keep], link[keep]
+
+
+class Scene:
+    """Rigid models (URDF, each its base only) in one pybullet server, posed freely. Close it
+    (or use `with`) to free the server."""
+
+    def __init__(self):
+        self.p = require()
+        with quiet():
+            self.cid = self.p.connect(self.p.DIRECT)
+        self.bodies = []
+
+    def add(self, path, scale=1.0) -> int:
+        """Load a model scaled by `scale`; returns its body id."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such model file")
+        mesh_files(path)
+        try:
+            with quiet():
+                body = self.p.loadURDF(str(path), globalScaling=float(scale), physicsClientId=self.cid)
+        except self.p.error as e:  # pybullet's one exception type: the file did not parse or load
+            raise ValueError(f"{path}: pybullet cannot load it ({e})") from None
+        self.bodies.append(body)
+        return body
+
+    def set_pose(self, body, T):
+        """Base-to-world pose (4, 4) of a body."""
+        T = np.asarray(T, np.float64)
+        self.p.resetBasePositionAndOrientation(
+            body, T[:3, 3].tolist(), matrix_to_quat(T[:3, :3]).tolist(), physicsClientId=self.cid
         )
-        depth = np.asarray(depth, np.float64).reshape(size, size)
-        seg = np.asarray(seg, np.int64).reshape(size, size)
-        hit = (seg >= 0) & ((seg & 0xFFFFFF) == self.body)
-        r, c = np.nonzero(hit)
-        d = depth[r, c]
-        z = 2 * FAR * NEAR / (FAR + NEAR - (2 * d - 1) * (FAR - NEAR))
-        t = np.tan(np.deg2rad(fov) / 2)
-        u = 2 * (c + 0.5) / size - 1
-        v = 1 - 2 * (r + 0.5) / size
-        pts = np.stack([u * z * t, v * z * t, dist - z], 1)
-        return pts, (seg[r, c] >> 24) - 1
+
+    def scan(self, cam, dist, *, fov=40.0, size=200):
+        """As Model.scan; the labels are body ids."""
+        pts, body, _ = depth_scan(self.p, self.cid, cam, dist, fov=fov, size=size)
+        return pts, body
+
+    def close(self):
+        if self.cid is not None:
+            self.p.disconnect(self.cid)
+            self.cid = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def depth_scan(p, cid, cam, dist, *, fov=40.0, size=200):
+    """Render the server's scene from a camera `dist` in front of the origin of `cam` (4, 4,
+    camera-to-world), looking at it: points (M, 3) float64 in the camera frame, body (M,) and
+    link (M,) int (-1 the base) of every pixel that sees something."""
+    eye = np.array(cam, np.float64)
+    eye[:3, 3] = eye[:3, 3] + dist * eye[:3, 2]
+    view = np.linalg.inv(eye)
+    proj = p.computeProjectionMatrixFOV(fov, 1.0, NEAR, FAR)
+    _, _, _, depth, seg = p.getCameraImage(
+        size,
+        size,
+        view.T.reshape(-1).tolist(),  # column-major, as OpenGL
+        proj,
+        renderer=p.ER_TINY_RENDERER,
+        flags=p.ER_SEGMENTATION_MASK_OBJECT_AND_LINKINDEX,
+        physicsClientId=cid,
+    )
+    depth = np.asarray(depth, np.float64).reshape(size, size)
+    seg = np.asarray(seg, np.int64).reshape(size, size)
+    r, c = np.nonzero(seg >= 0)
+    d, s = depth[r, c], seg[r, c]
+    z = 2 * FAR * NEAR / (FAR + NEAR - (2 * d - 1) * (FAR - NEAR))
+    t = np.tan(np.deg2rad(fov) / 2)
+    u = 2 * (c + 0.5) / size - 1
+    v = 1 - 2 * (r + 0.5) / size
+    pts = np.stack([u * z * t, v * z * t, dist - z], 1)
+    return pts, s & 0xFFFFFF, (s >> 24) - 1
+
+
+def sphere_cameras(n) -> np.ndarray:
+    """Camera rotations (n, 3, 3), camera-to-world, whose z axes (towards the camera) spread
+    evenly over the sphere (a Fibonacci lattice), y up where the view is not vertical (z up)."""
+    golden = np.pi * (3 - np.sqrt(5))
+    out = []
+    for i in range(n):
+        z = 1 - 2 * (i + 0.5) / n
+        r = np.sqrt(1 - z * z)
+        d = np.array([r * np.cos(golden * i), r * np.sin(golden * i), z])
+        up = np.array([0.0, 0.0, 1.0]) if abs(z) < 0.9 else np.array([1.0, 0.0, 0.0])
+        x = np.cross(up, d)
+        x /= np.linalg.norm(x)
+        out.append(np.stack([x, np.cross(d, x), d], 1))
+    return np.stack(out)
+
+
+def random_rotation(rng) -> np.ndarray:
+    """A rotation (3, 3) drawn uniformly (a normalised Gaussian quaternion)."""
+    q = rng.normal(size=4)
+    return quat_to_matrix(q)
+
+
+def matrix_to_quat(R) -> np.ndarray:
+    """Unit quaternion (x, y, z, w) of a rotation (3, 3), pybullet's order."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(np.asarray(R, np.float64)).as_quat()
 
 
 def _libc_flush():
@@ -221,11 +305,12 @@ def _libc_flush():
     ctypes.CDLL(None).fflush(None)
 
 
-def _check_meshes(path: Path):
-    """FileNotFoundError naming the first mesh file a URDF or SDF refers to that is not there
-    (pybullet only warns, and renders the link as nothing)."""
+def mesh_files(path) -> list:
+    """The mesh files a URDF or SDF refers to, resolved; FileNotFoundError naming the first that
+    is not there (pybullet only warns, and renders the link as nothing)."""
     import re
 
+    path = Path(path)
     text = path.read_text(errors="replace")
     urdf = re.findall(r'<mesh\b[^>]*\bfilename\s*=\s*"([^"]+)"', text)
     sdf = [
@@ -233,6 +318,7 @@ def _check_meshes(path: Path):
         for m in re.findall(r"<mesh>(.*?)</mesh>", text, re.S)
         for u in re.findall(r"<uri>\s*([^<\s]+)\s*</uri>", m)
     ]
+    out = []
     for ref in urdf + sdf:
         if "://" in ref and not ref.startswith("file://"):
             ref = ref.split("://", 1)[1]  # package://pkg/... : pybullet resolves it from the model's folder
@@ -240,5 +326,22 @@ def _check_meshes(path: Path):
         else:
             ref = ref.removeprefix("file://")
             candidates = [path.parent / ref]
-        if not any(c.is_file() for c in candidates):
+        found = [c for c in candidates if c.is_file()]
+        if not found:
             raise FileNotFoundError(f"{path}: mesh {ref!r} not found (looked for {candidates[0]})")
+        out.append(found[0])
+    return out
+
+
+
+
+
+def finite_obj_meshes(path) -> bool:
+    """Whether every OBJ mesh of a model has finite vertices (one of pybullet_data's random
+    objects has NaN vertices, and renders as nothing)."""
+    import re
+
+    bad = re.compile(r"^v [^\n]*(nan|inf)", re.M | re.I)
+    return not any(
+        m.suffix.lower() == ".obj" and bad.search(m.read_text(errors="replace")) for m in mesh_files(path)
+    )

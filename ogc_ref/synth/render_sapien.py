@@ -138,21 +138,6 @@ def random_state(rng, model) -> dict:
     return {j["index"]: float(rng.uniform(*_limits(j))) for j in model.joints}
 
 
-def _survey_cams(n=8):
-    """Camera rotations (n, 3, 3) from directions spread over the sphere (z up)."""
-    golden = np.pi * (3 - np.sqrt(5))
-    out = []
-    for i in range(n):
-        z = 1 - 2 * (i + 0.5) / n
-        r = np.sqrt(1 - z * z)
-        d = np.array([r * np.cos(golden * i), r * np.sin(golden * i), z])
-        up = np.array([0.0, 0.0, 1.0]) if abs(z) < 0.9 else np.array([1.0, 0.0, 0.0])
-        x = np.cross(up, d)
-        x /= np.linalg.norm(x)
-        out.append(np.stack([x, np.cross(d, x), d], 1))
-    return np.stack(out)
-
-
 def dense_points(model, state, cfg):
     """The model's surface at `state` as seen from 8 directions: world points (M, 3) and their
     links (M,), and the box diagonal of the points."""
@@ -161,7 +146,7 @@ def dense_points(model, state, cfg):
     centre, radius = 0.5 * (lo + hi), 0.5 * float(np.linalg.norm(hi - lo))
     dist = radius / np.sin(0.5 * cfg.fov * DEG)
     pts, links = [], []
-    for R in _survey_cams():
+    for R in bullet.sphere_cameras(8):
         cam = np.eye(4)
         cam[:3, :3], cam[:3, 3] = R, centre
         x, lk = model.scan(cam, dist, fov=cfg.fov, size=cfg.image_size)

@@ -272,7 +272,10 @@ def test_family_scale_multiplies_every_length(tmp_path, monkeypatch):
 def test_family_members_are_well_formed():
     for name, s in family.FAMILY.items():
         assert s.description and (s.n_train, s.n_val, s.n_test) == (30, 30, 30), name
-        assert s.generator in ("synth_sapien", "synth_mobility", "synth_free")
+        assert s.generator in ("synth_sapien", "synth_mobility", "synth_free", "synth.render_sapien",
+                               "synth.render_rooms")
+        if family.renders(name):
+            pytest.importorskip("pybullet")
         family.stamp(name)  # json-able, the generator importable
 
 

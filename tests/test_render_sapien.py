@@ -226,3 +226,13 @@ def test_without_pybullet_the_command_says_what_to_install(tmp_path, capsys, mon
     assert main(["data", "render-sapien", str(tmp_path / "out"), "--urdf", MODELS[0]]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and 'pip install -e ".[render]"' in err[0]
+
+
+def test_a_set_is_never_rendered_into_a_folder_that_holds_files(tmp_path, capsys):
+    out = tmp_path / "old"
+    out.mkdir()
+    (out / "meta.json").write_text("{}")
+    assert main(["data", "render-sapien", str(out), "--urdf", MODELS[0], "--n-train", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "not empty" in err[0]
+    assert [p.name for p in out.iterdir()] == ["meta.json"] and (out / "meta.json").read_text() == "{}"

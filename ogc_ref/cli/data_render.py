@@ -3,8 +3,6 @@ a CPU (pybullet, the `render` extra), written in the official SAPIEN and OGC-DR 
 
 from __future__ import annotations
 
-import sys
-
 
 def add_parsers(dsub, split_flags):
     s = dsub.add_parser(
@@ -51,45 +49,43 @@ def add_parsers(dsub, split_flags):
 
 
 def _render_rooms(args) -> int:
-    from ogc_ref.synth import bullet, render_rooms
+    from ogc_ref.synth import render_rooms
 
-    try:
-        lists = render_rooms.generate(
-            args.out,
-            seed=args.seed,
-            n_train=args.n_train,
-            n_val=args.n_val,
-            n_test=args.n_test,
-            n_points=args.n_points,
-            sampling=args.sampling,
-            objects=args.objects,
-        )
-    except bullet.MissingDependency as e:  # the optional extra: one line saying how to get it
-        print(f"ogc-ref data render-rooms: error: {e}", file=sys.stderr)
-        return 2
+    from . import _guard
+
+    _guard.output_dir(args.out, what="OUT", fresh=True)  # a set is never mixed with an older one
+    lists = render_rooms.generate(
+        args.out,
+        seed=args.seed,
+        n_train=args.n_train,
+        n_val=args.n_val,
+        n_test=args.n_test,
+        n_points=args.n_points,
+        sampling=args.sampling,
+        objects=args.objects,
+    )
     print(f"wrote {args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in lists.items()))
     return 0
 
 
 def _render_sapien(args) -> int:
-    from ogc_ref.synth import bullet, render_sapien
+    from ogc_ref.synth import render_sapien
 
-    try:
-        models = list(args.urdf)
-        if args.urdf_dir:
-            models += [str(m) for m in render_sapien.find_models(urdf_dir=args.urdf_dir)]
-        meta = render_sapien.generate(
-            args.out,
-            models,
-            seed=args.seed,
-            n_train=args.n_train,
-            n_val=args.n_val,
-            n_test=args.n_test,
-            n_points=args.n_points,
-            image_size=args.image_size,
-        )
-    except bullet.MissingDependency as e:  # the optional extra: one line saying how to get it
-        print(f"ogc-ref data render-sapien: error: {e}", file=sys.stderr)
-        return 2
+    from . import _guard
+
+    _guard.output_dir(args.out, what="OUT", fresh=True)  # a set is never mixed with an older one
+    models = list(args.urdf)
+    if args.urdf_dir:
+        models += [str(m) for m in render_sapien.find_models(urdf_dir=args.urdf_dir)]
+    meta = render_sapien.generate(
+        args.out,
+        models,
+        seed=args.seed,
+        n_train=args.n_train,
+        n_val=args.n_val,
+        n_test=args.n_test,
+        n_points=args.n_points,
+        image_size=args.image_size,
+    )
     print(f"wrote {args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in meta.items()))
     return 0

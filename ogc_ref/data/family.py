@@ -1,7 +1,12 @@
 """The validation family: named synthetic sets, SAPIEN-like and harder, generated on demand.
 
-Every member is a set in the official SAPIEN layout with train / val / test splits (30 / 30 /
-30 objects of 4 views, like the held-out sets the presets are finally checked on). Preset
+Every member is a set in the official SAPIEN layout (`rooms-mesh-s0`: OGC-DR) with train / val /
+test splits (30 / 30 / 30 objects of 4 views, like the held-out sets the presets are finally
+checked on). Most are drawn by ogc_ref's generators from boxes, plates and cylinders; the
+`arms-*`, `gripper-bike-s0` and `rooms-mesh-s0` members are real meshes of pybullet_data
+rendered as depth scans (`ogc_ref.synth`; they need pybullet). The legged robots, the wheeled
+robots and the PR2 gripper of pybullet_data are held out of the family: checks that are not
+ours use them. Preset
 values are chosen on the **val** splits only; the **test** splits are read for the final report
 only, never to choose anything. No member is a tuning set and none a check set: the split
 decides the use. The members vary what real data varies (generator, seed, motion per view,
@@ -33,7 +38,8 @@ _SHARED = ("geometry", "views", "raycast", "synthset", "fileio", "mobility_parts
 
 @dataclasses.dataclass(frozen=True)
 class SetSpec:
-    """One member: `generator` is a module of ogc_ref.data with a `generate(out, **kw)`."""
+    """One member: `generator` is a module of ogc_ref.data (or, dotted, of ogc_ref: the
+    renderers `synth.render_sapien`, `synth.render_rooms`) with a `generate(out, **kw)`."""
 
     description: str
     generator: str
@@ -109,6 +115,42 @@ FAMILY = {
 }
 
 
+ARMS = ("kuka_iiwa/model.urdf", "franka_panda/panda.urdf", "xarm/xarm6_robot.urdf")
+GRIPPER_BIKE = ("gripper/wsg50_one_motor_gripper_new_free_base.sdf", "bicycle/bike.urdf")
+# Real meshes rendered as depth scans (pybullet, the `render` extra): models of pybullet_data
+FAMILY.update(
+    {
+        "arms-s0": SetSpec(
+            "render_sapien, seed 0: the kuka_iiwa, franka_panda and xarm6 arms", "synth.render_sapien", 0,
+            (("models", ARMS),),
+        ),
+        "arms-s1": SetSpec(
+            "render_sapien, seed 1: the three arms, 160 x 160 depth images", "synth.render_sapien", 1,
+            (("models", ARMS), ("image_size", 160)),
+        ),
+        "gripper-bike-s0": SetSpec(
+            "render_sapien, seed 0: the wsg50 gripper and the bicycle", "synth.render_sapien", 0,
+            (("models", GRIPPER_BIKE),),
+        ),
+        "rooms-mesh-s0": SetSpec(
+            "render_rooms, seed 0: rooms of pybullet_data's object meshes, 1024 points, OGC-DR layout",
+            "synth.render_rooms", 0, n_points=1024,
+        ),
+    }
+)  # fmt: skip
+
+
+def _module(generator):
+    name = f"ogc_ref.{generator}" if "." in generator else f"ogc_ref.data.{generator}"
+    return importlib.import_module(name)
+
+
+
+def renders(name) -> bool:
+    """Whether a member is rendered from real meshes (it needs pybullet, the `render` extra)."""
+    return spec(name).generator.startswith("synth.")
+
+
 def spec(name) -> SetSpec:
     if name not in FAMILY:
         raise ValueError(f"name must be one of {sorted(FAMILY)}, got {name!r}")
@@ -119,8 +161,14 @@ def stamp(name) -> dict:
     """What a set's bytes depend on: its spec and the sha256 of the generating modules."""
     s = spec(name)
     h = hashlib.sha256()
-    for mod in (s.generator, *_SHARED):
-        h.update(Path(importlib.import_module(f"ogc_ref.data.{mod}").__file__).read_bytes())
+    rendered = renders(name)
+    extra = ("synth.bullet", "synth_mobility", "synth_room") if rendered else ()
+    for mod in (s.generator, *_SHARED, *extra):
+        h.update(Path(_module(mod).__file__).read_bytes())
+    if rendered:  # a render depends on the renderer's version too
+        from importlib.metadata import version
+
+        h.update(version("pybullet").encode())
     d = dataclasses.asdict(s)
     d["settings"] = [[k, list(v) if isinstance(v, tuple) else v] for k, v in s.settings]
     if s.scale == 1.0:  # a set in the generator's own units: its stamp names no scale
@@ -165,8 +213,7 @@ def ensure(name, root) -> Path:
             return out
     tmp = root / f".{name}.partial"
     shutil.rmtree(tmp, ignore_errors=True)
-    gen = importlib.import_module(f"ogc_ref.data.{s.generator}")
-    gen.generate(tmp, **s.kwargs())
+    _module(s.generator).generate(tmp, **s.kwargs())
     if s.scale != 1.0:
         rescale(tmp, s.scale)
     # the README's command names the final folder

@@ -24,8 +24,9 @@ REVOLUTE, PRISMATIC = 0, 1  # pybullet's joint types (FIXED is 4; spherical and 
 NEAR, FAR = 0.01, 100.0  # clip planes, in the model's units: wide, as depth is read in float32
 
 
-class MissingDependency(ImportError):
-    """pybullet is not installed; the message says how to install it."""
+class MissingDependency(ImportError, ValueError):
+    """pybullet is not installed; the message says how to install it. A ValueError too, so that
+    the command line reports it as the expected failure it is (one line, exit 2)."""
 
 
 def require():

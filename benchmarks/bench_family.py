@@ -1,5 +1,6 @@
-"""OGC, OGC_sup, the classical baselines and the one-segment answer on every set of the validation
-family (and on sapien_tiny), with all defaults, on the val and test splits; one table.
+"""OGC, OGC_sup, the classical baselines and the one-segment answer on every SAPIEN-layout set of
+the validation family (and on the bundled sapien_tiny and arms_tiny), with all defaults, on the
+val and test splits; one table. The real-mesh members need pybullet (the `render` extra).
 
     python benchmarks/bench_family.py --root /tmp/family --runs /tmp/family_runs [--sets a,b] [--jobs 2]
 
@@ -27,6 +28,7 @@ from ogc_ref.data import family
 from ogc_ref.paths import resolve_data
 
 BASELINES = ["SSC", "TrajAffn", "DBSCAN", "WardLinkage", "OneSegment"]
+BUNDLED = ("sapien_tiny", "arms_tiny")
 
 
 def _run(cmd, log):
@@ -103,15 +105,17 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--root", required=True, help="where the family's sets are (generated when missing)")
     ap.add_argument("--runs", required=True, help="where the runs go")
-    ap.add_argument("--sets", default=None, help="comma-separated members (default: all, then sapien_tiny)")
+    ap.add_argument("--sets", default=None,
+                    help="comma-separated members (default: every SAPIEN-layout member, then the bundled)")
     ap.add_argument("--set", action="append", default=[], dest="overrides", metavar="FIELD=VALUE")
     ap.add_argument("--jobs", type=int, default=2)
     a = ap.parse_args(argv)
-    names = a.sets.split(",") if a.sets else [*family.FAMILY, "sapien_tiny"]
+    sapien_layout = [n for n in family.FAMILY if family.spec(n).generator != "synth.render_rooms"]
+    names = a.sets.split(",") if a.sets else [*sapien_layout, *BUNDLED]
     runs = Path(a.runs)
     results = {}
     for name in names:
-        data = resolve_data(name) if name == "sapien_tiny" else family.ensure(name, a.root)
+        data = resolve_data(name) if name in BUNDLED else family.ensure(name, a.root)
         results[name] = bench_set(name, data, runs, a.overrides, a.jobs)
         (runs / "family.json").write_text(json.dumps(results, indent=1) + "\n")
         print(f"{name}: OGC test F1 {results[name]['OGC']['test']['F1']:.1f}", file=sys.stderr, flush=True)

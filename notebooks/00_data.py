@@ -100,6 +100,38 @@ plt.show()
 # green: two lids): the lids open and close from view to view, and no two views have the same
 # points — each is a fresh sample of the surface.
 #
+# ## Real meshes: `arms_tiny`
+#
+# `sapien_tiny`'s objects are boxes, plates and cylinders drawn by `ogc_ref`. SAPIEN's are
+# PartNet-Mobility CAD models, rendered as **depth scans**: a camera sees the near side of the
+# object only, at the density of its pixels. `arms_tiny` is rendered that way from three real
+# robot arms that `pybullet` ships (kuka iiwa, franka panda, xarm6; `ogc-ref data render-sapien`,
+# docs/data.md): each object is one arm with 1-3 of its joints moving over the four scans, the
+# others held at a random angle, and every link belongs to the part of its nearest moving joint,
+# so the base is the arm's foot and everything up to the first moving joint.
+
+# %%
+arms = open_dataset("arms_tiny")
+arm = arms.load_item(arms.items("train")[1])
+arm_xy = viz.principal_plane(arm["pc"].reshape(-1, 3)).reshape(4, -1, 2)
+fig, axes = plt.subplots(1, 4, figsize=(12, 3.2), sharex=True, sharey=True)
+for v, ax in enumerate(axes):
+    ax.scatter(*arm_xy[v].T, c=viz.label_colors(arm["segm"][v] - 1), s=6, linewidths=0)
+    ax.set_title(f"view {v}: {np.bincount(arm['segm'][v])[1:].tolist()} points per part", fontsize=9)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+plt.tight_layout()
+plt.show()
+arm_parts = [int(np.unique(arms.load_item(it)["segm"][0]).size) for it in arms.items("test")]
+print("arms_tiny test objects by number of parts:", {p: arm_parts.count(p) for p in sorted(set(arm_parts))})
+
+# %% [markdown]
+# **Figure.** A franka arm in its four scans: only the side facing the camera has points, and a
+# link can hide another as the arm turns. The number of moving joints is drawn with the paper's
+# statistics of SAPIEN's test frames (71 % of them have two parts, 25 % three, 4 % four); of
+# the 24 test objects here, 20 have two parts, 2 three and 2 four.
+#
 # ## A pair and its flow
 #
 # A **pair** is two frames of one object, views $i$ and $j$, and the **scene flow**
@@ -323,6 +355,7 @@ assert np.mean(share > 0.5) > 0.5  # the base holds more than half the points in
 assert all(min(c) >= 2 for c in n_parts.values())  # every object has a base and a moving part
 assert np.mean([2 <= c <= 4 for c in n_parts["test"]]) > 0.5  # most test objects: two to four parts
 assert all(np.bincount(s).argmax() == 1 for s in data["segm"])  # part 1 (blue), the base, is the largest
+assert set(arm_parts) <= {2, 3, 4} and np.mean(np.array(arm_parts) == 2) > 0.5  # arms: mostly 2 parts
 print("all checks passed")
 
 # %% [markdown]

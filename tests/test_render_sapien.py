@@ -236,3 +236,20 @@ def test_a_set_is_never_rendered_into_a_folder_that_holds_files(tmp_path, capsys
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "not empty" in err[0]
     assert [p.name for p in out.iterdir()] == ["meta.json"] and (out / "meta.json").read_text() == "{}"
+
+
+def test_the_bundled_arms_tiny_is_what_its_command_renders(tmp_path):
+    """tiny_data/arms_tiny's README command, on its first objects of each split (the objects of a
+    set do not depend on its counts), gives the bundled bytes with the pybullet it was made with."""
+    from importlib.metadata import version
+
+    from ogc_ref.paths import tiny_data
+
+    if version("pybullet") != "3.2.7":
+        pytest.skip(f"arms_tiny was rendered with pybullet 3.2.7, this is {version('pybullet')}")
+    models = ["kuka_iiwa/model.urdf", "franka_panda/panda.urdf", "xarm/xarm6_robot.urdf"]
+    assert " ".join(f"--urdf {m}" for m in models) in (tiny_data() / "arms_tiny" / "README.md").read_text()
+    render_sapien.generate(tmp_path / "a", models, seed=0, n_train=2, n_val=1, n_test=1)
+    for name in ("000000", "000001", "100000", "200000"):
+        f = f"data/{name}.npz"
+        assert (tmp_path / "a" / f).read_bytes() == (tiny_data() / "arms_tiny" / f).read_bytes(), f

@@ -1,0 +1,164 @@
+"""The ceiling: OGC on the exact flow against OGC_sup at the same budget, on validation splits.
+
+    python benchmarks/ceiling.py --runs DIR [--sets sapien_tiny,arms_tiny] [--root FAMILY_DIR]
+        [--points 128,256] [--epochs 15] [--networks lite] [--seeds 0,1] [--jobs 2] [--test]
+
+Each cell of the grid (set x points x epochs x network x seed) runs, in its own process and
+with the `tiny` preset otherwise unchanged:
+
+* `ogc-ref train --flow gt` (Algorithm 1 on the exact flow, with `train.n_points`,
+  `train.epochs` and `train.segnet` set), and
+* `ogc-ref train --supervised` with the same points, epochs and network (`sup.*`),
+
+then segments the **val** split with each kept network and prints, per cell: val F1 of both,
+OGC's segments per val cloud and the share of its largest segment, the ground truth's, the
+one-segment answer's val F1, and the seconds of each training. Test splits are not read unless
+`--test` is given (the final report). A set is a bundled name, a folder, or a family member
+(generated into `--root` when missing). Finished cells are not run again (`DIR/<cell>/`), so an
+interrupted grid continues. Writes DIR/ceiling.json.
+
+The number of training objects is a set's own: to vary it, name sets that differ only in it
+(objects of a generated set depend on their id only, so `ogc-ref data synth-sapien OUT --n-train
+200 --n-val 10 --n-test 24` has the val and test objects of `sapien_tiny`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_family import _run  # noqa: E402
+
+from ogc_ref import checkpoint, inference, metrics  # noqa: E402
+from ogc_ref.data import family, open_dataset  # noqa: E402
+from ogc_ref.paths import resolve_data  # noqa: E402
+
+
+def _data(name, root):
+    if name in family.FAMILY:
+        if root is None:
+            raise SystemExit(f"--root is needed to generate the family member {name}")
+        return family.ensure(name, root)
+    return resolve_data(name)
+
+
+def _val_scores(ckpt_path, ds, split):
+    """F1 (%), segments per cloud and the largest segment's share of the kept network on a split."""
+    ck = checkpoint.load(ckpt_path)
+    pcs, segms = _frames(ds, split)
+    masks = inference.segment(ck.params, ck.net_cfg, pcs, n_points=ck.n_points, input_scale=ck.input_scale)
+    return {"F1": inference.evaluate_segmentation(masks, segms)["F1"], **metrics.mask_statistics(masks)}
+
+
+def _frames(ds, split):
+    frames = ds.frames(split)
+    return (
+        np.asarray([f["pc"] for f in frames], np.float32),
+        np.asarray([f["segm"] for f in frames], np.int64),
+    )
+
+
+def _truth(ds, split):
+    """The ground truth's segments per cloud and largest share, and the one-segment answer's F1."""
+    _, segms = _frames(ds, split)
+    onehot = np.eye(segms.max() + 1)[segms]
+    one = np.zeros(segms.shape + (8,), np.float32)
+    one[..., 0] = 1
+    return {
+        **metrics.mask_statistics(onehot),
+        "one_segment_F1": inference.evaluate_segmentation(one, segms)["F1"],
+    }
+
+
+def run_cell(name, data, cell_dir, points, epochs, net, seed, jobs, split):
+    cell_dir.mkdir(parents=True, exist_ok=True)
+    log = cell_dir / "log.txt"
+    common = [
+        "--data",
+        str(data),
+        "--allow-pickle",
+        "--quiet",
+        "--jobs",
+        str(jobs),
+        "--seed",
+        str(seed),
+        "--no-test",
+    ]
+    res = {}
+    for kind, prefix, extra in (("OGC", "train", ["--flow", "gt"]), ("OGC_sup", "sup", ["--supervised"])):
+        out = cell_dir / kind
+        sets = [f"{prefix}.n_points={points}", f"{prefix}.epochs={epochs}", f'{prefix}.segnet="{net}"']
+        if not (out / "summary.json").is_file():
+            _run(["train", "--out", str(out), *extra, *common, *[a for s in sets for a in ("--set", s)]], log)
+        summary = json.loads((out / "summary.json").read_text())
+        res[kind] = {
+            **_val_scores(summary["best"], open_dataset(data, allow_pickle=True), split),
+            "seconds": summary["seconds"],
+        }
+    return res
+
+
+def table(rows) -> str:
+    head = (
+        "| set | points | epochs | network | seed | OGC F1 | OGC_sup F1 | OGC segments (largest) | "
+        "true segments (largest) | one segment F1 | seconds OGC / sup |"
+    )
+    lines = [head, "|---" * 11 + "|"]
+    for r in rows:
+        o, s, t = r["OGC"], r["OGC_sup"], r["truth"]
+        lines.append(
+            f"| {r['set']} | {r['points']} | {r['epochs']} | {r['network']} | {r['seed']} | {o['F1']:.1f} | "
+            f"{s['F1']:.1f} | {o['segments']:.2f} ({o['largest']:.2f}) | "
+            f"{t['segments']:.2f} ({t['largest']:.2f}) | "
+            f"{t['one_segment_F1']:.1f} | {o['seconds']:.0f} / {s['seconds']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--runs", required=True)
+    ap.add_argument("--root", default=None, help="folder of the family members (generated when missing)")
+    ap.add_argument("--sets", default="sapien_tiny,arms_tiny")
+    ap.add_argument("--points", default="128")
+    ap.add_argument("--epochs", default="15")
+    ap.add_argument("--networks", default="lite")
+    ap.add_argument("--seeds", default="0,1")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--test", action="store_true", help="score the test splits (the final report only)")
+    a = ap.parse_args(argv)
+    split = "test" if a.test else "val"
+    runs = Path(a.runs)
+    rows = []
+    grid = itertools.product(
+        a.sets.split(","), a.points.split(","), a.epochs.split(","), a.networks.split(","), a.seeds.split(",")
+    )
+    for name, points, epochs, net, seed in grid:
+        data = _data(name, a.root)
+        cell = runs / f"{name}_p{points}_e{epochs}_{net}_s{seed}"
+        res = run_cell(name, data, cell, int(points), int(epochs), net, int(seed), a.jobs, split)
+        rows.append(
+            {
+                "set": name,
+                "points": int(points),
+                "epochs": int(epochs),
+                "network": net,
+                "seed": int(seed),
+                "split": split,
+                **res,
+                "truth": _truth(open_dataset(data, allow_pickle=True), split),
+            }
+        )
+        (runs / "ceiling.json").write_text(json.dumps(rows, indent=1) + "\n")
+        print(table(rows[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
+    print(table(rows))
+
+
+if __name__ == "__main__":
+    main()

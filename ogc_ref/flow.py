@@ -372,15 +372,17 @@ def _dataset_tasks(dataset, split, max_objects, ids, cfg):
     tasks, truth = [], []
     for item in range(len(pairs) // max(len(fwd), 1)):
         # the workers get the points, the metrics here the ground truth
-        views, gt = {}, {}
+        views, gt, segm = {}, {}, {}
         for p in (pairs[item * len(fwd) + v] for v in range(len(fwd))):
             i, j = map(int, p["view_sel"])
             views.setdefault(i, p["pc1"])
             views.setdefault(j, p["pc2"])
+            segm.setdefault(i, p["segm1"])
+            segm.setdefault(j, p["segm2"])
             gt[(i, j)], gt[(j, i)] = p["flow1"], p["flow2"]
             item_name = p["name"]
         tasks.append((views, fwd, rows, dict(cfg)))
-        truth.append((item_name, gt))
+        truth.append((item_name, gt, {r: (views[r[0]], segm[r[0]]) for r in rows}))
     return rows, fwd, tasks, truth
 
 
@@ -397,11 +399,12 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
     jobs: worker processes (items are independent; the result does not depend on it when this
     process has the workers' BLAS thread limit, `threads.limit_threads`, as every ogc-ref command).
     cfg: FlowConfig fields / `preset=` for `estimate`.
-    Returns {"estimated": metrics, "zero": metrics, "seconds_per_pair": float (compute seconds per
+    Returns {"estimated": metrics, "zero": metrics, "part_contrast": `metrics.part_contrast` of
+    the estimate against the ground truth, "seconds_per_pair": float (compute seconds per
     estimated row, summed over workers), "n_pairs": int (estimated rows), "path": str}, metrics
     from `ogc_ref.metrics.eval_flow` (threshold 0.01) pooled over all estimated rows, as fractions.
     """
-    from ogc_ref.metrics import eval_flow
+    from ogc_ref.metrics import eval_flow, part_contrast
     from ogc_ref.progress import Progress
     from ogc_ref.threads import ordered_map
 
@@ -410,9 +413,9 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
     rows, fwd, tasks, truth = _dataset_tasks(dataset, split, max_objects, ids, cfg)
     bar = Progress(len(tasks) * len(rows), desc=f"flow {split}", enabled=progress)
     written: dict = {}
-    gts, ests, secs = [], [], 0.0
+    gts, ests, frames, secs = [], [], [], 0.0
     with ordered_map(_item_flows, tasks, jobs, len(tasks), what=f"scene flow of split {split}") as results:
-        for (item_name, gt), (est, sec) in zip(truth, results):
+        for (item_name, gt, first), (est, sec) in zip(truth, results):
             secs += sec
             if any(r not in est for r in rows):
                 raise ValueError(f"view pairs {fwd} do not produce every row of {rows}")
@@ -420,6 +423,7 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
             for r in rows:
                 gts.append(gt[r])
                 ests.append(est[r])
+                frames.append(first[r])
                 bar.update(1)
     bar.close()
     sel = [list(r) for r in rows]
@@ -430,6 +434,7 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
     return {
         "estimated": eval_flow(g, e, 0.01),
         "zero": eval_flow(g, np.zeros_like(g), 0.01),
+        "part_contrast": part_contrast([f[0] for f in frames], [f[1] for f in frames], ests, gts),
         "seconds_per_pair": secs / max(len(ests), 1),
         "n_pairs": len(ests),
         "path": str(path),

@@ -37,15 +37,17 @@ def subset(ds, split, max_objects=None, ids=None) -> dict:
 
 
 def flow_quality(pairs) -> dict:
-    """Flow metrics (official eval_flow, pooled over points) of pairs that carry gt_flow1 and flow1."""
-    from .metrics import eval_flow
+    """Flow metrics (official eval_flow, pooled over points) of pairs that carry gt_flow1 and flow1,
+    and their `metrics.part_contrast` ("part_contrast")."""
+    from .metrics import eval_flow, part_contrast
 
     if not len(pairs):
         raise ValueError("no pairs to measure the flow of (an empty split, or --max-objects / --ids select "
                          "no object of it)")
     gt = numpy.concatenate([p["gt_flow1"] for p in pairs])[None]
     pred = numpy.concatenate([p["flow1"] for p in pairs])[None]
-    return eval_flow(gt, pred, epe_norm_thresh=0.01)
+    contrast = part_contrast(*([p[k] for p in pairs] for k in ("pc1", "segm1", "flow1", "gt_flow1")))
+    return {**eval_flow(gt, pred, epe_norm_thresh=0.01), "part_contrast": contrast["contrast"]}
 
 
 def flow_pairs(ds, split, flow, flow_root, sel, view_sel=None):
@@ -105,7 +107,8 @@ def prepare_flow(ds, cfg: ExperimentConfig, flow_root, *, max_objects=None, ids=
         m = metrics[split] = F.estimate_dataset(ds, split, name, flow_root=flow_root, progress=show_progress,
                                                 jobs=jobs, **sel, **flow_cfg)
         log(f"flow {split}: {m['n_pairs']} flows, EPE3D {m['estimated']['EPE3D']:.4f} (zero flow "
-            f"{m['zero']['EPE3D']:.4f}), AccS {100 * m['estimated']['AccS']:.1f} %")
+            f"{m['zero']['EPE3D']:.4f}), AccS {100 * m['estimated']['AccS']:.1f} %, "
+            f"part contrast {m['part_contrast']['contrast']:.3f}")
     return name, Path(flow_root), metrics, time.perf_counter() - t0
 
 
@@ -134,7 +137,8 @@ def refine_flows(params, net_cfg, ds, split, flow_in, flow_out, *, n_iter, tempe
     For each object and each of its flow rows (i, j) (official 6 rows), the masks of views i and j
     from the trained network align the objects, and OA-ICP refines the flow i -> j. The refined
     flows go to FLOW_ROOT/<flow_out> in the official flow_preds layout. Returns
-    {"before": eval_flow, "after": eval_flow} against the ground truth (EPE3D etc.). input_scale:
+    {"before": eval_flow, "after": eval_flow} against the ground truth (EPE3D etc.), each with the
+    flow's `metrics.part_contrast` ("part_contrast") beside them. input_scale:
     the length unit the network was trained in (`TrainResult.input_scale`); OA-ICP runs in it.
     accept: "all" (official) or "closer" (`icp.keep_closer`: an object keeps its refined flow only
     where it lands closer to frame 2's surface).
@@ -143,7 +147,7 @@ def refine_flows(params, net_cfg, ds, split, flow_in, flow_out, *, n_iter, tempe
     thread limit in this process too: `threads.limit_threads`).
     """
     from ._validate import check_positive
-    from .metrics import eval_flow
+    from .metrics import eval_flow, part_contrast
     from .threads import ordered_map
 
     check_positive("temperature", temperature)  # before any work: object_aware_icp would refuse it mid-way
@@ -173,7 +177,9 @@ def refine_flows(params, net_cfg, ds, split, flow_in, flow_out, *, n_iter, tempe
     ds.write_flow_preds(
         flow_out, split, {n: numpy.stack(v) for n, v in by_item.items()}, view_sel=rows, flow_root=flow_root
     )
-    return {"before": eval_flow(gt, fl), "after": eval_flow(gt, new)}
+    frames = [p["pc1"] for p in pairs], [p["segm1"] for p in pairs]
+    return {"before": {**eval_flow(gt, fl), "part_contrast": part_contrast(*frames, fl, gt)["contrast"]},
+            "after": {**eval_flow(gt, new), "part_contrast": part_contrast(*frames, new, gt)["contrast"]}}
 
 
 def round_config(cfg: ExperimentConfig, r: int) -> tuple[TrainConfig, bool]:
@@ -213,7 +219,8 @@ def _refine_all(res, ds, cfg, r, spec, new, flow_root, max_objects, ids, icp_spl
                          n_points=0, input_scale=res.input_scale, accept=cfg.icp_accept, jobs=jobs)
         out[split] = q
         log(f"OA-ICP {split}: EPE3D {q['before']['EPE3D']:.4f} -> {q['after']['EPE3D']:.4f}, "
-            f"AccS {100 * q['before']['AccS']:.1f} -> {100 * q['after']['AccS']:.1f}")
+            f"AccS {100 * q['before']['AccS']:.1f} -> {100 * q['after']['AccS']:.1f}, "
+            f"part contrast {q['before']['part_contrast']:.3f} -> {q['after']['part_contrast']:.3f}")
     return out
 
 

@@ -289,7 +289,9 @@ def test_flow_command_writes_layout_and_metrics(tmp_path, capsys):
     assert "flow val" not in cap.err  # --quiet: no progress bar
     assert "estimated" in cap.out and "zero" in cap.out and "s per pair" in cap.out
     m = json.loads(out.read_text())
-    assert set(m) == {"estimated", "zero", "seconds_per_pair"} and m["seconds_per_pair"] > 0
+    assert set(m) == {"estimated", "zero", "part_contrast", "seconds_per_pair"} and m["seconds_per_pair"] > 0
+    assert set(m["part_contrast"]) == {"contrast", "parts", "one", "one_exact"}
+    assert m["part_contrast"]["parts"] <= m["part_contrast"]["one"] and "part contrast" in cap.out
     for k in ("estimated", "zero"):
         assert set(m[k]) == {"EPE3D", "AccS", "AccR", "Outlier"}
         assert 0 <= m[k]["AccR"] <= 100  # percent, EPE3D in scene units
@@ -308,7 +310,9 @@ def test_flow_command_jobs_default_is_one_per_core_up_to_4(tmp_path, monkeypatch
     def fake(*a, jobs, **k):
         seen.append(jobs)
         zero = {"EPE3D": 0.0, "AccS": 0.0, "AccR": 0.0, "Outlier": 0.0}
-        return {"estimated": zero, "zero": zero, "seconds_per_pair": 0.0, "n_pairs": 0, "path": "x"}
+        contrast = {"contrast": 0.0, "parts": 0.0, "one": 0.0, "one_exact": 1.0}
+        return {"estimated": zero, "zero": zero, "part_contrast": contrast, "seconds_per_pair": 0.0,
+                "n_pairs": 0, "path": "x"}
 
     monkeypatch.setattr(flow, "estimate_dataset", fake)
     args = ["flow", "--data", "sapien_tiny", "--split", "val", "--out", "j", "--flow-root", str(tmp_path),

@@ -219,3 +219,43 @@ def test_flow_zero_gt_uses_eps():
     pred[0, 1, 0] = 0.015  # e >= thr, < 2 thr; r = e / 1e-10 huge -> relax only, and outlier
     res = metrics.eval_flow(gt, pred, epe_norm_thresh=0.01)
     assert res["AccS"] == 0.5 and res["AccR"] == 1.0 and res["Outlier"] == 0.5
+
+
+def _rigid(rng, x):
+    from scipy.spatial.transform import Rotation
+
+    return x @ Rotation.random(random_state=rng).as_matrix().T + rng.normal(0, 0.1, 3)
+
+
+def test_part_contrast_is_one_for_the_exact_flow_and_zero_for_one_motion():
+    """Two parts moving apart: the exact flow carries all of their relative motion (1); one rigid
+    motion for the whole cloud carries none (0); half the way of the relative motion, in between."""
+    rng = np.random.default_rng(0)
+    pcs, segms, exact, one, blend = [], [], [], [], []
+    for _ in range(3):
+        x = rng.normal(size=(200, 3))
+        s = (x[:, 0] > 0).astype(int) + 1
+        moved = x.copy()
+        moved[s == 2] = _rigid(rng, x[s == 2])
+        pcs.append(x)
+        segms.append(s)
+        exact.append(moved - x)
+        one.append(_rigid(rng, x) - x)
+        blend.append(0.5 * (moved - x))
+    r = metrics.part_contrast(pcs, segms, exact, exact)
+    assert r["contrast"] == pytest.approx(1.0) and r["parts"] < 1e-9
+    assert abs(metrics.part_contrast(pcs, segms, one, exact)["contrast"]) < 1e-9
+    assert 0.05 < metrics.part_contrast(pcs, segms, blend, exact)["contrast"] < 0.95
+    with pytest.raises(ValueError, match="equally long"):
+        metrics.part_contrast(pcs, segms, exact[:2], exact)
+
+
+def test_part_contrast_leaves_out_parts_too_small_to_fit():
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(50, 3))
+    s = np.ones(50, int)
+    s[:2] = 2  # a 2-point part: any rigid fit of it is exact, so it counts in no residual
+    f = rng.normal(0, 0.05, x.shape)
+    parts, whole = metrics.rigid_residuals(x, x + f, s)
+    parts_big, _ = metrics.rigid_residuals(x[2:], (x + f)[2:], s[2:])
+    assert parts == pytest.approx(parts_big) and whole > parts

@@ -300,7 +300,8 @@ def test_prepare_flow_uses_the_jobs_it_is_given(ds, tmp_path, monkeypatch):
     from ogc_ref.cli.train import prepare_flow
 
     seen = []
-    quality = {"n_pairs": 0, "estimated": {"EPE3D": 0.0, "AccS": 0.0}, "zero": {"EPE3D": 0.0}}
+    quality = {"n_pairs": 0, "estimated": {"EPE3D": 0.0, "AccS": 0.0}, "zero": {"EPE3D": 0.0},
+               "part_contrast": {"contrast": 0.0}}
     monkeypatch.setattr(F, "estimate_dataset", lambda *a, jobs, **k: seen.append(jobs) or quality)
     cfg = config.preset("tiny")
     prepare_flow(ds, cfg, tmp_path / "a", max_objects=1, show_progress=False, splits=("val",), jobs=1)

@@ -32,7 +32,7 @@ from .train import (
 )
 
 METRICS = ("AP", "PQ", "F1", "Pre", "Rec", "mIoU", "RI")
-FLOW_METRICS = ("EPE3D", "AccS", "AccR", "Outlier")
+FLOW_METRICS = ("EPE3D", "AccS", "AccR", "Outlier", "part_contrast")
 # Paper Table 1 (SAPIEN): AP, PQ, F1, Pre, Rec, mIoU, RI, for reference in results.md.
 PAPER_TABLE1 = {
     "WardLinkage": [17.4, 26.8, 40.1, 36.9, 43.9, 49.4, 62.2],
@@ -307,8 +307,9 @@ def _sup_and_baselines(job, ds=None, parts=("sup", "baselines")):
 
 
 def _pct_flow(m):
-    """EPE3D stays in scene units; AccS/AccR/Outlier become percentages (like the paper's tables)."""
-    return {k: (float(v) if k == "EPE3D" else 100.0 * float(v)) for k, v in m.items()}
+    """EPE3D stays in scene units and the part contrast a share; AccS/AccR/Outlier become
+    percentages (like the paper's tables)."""
+    return {k: (float(v) if k in ("EPE3D", "part_contrast") else 100.0 * float(v)) for k, v in m.items()}
 
 
 def results_markdown(r) -> str:
@@ -373,13 +374,19 @@ def results_markdown(r) -> str:
     return "\n".join(lines)
 
 
+def _flow_cell(k, v) -> str:
+    return f"{v:.4f}" if k == "EPE3D" else f"{v:.3f}" if k == "part_contrast" else f"{v:.1f}"
+
+
 def _rounds_markdown(r, flow_note) -> list:
     """results.md lines: the flow metrics per round, the epoch each round keeps, OA-ICP's effect."""
     lines = [
         "",
         "## Scene flow and the iterative optimisation (Algorithm 1)",
         "",
-        "Flow quality of the training split's flows (EPE3D in scene units; AccS/AccR/Outlier percent):",
+        "Flow quality of the training split's flows (EPE3D in scene units; AccS/AccR/Outlier percent; "
+        "part_contrast: the share of the true parts' relative motion the flow carries, 1 for the exact "
+        "flow):",
         "",
         "| Flow | " + " | ".join(FLOW_METRICS) + " | OGC test F1 | OGC test AP |",
         "|---" * (len(FLOW_METRICS) + 3) + "|",
@@ -389,7 +396,7 @@ def _rounds_markdown(r, flow_note) -> list:
         label = name if name == "zero" or flow_note == "estimated" else f"training flow `{flow_note}`"
         lines.append(
             f"| {label} | "
-            + " | ".join(f"{f[k]:.4f}" if k == "EPE3D" else f"{f[k]:.1f}" for k in FLOW_METRICS)
+            + " | ".join(_flow_cell(k, f[k]) for k in FLOW_METRICS)
             + " | | |"
         )
     for rd in r["rounds"]:
@@ -398,7 +405,7 @@ def _rounds_markdown(r, flow_note) -> list:
         what = src if rd["round"] == 1 else f"after OA-ICP of round {rd['round'] - 1}"
         lines.append(
             f"| round {rd['round']} training flow ({what}) | "
-            + " | ".join(f"{f[k]:.4f}" if k == "EPE3D" else f"{f[k]:.1f}" for k in FLOW_METRICS)
+            + " | ".join(_flow_cell(k, f[k]) for k in FLOW_METRICS)
             + f" | {rd['OGC']['F1']:.1f} | {rd['OGC']['AP']:.1f} |"
         )
     for rd in r["rounds"]:
@@ -416,6 +423,8 @@ def _rounds_markdown(r, flow_note) -> list:
                 f"\nOA-ICP after round {rd['round']}, {split}: EPE3D {q['before']['EPE3D']:.4f} -> "
                 f"{q['after']['EPE3D']:.4f}, AccS {q['before']['AccS']:.1f} -> {q['after']['AccS']:.1f}, "
                 f"Outlier {q['before']['Outlier']:.1f} -> {q['after']['Outlier']:.1f}"
+                + (f", part contrast {q['before']['part_contrast']:.3f} -> {q['after']['part_contrast']:.3f}"
+                   if "part_contrast" in q["before"] else "")
             )
     return lines
 

@@ -3,7 +3,9 @@
     ogc-ref flow --data sapien_tiny --split train --out estimated [--json metrics.json]
 
 Prints EPE3D, AccS, AccR, Outlier (official definitions, threshold 0.01) for the estimate and for
-the zero flow, and the seconds per pair. The progress bar (with ETA) is `ogc_ref.progress`.
+the zero flow, the estimate's part contrast (`ogc_ref.metrics.part_contrast`: the share of the
+true parts' relative motion it carries), and the seconds per pair. The progress bar (with ETA)
+is `ogc_ref.progress`.
 """
 
 from __future__ import annotations
@@ -56,11 +58,15 @@ def run(args) -> int:
         max_objects=args.max_objects, preset=args.preset, unit=args.unit, jobs=flow_jobs(args.jobs),
     )
     out = {"estimated": _pct(res["estimated"]), "zero": _pct(res["zero"])}
+    out["part_contrast"] = res["part_contrast"]
     out["seconds_per_pair"] = res["seconds_per_pair"]
     print(f"{'':10s} {'EPE3D':>8s} {'AccS%':>7s} {'AccR%':>7s} {'Outl%':>7s}")
     for k in ("estimated", "zero"):
         m = out[k]
         print(f"{k:10s} {m['EPE3D']:8.4f} {m['AccS']:7.2f} {m['AccR']:7.2f} {m['Outlier']:7.2f}")
+    pc = res["part_contrast"]
+    print(f"part contrast {pc['contrast']:.3f} (mean rigid residual per point: true parts {pc['parts']:.4f}, "
+          f"one segment {pc['one']:.4f}, one segment on the exact flow {pc['one_exact']:.4f})")
     print(f"{res['n_pairs']} pairs, {res['seconds_per_pair']:.2f} s per pair; wrote {res['path']}")
     if args.json:
         atomic.write_text(args.json, json.dumps(out, indent=2) + "\n")

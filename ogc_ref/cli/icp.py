@@ -27,7 +27,7 @@ def add_parser(sub):
         "segments both frames of every pair, the objects are matched across the frames, and each "
         "point's flow is re-estimated from soft correspondences restricted to its own object, then made "
         "rigid per object. The refined flows are written as a new flow_preds set (official layout) and "
-        "the flow quality before and after is printed (EPE3D, AccS, AccR, Outlier).",
+        "the flow quality before and after is printed (EPE3D, AccS, AccR, Outlier, part contrast).",
         epilog="example:\n  ogc-ref icp --checkpoint runs/ogc/R1/best.npz --flow flowstep3d --flow-root "
         "runs/ogc/flow_preds --out-name flowstep3d_R1 --iters 20",
         formatter_class=argparse.RawDescriptionHelpFormatter,
@@ -120,7 +120,8 @@ def run(args) -> int:
         log(
             f"{split}: EPE3D {b['EPE3D']:.4f} -> {a['EPE3D']:.4f}  AccS {100 * b['AccS']:.1f} -> "
             f"{100 * a['AccS']:.1f}  AccR {100 * b['AccR']:.1f} -> {100 * a['AccR']:.1f}  "
-            f"Outlier {100 * b['Outlier']:.1f} -> {100 * a['Outlier']:.1f}"
+            f"Outlier {100 * b['Outlier']:.1f} -> {100 * a['Outlier']:.1f}  "
+            f"part contrast {b['part_contrast']:.3f} -> {a['part_contrast']:.3f}"
         )
     print(f"refined flows written to {flow_root / args.out_name}")
     if args.json:

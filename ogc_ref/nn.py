@@ -28,7 +28,7 @@ import math
 
 import autograd.numpy as anp
 import numpy as onp
-from autograd.builtins import container_untake
+from autograd.core import SparseObject
 from autograd.extend import Box, defvjp, defvjp_argnums, primitive, vspace
 from autograd.tracer import getval
 
@@ -65,8 +65,20 @@ def _take(params, key, vs):
 
 
 # The gradient of one entry, as autograd's own dict indexing makes it (a sparse dict that adds into
-# the parameters' gradient), but with the dict's vector space built once per `unpack`, not per entry.
-defvjp(_take, lambda ans, params, key, vs: lambda g: container_untake(g, key, vs))
+# the parameters' gradient), but with the dict's vector space built once per `unpack`, not per
+# entry, and added in place: autograd's `container_untake` rebuilds the whole gradient dict (through
+# its traced `dict`) for every entry, which costs time in proportion to entries x entries.
+def _untake_in_place(g, key, vs):
+    def mut_add(A):
+        # A is the gradient dict being accumulated, owned by autograd's backward pass (a fresh
+        # vs.zeros() or its own mutable copy), so it may be updated in place
+        A[key] = vs.shape[key]._mut_add(A[key], g)
+        return A
+
+    return SparseObject(vs, mut_add)
+
+
+defvjp(_take, lambda ans, params, key, vs: lambda g: _untake_in_place(g, key, vs))
 
 
 def unpack(params):
@@ -157,8 +169,12 @@ def _chunked(a):
 
 
 def _psum(a):
-    """sum over axis 1 of (B, P, C) -> (B, C) float64."""
-    return _chunked(a).sum(axis=2).astype(onp.float64).sum(axis=1)
+    """sum over axis 1 of (B, P, C) -> (B, C) float64.
+
+    Each chunk's sum is a ones-vector matmul: numpy's reduction over a non-last axis with a short
+    last axis (C = 6..64) runs row by row and took 4-10x as long as BLAS."""
+    c = _chunked(a)
+    return (onp.ones((1, c.shape[2]), a.dtype) @ c)[:, :, 0].astype(onp.float64).sum(axis=1)
 
 
 def _pdot(a, b):
@@ -306,10 +322,15 @@ def linear_group_norm(x, W, gamma, beta, groups=4, eps=GN_EPS, relu=False):
 
     x: (B, P, Cin); W: (Cout, Cin); gamma, beta: (Cout,) -> (B, P, Cout), dtype of x.
     The same function as `group_norm(linear(x, W), ...)`, computed through the Gram matrix
-    (see above); statistics per sample b over all P positions of each channel group.
+    (see above) when Cin < Cout, else directly from z = x W^T (see `_lgn_stats_direct`);
+    statistics per sample b over all P positions of each channel group.
     Equals `linear_group_norm_reference` (values and gradients, to rounding).
     """
-    _check_groups("linear_group_norm", anp.shape(W)[0], groups)
+    Cout, Cin = anp.shape(W)
+    _check_groups("linear_group_norm", Cout, groups)
+    if Cin >= Cout:  # measured: the direct route is faster from Cin = Cout on, the Gram one below
+        stats = _lgn_stats_direct(getval(x), getval(W), groups, eps)
+        return _linear_group_norm_direct_p(x, W, gamma, beta, stats, groups, relu)
     stats = _lgn_stats(getval(x), getval(W), groups, eps)
     return _linear_group_norm_p(x, W, gamma, beta, stats, groups, relu)
 
@@ -329,12 +350,23 @@ def _linear_group_norm_p(x, W, gamma, beta, stats, groups, relu):
     return y
 
 
+def _lgn_coefs(s_g, s_gd, gamma, mu_c, rstd_c, groups, n):
+    """The GroupNorm backward as gz = A gu + coef z + k per sample and channel (B, C) float64,
+    from s_g = sum_p gu and s_gd = sum_p gu (z - mu) (gu: the cotangent after the ReLU)."""
+    B, C = s_g.shape
+    cg = C // groups
+    m1 = (s_g * gamma).reshape(B, groups, cg).sum(axis=2) / n
+    m2 = (s_gd * gamma * rstd_c).reshape(B, groups, cg).sum(axis=2) / n
+    A = rstd_c * gamma
+    coef = -(rstd_c**2) * onp.repeat(m2, cg, axis=1)
+    k = -rstd_c * onp.repeat(m1, cg, axis=1) - coef * mu_c
+    return A, coef, k
+
+
 def _linear_group_norm_vjp(argnums, ans, args, kwargs):
     x, W, gamma, _, (sx, G, mu_c, rstd_c), groups, do_relu = args
     B, P, _ = x.shape
-    C = W.shape[0]
-    cg = C // groups
-    n = P * cg
+    n = P * (W.shape[0] // groups)
     W64 = onp.asarray(W, onp.float64)
     gam = onp.asarray(gamma, onp.float64)
 
@@ -344,11 +376,7 @@ def _linear_group_norm_vjp(argnums, ans, args, kwargs):
         s_g = _psum(gu)  # (B, C)
         H64 = _pdot(gu, x)  # (B, C, Cin) = gu^T x
         s_gd = (H64 * W64[None]).sum(axis=2) - mu_c * s_g  # sum_p gu (z - mu)
-        m1 = (s_g * gam).reshape(B, groups, cg).sum(axis=2) / n
-        m2 = (s_gd * gam * rstd_c).reshape(B, groups, cg).sum(axis=2) / n
-        A = rstd_c * gam
-        coef = -(rstd_c**2) * onp.repeat(m2, cg, axis=1)
-        k = -rstd_c * onp.repeat(m1, cg, axis=1) - coef * mu_c  # gz = A gu + coef z + k
+        A, coef, k = _lgn_coefs(s_g, s_gd, gam, mu_c, rstd_c, groups, n)
         out = []
         for a in argnums:
             if a == 0:
@@ -373,6 +401,75 @@ def _linear_group_norm_vjp(argnums, ans, args, kwargs):
 
 
 defvjp_argnums(_linear_group_norm_p, _linear_group_norm_vjp)
+
+
+# The direct route: z = x W^T as one matmul, kept for the backward. Its statistics cost two passes
+# over z instead of the Gram matrix's Cin^2 per position, and its backward one matmul from the
+# combined gz instead of gu KA + x W^T diag(coef) W: cheaper once Cin is not small beside Cout.
+
+
+def _lgn_stats_direct(x, W, groups, eps):
+    """Raw x (B, P, Cin), W (Cout, Cin) -> z = x W^T (B, P, Cout) in the dtype of x, and float64
+    mu_c, rstd_c (B, Cout)."""
+    B, P, Cin = x.shape
+    C = W.shape[0]
+    cg = C // groups
+    n = P * cg
+    z = (x.reshape(-1, Cin) @ W.T).reshape(B, P, C)
+    mu = _psum(z).reshape(B, groups, cg).sum(axis=2) / n
+    var = onp.maximum(_psq(z).reshape(B, groups, cg).sum(axis=2) / n - mu * mu, 0.0)
+    rstd = 1.0 / onp.sqrt(var + eps)
+    return z, onp.repeat(mu, cg, axis=1), onp.repeat(rstd, cg, axis=1)
+
+
+@primitive
+def _linear_group_norm_direct_p(x, W, gamma, beta, stats, groups, relu):
+    """linear_group_norm from `stats` = _lgn_stats_direct(x, W, groups, eps)."""
+    z, mu_c, rstd_c = stats
+    dt = z.dtype
+    scale = onp.asarray(gamma, onp.float64) * rstd_c  # (B, C)
+    shift = onp.asarray(beta, onp.float64) - mu_c * scale
+    y = onp.multiply(z, scale.astype(dt)[:, None, :])
+    y += shift.astype(dt)[:, None, :]
+    if relu:
+        onp.maximum(y, 0, out=y)
+    return y
+
+
+def _linear_group_norm_direct_vjp(argnums, ans, args, kwargs):
+    x, W, gamma, _, (z, mu_c, rstd_c), groups, do_relu = args
+    B, P, Cin = x.shape
+    C = W.shape[0]
+    n = P * (C // groups)
+
+    def vjp(g):
+        dt = g.dtype
+        gu = g * (ans > 0) if do_relu else g
+        s_g = _psum(gu)
+        s_gd = _psq(gu, z) - mu_c * s_g  # sum_p gu (z - mu)
+        A, coef, k = _lgn_coefs(s_g, s_gd, onp.asarray(gamma, onp.float64), mu_c, rstd_c, groups, n)
+        gz = onp.multiply(gu, A.astype(dt)[:, None, :], out=gu if gu is not g else None)
+        gz += z * coef.astype(dt)[:, None, :]
+        gz += k.astype(dt)[:, None, :]
+        gz2 = gz.reshape(-1, C)
+        out = []
+        for a in argnums:
+            if a == 0:
+                out.append((gz2 @ W).reshape(x.shape))
+            elif a == 1:
+                out.append(gz2.T @ x.reshape(-1, Cin))
+            elif a == 2:
+                out.append((s_gd * rstd_c).sum(axis=0).astype(dt))
+            elif a == 3:
+                out.append(s_g.sum(axis=0).astype(dt))
+            else:
+                raise NotImplementedError("linear_group_norm has no gradient wrt its statistics or options")
+        return tuple(out)
+
+    return vjp
+
+
+defvjp_argnums(_linear_group_norm_direct_p, _linear_group_norm_direct_vjp)
 
 
 def linear_group_norm_reference(x, W, gamma, beta, groups=4, eps=GN_EPS, relu=False):

@@ -176,12 +176,13 @@ def test_torch_parity():
     np.testing.assert_allclose(ours_v, ref, atol=1e-6, rtol=1e-5)
 
 
+@pytest.mark.parametrize("cout", [8, 4])  # Cin = 5: the Gram route (Cin < Cout), the direct one
 @pytest.mark.parametrize("relu", [False, True])
-def test_linear_group_norm_grad(relu):
+def test_linear_group_norm_grad(relu, cout):
     r = _rng()
     x = np.abs(r.normal(size=(2, 7, 5))) + 0.2
-    W = r.normal(size=(8, 5))
-    gamma, beta = r.normal(size=8), r.normal(size=8)
+    W = r.normal(size=(cout, 5))
+    gamma, beta = r.normal(size=cout), r.normal(size=cout)
     if relu:
         u = nn.group_norm(nn.linear(x, W), gamma, beta, groups=4)
         beta = beta + np.where(np.abs(u) < 0.05, 0.1, 0).max(axis=(0, 1))
@@ -217,8 +218,9 @@ def _agreement_cases(r):
     """name -> (fast, plain, args, differentiable argnums); every primitive and its reference."""
     x = r.normal(size=(2, 6, 8)) + 0.3
     xl = r.normal(size=(2, 2048, 8)) + 0.3  # long enough for the chunked position sums
-    W, W5 = r.normal(size=(8, 8)), r.normal(size=(12, 8))
+    W, W5, W4 = r.normal(size=(8, 8)), r.normal(size=(12, 8)), r.normal(size=(4, 8))
     g8, b8, g12, b12 = r.normal(size=8), r.normal(size=8), r.normal(size=12), r.normal(size=12)
+    g4, b4 = r.normal(size=4), r.normal(size=4)
     pool = r.normal(size=(3, 5, 4))
     pool[0, 3] = pool[0, 1] = pool[0].max(axis=0) + 1.0  # tied maxima: the first one gets it all
     tiny = 1e-14 * x  # norms below the 1e-12 clamp: the map is x / eps there
@@ -232,9 +234,13 @@ def _agreement_cases(r):
         "group_norm": (*gn(False), (x, g8, b8), (0, 1, 2)),
         "group_norm_relu": (*gn(True), (x, g8, b8), (0, 1, 2)),
         "group_norm_long": (*gn(True), (xl, g8, b8), (0, 1, 2)),
+        # Cin < Cout: the Gram route; Cin >= Cout: the direct route
         "linear_group_norm": (*lgn(False), (x, W5, g12, b12), (0, 1, 2, 3)),
         "linear_group_norm_relu": (*lgn(True), (x, W5, g12, b12), (0, 1, 2, 3)),
+        "linear_group_norm_direct": (*lgn(False), (x, W4, g4, b4), (0, 1, 2, 3)),
+        "linear_group_norm_direct_relu": (*lgn(True), (x, W4, g4, b4), (0, 1, 2, 3)),
         "linear_group_norm_long": (*lgn(True), (xl, W, g8, b8), (0, 1, 2, 3)),
+        "linear_group_norm_long_gram": (*lgn(True), (xl, W5, g12, b12), (0, 1, 2, 3)),
         "max_pool": (nn.max_pool, nn.max_pool_reference, (pool,), (0,)),
         "layer_norm": (nn.layer_norm, nn.layer_norm_reference, (x, g8, b8), (0, 1, 2)),
         "softmax_last": (nn.softmax, nn.softmax_reference, (x,), (0,)),

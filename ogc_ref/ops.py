@@ -17,7 +17,9 @@ indices accumulate) through a sparse matrix, never ``np.add.at``; `gather_refere
 `three_interpolate_reference` are the same functions as plain autograd indexing (tests assert
 they agree). `query_and_group`, `group_all` and `interpolate_features` are compositions of those
 and differentiate through autograd. The search ops' plain forms, literal per-query
-transcriptions of the kernels, are the references of tests/test_ops.py.
+transcriptions of the kernels, are the references of tests/test_ops.py. The search ops keep each
+cloud's result (keyed by the exact bytes of its inputs; `clear_search_cache`), because training
+asks for the same neighbourhoods of the same clouds every epoch.
 
 Paper: Appendix A.1 (the PointNet++ backbone: SA layers with FPS + grouping, FP layers with
 three-NN interpolation) and the smoothness loss of eq. 2 (kNN and ball-query neighbourhoods).
@@ -25,7 +27,9 @@ three-NN interpolation) and the smoothness loss of eq. 2 (kNN and ball-query nei
 
 from __future__ import annotations
 
+import hashlib
 import math
+from collections import OrderedDict
 
 import autograd.numpy as np
 import numpy as onp
@@ -49,6 +53,7 @@ __all__ = [
     "interpolate_features",
     "query_and_group",
     "group_all",
+    "clear_search_cache",
 ]
 
 # Elements of a pairwise-distance block computed at once: small enough (0.5 MB float32) to stay
@@ -126,6 +131,69 @@ def _as_raw(x, dtype):
 
 
 # ----------------------------------------------------------------------------------------------
+# search results per cloud
+# ----------------------------------------------------------------------------------------------
+# Training asks for the same neighbourhoods of the same clouds every epoch (the network's FPS
+# centres and groups, the smoothness loss's kNN and ball query), and they do not depend on the
+# weights: at the demo's budget the searches were 13 % of a training step. So each cloud's result
+# is kept, keyed by a hash of the exact bytes of its inputs and the op's arguments, and a cloud
+# seen before costs a hash (~3 us) instead of a search. Results are the same arrays as computed.
+class _SearchCache:
+    def __init__(self, max_bytes):
+        self.max_bytes = max_bytes
+        self.items: OrderedDict = OrderedDict()
+        self.nbytes = 0
+
+    @staticmethod
+    def key(parts, arrays):
+        """The key of one cloud's inputs: a hash of the op's arguments and the arrays' bytes."""
+        h = hashlib.blake2b(repr(parts).encode(), digest_size=20)
+        for a in arrays:
+            a = onp.ascontiguousarray(a)
+            h.update(repr((a.dtype.str, a.shape)).encode())
+            h.update(a.data)
+        return h.digest()
+
+    def lookup(self, key):
+        hit = self.items.get(key)
+        if hit is not None:
+            self.items.move_to_end(key)
+        return hit
+
+    def put(self, key, val):
+        """Store a tuple of arrays (as read-only copies, never views of a batch) and return it."""
+        val = tuple(onp.array(v) for v in val)
+        for v in val:
+            v.flags.writeable = False  # shared by every later hit
+        self.items[key] = val
+        self.nbytes += sum(v.nbytes for v in val)
+        while self.nbytes > self.max_bytes and self.items:
+            _, old = self.items.popitem(last=False)
+            self.nbytes -= sum(v.nbytes for v in old)
+        return val
+
+    def get(self, parts, arrays, compute):
+        """compute() -> tuple of arrays for one cloud, or the stored tuple for the same inputs."""
+        key = self.key(parts, arrays)
+        hit = self.lookup(key)
+        return hit if hit is not None else self.put(key, compute())
+
+    def clear(self):
+        self.items.clear()
+        self.nbytes = 0
+
+
+# 128 MiB: every search of ~2000 clouds of 128 points, or ~300 of 512 points (the paper's size)
+_SEARCH_CACHE = _SearchCache(128 << 20)
+
+
+def clear_search_cache():
+    """Forget the stored search results (`furthest_point_sample`, `knn`, `ball_query` and the ops
+    built on them keep each cloud's result; see `_SearchCache`)."""
+    _SEARCH_CACHE.clear()
+
+
+# ----------------------------------------------------------------------------------------------
 # furthest point sampling
 # ----------------------------------------------------------------------------------------------
 def _fps_threads(n: int) -> int:
@@ -176,11 +244,25 @@ def furthest_point_sample(xyz, npoint: int):
     check_array("xyz", xyz, ("B", "N", 3))
     check_positive("npoint", npoint, integer=True)
     x = onp.asarray(getval(xyz))
+    b, n, _ = x.shape
+    if n == 0 or npoint == 1:
+        return onp.zeros((b, npoint), dtype=onp.int64)
+    keys = [_SEARCH_CACHE.key(("fps", int(npoint)), (x[bi],)) for bi in range(b)]
+    vals = [_SEARCH_CACHE.lookup(k) for k in keys]
+    miss = [bi for bi, v in enumerate(vals) if v is None]
+    if miss:  # the clouds not seen before in one pass (its loop runs over the samples, not the clouds)
+        new = _fps_raw(x[miss], npoint)
+        for j, bi in enumerate(miss):
+            vals[bi] = _SEARCH_CACHE.put(keys[bi], (new[j],))
+    return onp.stack([v[0] for v in vals])
+
+
+def _fps_raw(x, npoint):
+    """`furthest_point_sample` of raw x (B, N, 3), N > 0, npoint > 1 -> (B, npoint) int64; the
+    rows are independent."""
     dt = x.dtype
     b, n, _ = x.shape
     out = onp.zeros((b, npoint), dtype=onp.int64)
-    if n == 0 or npoint == 1:
-        return out
     perm = _fps_priority(n)
     # Coordinates in priority order: np.argmax's "first maximum" then equals the kernel's winner.
     xp = onp.ascontiguousarray(x[:, perm, :].transpose(2, 0, 1))  # (3, B, N)
@@ -283,9 +365,10 @@ def _knn_raw(k: int, u, kn, method: str = "auto"):
         return d2, idx
     kk = min(k, m)
     use_tree = method == "tree" or (method == "auto" and _use_knn_tree(kk, m))
+    fn = _knn_tree if use_tree else _knn_brute
     for bi in range(b):
-        fn = _knn_tree if use_tree else _knn_brute
-        d2[bi, :, :kk], idx[bi, :, :kk] = fn(u[bi], kn[bi], kk)
+        d2[bi, :, :kk], idx[bi, :, :kk] = _SEARCH_CACHE.get(
+            ("knn", kk, fn.__name__), (u[bi], kn[bi]), lambda bi=bi: fn(u[bi], kn[bi], kk))
     # A d^2 not below the kernel's initial 1e40 (inf, NaN) is never inserted: +inf, index 0.
     # (In float32 every finite d^2 is below 1e40, so there the test is just "finite".)
     lim = dt.type(_KNN_INIT) if float(onp.finfo(dt).max) > _KNN_INIT else dt.type(onp.inf)
@@ -484,9 +567,13 @@ def ball_query(radius: float, nsample: int, xyz, new_xyz, *, method: str = "auto
     out = onp.zeros((b, m, nsample), dtype=onp.int64)
     if n == 0 or m == 0:
         return out
-    for bi in range(b):
+    def one(bi):
         path = _ball_method(x[bi], c[bi], r2, nsample) if method == "auto" else method
-        out[bi] = _BALL_PATHS[path](x[bi], c[bi], r2, nsample)
+        return (_BALL_PATHS[path](x[bi], c[bi], r2, nsample),)
+
+    for bi in range(b):
+        out[bi] = _SEARCH_CACHE.get(("ball", r2.item(), int(nsample), method), (x[bi], c[bi]),
+                                    lambda bi=bi: one(bi))[0]
     return out
 
 

@@ -515,3 +515,26 @@ def test_golden_adapters_float64_inputs():
             finite = np.isfinite(want)
             np.testing.assert_array_equal(got[~finite], want[~finite], err_msg=msg)
             assert np.all(np.abs(got[finite] - want[finite]) <= tol[finite]), msg
+
+
+def test_search_cache_returns_what_a_fresh_search_returns():
+    """A cloud seen before gets the stored result: equal to a fresh search, in a new writable array
+    (mutating it does not touch the store), also when it comes back in another batch."""
+    r = np.random.default_rng(7)
+    a, b = r.random((2, 64, 3)).astype(np.float32), r.random((1, 64, 3)).astype(np.float32)
+    calls = {
+        "fps": lambda x: ops.furthest_point_sample(x, 16),
+        "knn": lambda x: ops.knn(5, x, x)[1],
+        "knn_within_radius": lambda x: ops.knn_within_radius(5, 0.2, x, x),
+        "ball_query": lambda x: ops.ball_query(0.3, 8, x, x),
+    }
+    for name, f in calls.items():
+        ops.clear_search_cache()
+        fresh = f(a)
+        first = f(a)
+        np.testing.assert_array_equal(first, fresh, err_msg=name)
+        first[...] = -1  # the caller owns its array
+        np.testing.assert_array_equal(f(a), fresh, err_msg=name)
+        mixed = f(np.concatenate([b, a[1:], a[:1]]))  # partly seen, in another order
+        ops.clear_search_cache()
+        np.testing.assert_array_equal(mixed, f(np.concatenate([b, a[1:], a[:1]])), err_msg=name)

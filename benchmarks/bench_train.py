@@ -1,7 +1,7 @@
 """Seconds per training step at the demo's budget: ogc_ref against the official PyTorch code on CPU.
 
     /work/venv/bin/python benchmarks/bench_train.py [--threads 1] [--repeat 15] [--configs lite,sapien]
-        [--frames 2,4] [--max-objects 8] [--no-official] [--profile FILE]
+        [--frames 2,4] [--max-objects 8] [--no-official] [--cold] [--profile FILE]
 
 One training step is what `ogc_ref.loop.train_epochs` does per batch: both frames of every pair
 of a batch through the network, the total unsupervised OGC loss (`loop.objective`), the gradient
@@ -9,8 +9,11 @@ of every parameter, the finiteness check and one Adam update. The budget is the 
 (ogc-ref demo): batches of 4 pairs of 128-point furthest-point subsamples of `sapien_tiny`'s
 training pairs (ground-truth flow, lengths in the unit the preset derives), K = 8, the preset's
 loss weights and smoothness radii, at a step past the smoothness start. --frames 4 is a step of
-the last round's invariance epochs (two augmented views per pair; the views are drawn before the
-timing, as the official loader draws them in its workers).
+the last round's invariance epochs (two augmented views per pair, new ones every step, drawn
+outside the timing, as the official loader draws them in its workers). ogc_ref keeps each
+cloud's search results (`ops`): a 2-frame step here sees clouds seen before, as every epoch of
+training after the first does (all batches run once before the timing); a 4-frame step never
+does; --cold forgets them before every step (the cost of epoch 1).
 
 The official counterpart is models/segnet_sapien.py's MaskFormer3D, losses/seg_loss_unsup.py's
 UnsupervisedOGCLoss with the same weights and radii, and torch.optim.Adam, as train_seg.py's
@@ -41,7 +44,7 @@ import warnings
 import autograd
 import numpy as np
 
-from ogc_ref import config, loop, segnet
+from ogc_ref import config, loop, ops, segnet
 from ogc_ref.optim import adam_init, adam_update, lr_at, tree_all_finite
 from ogc_ref.threads import limit_threads
 
@@ -50,8 +53,8 @@ OGC_SRC = os.environ.get("OGC_SRC", "/work/ogc_src")
 IT = 10_000  # the step (in samples) the losses see: past every start step
 
 
-def load_batches(max_objects, cfg, n_frames, seed=0):
-    """Batches {pcs, flows, segms} (B, T, N, .) of the preset's training pairs, in its length unit."""
+def load_batches(max_objects, cfg):
+    """Batches {pcs, flows, segms} (B, 2, N, .) of the preset's training pairs, in its length unit."""
     from ogc_ref.data import open_dataset
     from ogc_ref.paths import resolve_data
     from ogc_ref.train import input_unit
@@ -60,16 +63,15 @@ def load_batches(max_objects, cfg, n_frames, seed=0):
     pcs, flows, segms = loop.stack_pairs(ds.pairs("train", flow="gt", max_objects=max_objects), cfg.n_points)
     s = np.float32(input_unit((pcs, flows, segms), cfg))
     pcs, flows = (pcs / s).astype(np.float32), (flows / s).astype(np.float32)
-    rng = np.random.default_rng(seed)
-    out = []
-    for i in range(0, len(pcs) - cfg.batch_size + 1, cfg.batch_size):
-        b = {"pcs": pcs[i : i + cfg.batch_size], "flows": flows[i : i + cfg.batch_size],
+    return [{"pcs": pcs[i : i + cfg.batch_size], "flows": flows[i : i + cfg.batch_size],
              "segms": segms[i : i + cfg.batch_size]}
-        if n_frames == 4:
-            b["pcs"], b["flows"] = loop._augment(b["pcs"], b["flows"], rng, cfg)
-            b["segms"] = np.concatenate([b["segms"], b["segms"]], axis=1)
-        out.append(b)
-    return out
+            for i in range(0, len(pcs) - cfg.batch_size + 1, cfg.batch_size)]
+
+
+def augmented(b, rng, cfg):
+    """Two new augmented views of every pair of batch b (B, 2, ...) -> (B, 4, ...), as loop draws them."""
+    pcs, flows = loop._augment(b["pcs"], b["flows"], rng, cfg)
+    return {"pcs": pcs, "flows": flows, "segms": np.concatenate([b["segms"], b["segms"]], axis=1)}
 
 
 def ours_step(params, net_cfg, cfg):
@@ -177,27 +179,37 @@ def bench(cfg_name, n_frames, a):
     tiny = config.preset("tiny").train
     cfg = dataclasses.replace(tiny, segnet=cfg_name, segnet_overrides={"n_point": None})
     net_cfg = config.net_config(cfg)
-    batches = load_batches(a.max_objects, cfg, n_frames)
+    pairs = load_batches(a.max_objects, cfg)
+    rng = np.random.default_rng(0)
+    # 4 frames: new views every step, as in training (no search result is seen twice)
+    batch = (lambda i: augmented(pairs[i % len(pairs)], rng, cfg)) if n_frames == 4 else \
+        (lambda i: pairs[i % len(pairs)])
+    first = batch(0)
     params = segnet.init(np.random.default_rng(0), net_cfg)
     ours = ours_step(params, net_cfg, cfg)
     sd = segnet.to_official_state_dict(params)
     off = None if a.no_official else official_step(cfg_name, net_cfg, cfg, sd)
-    l_ours = ours(batches[0])
+    l_ours = ours(first)
     line = f"\n{cfg_name}, {n_frames} frames: B={cfg.batch_size} pairs, N={cfg.n_points}, K={cfg.n_slot}, " \
-           f"{sum(v.size for v in params.values())} parameters, {len(batches)} batches"
+           f"{sum(v.size for v in params.values())} parameters, {len(pairs)} batches"
     print(line)
     if off is not None:
         torch, off_step = off
-        l_off = off_step(batches[0])
+        l_off = off_step(first)
         print(f"  first step's loss: ogc_ref {l_ours:.6f}, official {l_off:.6f}")
+    if n_frames == 2 and not a.cold:  # the steady state: every cloud seen once, as after epoch 1
+        for i in range(1, len(pairs)):
+            ours(batch(i))
     prof = cProfile.Profile() if a.profile else None
     t = {"ours": [], "off": []}
     c = {"ours": [], "off": []}
     for r in range(a.repeat):
-        b = batches[(r + 1) % len(batches)]
+        b = batch(r + 1)
         for name, fn in (("ours", ours), ("off", off[1] if off is not None else None)):
             if fn is None:
                 continue
+            if a.cold:
+                ops.clear_search_cache()
             c0, t0 = time.process_time(), time.perf_counter()
             if prof is not None and name == "ours":
                 prof.enable()
@@ -230,6 +242,8 @@ def main(argv=None):
     ap.add_argument("--max-objects", type=int, default=8)
     ap.add_argument("--no-official", action="store_true")
     ap.add_argument("--profile", default=None, metavar="FILE")
+    ap.add_argument("--cold", action="store_true",
+                    help="forget ogc_ref's stored search results before every step (epoch 1's cost)")
     a = ap.parse_args(argv)
     warnings.filterwarnings("ignore")
     limiter = limit_threads(a.threads)  # noqa: F841 (kept for the whole run)

@@ -253,3 +253,34 @@ def test_the_bundled_arms_tiny_is_what_its_command_renders(tmp_path):
     for name in ("000000", "000001", "100000", "200000"):
         f = f"data/{name}.npz"
         assert (tmp_path / "a" / f).read_bytes() == (tiny_data() / "arms_tiny" / f).read_bytes(), f
+
+
+def test_a_slider_without_travel_holds_still(tmp_path):
+    path = _urdf(
+        tmp_path,
+        DOOR_AND_WHEEL
+        + """\
+        <link name="slider"><visual><geometry><box size="0.1 0.1 0.1"/></geometry></visual></link>
+        <joint name="free_slide" type="prismatic"><parent link="base"/><child link="slider"/>
+          <origin xyz="0 0 0.25"/><axis xyz="1 0 0"/>
+          <limit lower="0" upper="0" effort="1" velocity="1"/></joint>
+        """,
+    )
+    cfg = render_sapien.RenderConfig()
+    with bullet.Model(path) as m:
+        info = render_sapien.survey(m, cfg)
+        names = {j["index"]: j["name"] for j in m.joints}
+        assert [names[j] for j in info["visible"]] == ["hinge"]
+        obj = render_sapien.make_object(np.random.default_rng([0, 0]), m, info, cfg)
+        slide = next(j["index"] for j in m.joints if j["name"] == "free_slide")
+        assert obj["moving"] == ["hinge"] and all(s[slide] == 0.0 for s in obj["states"])
+
+
+def test_a_file_pybullet_cannot_read_is_named_with_its_reason(tmp_path):
+    path = _urdf(tmp_path, """\
+        <link name="s"><visual><geometry><box size="0.1 0.1 0.1"/></geometry></visual></link>
+        <joint name="j" type="prismatic"><parent link="base"/><child link="s"/><axis xyz="1 0 0"/></joint>
+        """)  # fmt: skip
+    with pytest.raises(ValueError, match="cannot load it") as e:
+        bullet.Model(path)
+    assert str(path) in str(e.value) and "joint" in str(e.value)  # pybullet's own reason

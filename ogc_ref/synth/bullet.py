@@ -53,22 +53,37 @@ def data_path() -> Path:
 def quiet(fds=(1,)):
     """pybullet's C code prints its build banner (on stderr, at import) and loader notes (on
     stdout); they are not this program's output. Its failures still arrive as exceptions or
-    return codes."""
+    return codes; what it printed meanwhile is kept in the yielded list (one string), for the
+    error message."""
+    import tempfile
+
     sys.stdout.flush()
     sys.stderr.flush()
     saved = {fd: os.dup(fd) for fd in fds}
-    devnull = os.open(os.devnull, os.O_WRONLY)
+    sink = tempfile.TemporaryFile()
+    said = []
     try:
         for fd in fds:
-            os.dup2(devnull, fd)
-        yield
+            os.dup2(sink.fileno(), fd)
+        yield said
     finally:
         sys.stdout.flush()
-        _libc_flush()  # C's buffers, while they still point at devnull
+        _libc_flush()  # C's buffers, while they still point at the sink
         for fd, old in saved.items():
             os.dup2(old, fd)
             os.close(old)
-        os.close(devnull)
+        sink.seek(0)
+        said.append(sink.read().decode(errors="replace"))
+        sink.close()
+
+
+def _last_words(said) -> str:
+    """What pybullet printed last, without its source-file tags, for an error message."""
+    import re
+
+    text = re.sub(r"b3(Error|Warning|Printf)\[[^\]]*\]:?", "\n", "".join(said))
+    lines = [ln.strip(" :") for ln in text.splitlines() if ln.strip(" :")]
+    return "; ".join(lines[-2:])
 
 
 def quat_to_matrix(q) -> np.ndarray:
@@ -137,14 +152,16 @@ class Model:
         # meshes are checked first
         mesh_files(self.path)
         sdf = self.path.suffix.lower() == ".sdf"
+        said = []
         try:
-            with quiet():
+            with quiet() as said:
                 if sdf:
                     bodies = p.loadSDF(str(self.path), physicsClientId=self.cid)
                 else:
                     body = p.loadURDF(str(self.path), useFixedBase=True, physicsClientId=self.cid)
         except p.error as e:  # pybullet's one exception type: the file did not parse or load
-            raise ValueError(f"{self.path}: pybullet cannot load it ({e})") from None
+            why = f"{e} {_last_words(said)}".strip()
+            raise ValueError(f"{self.path}: pybullet cannot load it ({why})") from None
         if sdf:
             bodies = [b for b in bodies if p.getNumJoints(b, physicsClientId=self.cid) > 0] or list(bodies)
             if len(bodies) != 1:
@@ -210,11 +227,13 @@ class Scene:
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such model file")
         mesh_files(path)
+        said = []
         try:
-            with quiet():
+            with quiet() as said:
                 body = self.p.loadURDF(str(path), globalScaling=float(scale), physicsClientId=self.cid)
         except self.p.error as e:  # pybullet's one exception type: the file did not parse or load
-            raise ValueError(f"{path}: pybullet cannot load it ({e})") from None
+            why = f"{e} {_last_words(said)}".strip()
+            raise ValueError(f"{path}: pybullet cannot load it ({why})") from None
         self.bodies.append(body)
         return body
 

@@ -90,16 +90,19 @@ def check_config(cfg: RenderConfig) -> RenderConfig:
 
 # ------------------------------------------------------------------------------ the model's joints
 def _limits(joint):
-    """(lo, hi) of a joint: the file's, or U(-pi, pi) for an unlimited (or absurdly wide)
-    revolute joint. A prismatic joint without limits cannot be swept: ValueError."""
+    """(lo, hi) of a joint: the file's, or (-pi, pi) for an unlimited (or absurdly wide) revolute
+    joint; None for a prismatic joint without limits, which has no travel to sweep a share of
+    (it never moves and holds position 0)."""
     lo, hi = joint["lo"], joint["hi"]
     if joint["type"] == "revolute":
         if lo > hi:
             return -np.pi, np.pi
         return max(lo, -np.pi), min(hi, np.pi)
-    if not lo < hi:
-        raise ValueError(f"prismatic joint {joint['name']!r} has no limits")
-    return lo, hi
+    return (lo, hi) if lo < hi else None
+
+
+def _still(joint) -> bool:
+    return _limits(joint) is None
 
 
 def _step(joint, lo, hi, cfg):
@@ -135,7 +138,7 @@ def part_of_links(model, moving) -> dict:
 
 def random_state(rng, model) -> dict:
     """Joint index -> a position drawn uniformly within its limits."""
-    return {j["index"]: float(rng.uniform(*_limits(j))) for j in model.joints}
+    return {j["index"]: 0.0 if _still(j) else float(rng.uniform(*_limits(j))) for j in model.joints}
 
 
 def dense_points(model, state, cfg):
@@ -195,6 +198,8 @@ def survey(model, cfg: RenderConfig, n_states=4) -> dict:
         state = random_state(rng, model)
         moves = {}
         for joint in model.joints:
+            if _still(joint):
+                continue
             lo, hi = _limits(joint)
             step = _step(joint, lo, hi, cfg)[0]
             q0 = state[joint["index"]]
@@ -217,11 +222,13 @@ def _draw(rng, model, info, cfg):
     joints = {j["index"]: j for j in model.joints}
     states = [{} for _ in range(V)]
     for j, joint in joints.items():
-        lo, hi = _limits(joint)
-        if j in moving:
+        if _still(joint):
+            qs = [0.0] * V
+        elif j in moving:
+            lo, hi = _limits(joint)
             qs = sweep(rng, {"lo": lo, "hi": hi, "step": _step(joint, lo, hi, cfg)}, V)
         else:
-            qs = [rng.uniform(lo, hi)] * V
+            qs = [rng.uniform(*_limits(joint))] * V
         for v in range(V):
             states[v][j] = float(qs[v])
     first = {j: states[1][j] for j in moving}

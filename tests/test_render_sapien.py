@@ -284,3 +284,22 @@ def test_a_file_pybullet_cannot_read_is_named_with_its_reason(tmp_path):
     with pytest.raises(ValueError, match="cannot load it") as e:
         bullet.Model(path)
     assert str(path) in str(e.value) and "joint" in str(e.value)  # pybullet's own reason
+
+
+def test_a_partnet_mobility_folder_is_read_as_its_objects(tmp_path, capsys):
+    """--urdf-dir DIR takes DIR/*/mobility.urdf (PartNet-Mobility's layout) in sorted order."""
+    for name in ("102", "101"):
+        (tmp_path / "pm" / name).mkdir(parents=True)
+        _urdf(tmp_path / "pm" / name, DOOR_AND_WHEEL, name="mobility.urdf")
+    (tmp_path / "pm" / "notes").mkdir()  # a folder without mobility.urdf is not an object
+    found = render_sapien.find_models(urdf_dir=tmp_path / "pm")
+    assert [p.parent.name for p in found] == ["101", "102"]
+    out = tmp_path / "set"
+    assert main(["data", "render-sapien", str(out), "--urdf-dir", str(tmp_path / "pm"),
+                 "--n-train", "2", "--n-val", "0", "--n-test", "0", "--n-points", "256"]) == 0  # fmt: skip
+    assert "train 2" in capsys.readouterr().out
+    d = open_dataset(out, allow_pickle=True)
+    assert d.load_item(0)["pc"].shape == (4, 256, 3)
+    assert "101/mobility.urdf" in (out / "README.md").read_text()
+    with pytest.raises(FileNotFoundError, match="mobility.urdf"):
+        render_sapien.find_models(urdf_dir=tmp_path / "pm" / "notes")

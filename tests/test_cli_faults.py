@@ -407,6 +407,9 @@ def test_show_names_the_file_it_writes(tmp_path, capsys):
     assert f"wrote {tmp_path / 'figx.png'}" in capsys.readouterr().out
     code, err = cli(["show", "sapien_tiny", "--out", tmp_path / "fig.nope"], capsys)
     refused(code, err, "unknown image type")
+    code, err = cli(["show", "sapien_tiny", "--out", tmp_path], capsys)  # a folder: not DIR.png beside it
+    refused(code, err, "is a folder")
+    assert not tmp_path.with_name(tmp_path.name + ".png").exists()
 
 
 def test_a_rejected_temperature_starts_its_own_line(run, tmp_path, capsys, monkeypatch):

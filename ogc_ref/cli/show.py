@@ -43,6 +43,8 @@ def _run(args) -> int:
     from . import _guard
 
     out = Path(args.out)
+    if out.is_dir():  # not "DIR.png" beside it: name the file
+        raise _guard.OutputError(f"--out {args.out} is a folder; name the image file ({out / 'pair.png'})")
     if not out.suffix:  # matplotlib would add .png itself, and the message would name another file
         out = out.with_name(out.name + ".png")
     kinds = FigureCanvasAgg.get_supported_filetypes()

@@ -231,7 +231,10 @@ def run_ogc(ds, cfg: ExperimentConfig, out_dir, *, flow, flow_root=None, max_obj
 
     flow: the training flow of round 1 (a data flow spec: a flow_preds name such as "flowstep3d",
     "gt", "gt+noise:STD", "zero"). Round r > 1 learns from the flow_preds "<flow_name>_R{r-1}"
-    written to `flow_root` (never into the dataset unless flow_root is the dataset's).
+    written to `flow_root` (never into the dataset unless flow_root is the dataset's), except on
+    the exact flow ("gt"): it has nothing to refine, so OA-ICP is skipped and every round learns
+    from it (the rounds then differ by the invariance loss of the last; the paper's experiments
+    on ground-truth flows run one round).
     Checkpoints in out_dir/R{r}/. Returns a list of per-round dicts: flow (quality of the training
     flow), icp ({split: {before, after}}), history, selected (the kept epoch's label-free validation
     statistics: segments per cloud, largest segment's share, dynamic gain, degenerate), restarts,
@@ -262,7 +265,11 @@ def run_ogc(ds, cfg: ExperimentConfig, out_dir, *, flow, flow_root=None, max_obj
             info["OGC"] = evaluate_model(res.params, res.net_cfg, test_frames, tr_cfg.val_batch_size,
                                          tr_cfg.n_points, res.input_scale)
             log(f"round {r}: test F1 {info['OGC']['F1']:.1f}  AP {info['OGC']['AP']:.1f}")
-        if r < cfg.rounds:
+        if r < cfg.rounds and spec == "gt":
+            # OA-ICP refines an estimated flow; the exact flow has nothing to refine (it would only
+            # move points onto the next frame's samples), so every round learns from it
+            log(f"OA-ICP after round {r}: skipped, the training flow is the exact flow")
+        elif r < cfg.rounds:
             t1 = time.perf_counter()
             new = f"{cfg.flow_name}_R{r}"
             info["icp"] = _refine_all(res, ds, cfg, r, spec, new, flow_root, max_objects, ids, icp_splits,

@@ -257,6 +257,20 @@ def test_run_ogc_two_rounds_writes_refined_flow(ds, tmp_path):
     assert not (ds.root / "flow_preds" / "flowstep3d_R1").exists()  # never inside the bundled data
 
 
+def test_run_ogc_on_the_exact_flow_learns_from_it_in_every_round(ds, tmp_path):
+    """OA-ICP refines an estimated flow; on the exact flow it would only make it worse (it moves
+    points onto the next frame's samples), so it is skipped and round 2 learns from the same flow."""
+    tr = _cfg(epochs=1, seed=0)
+    cfg = config.ExperimentConfig(train=tr, rounds=2, flow="gt")
+    msgs = []
+    rounds = iterative.run_ogc(ds, cfg, tmp_path / "run", flow="gt", flow_root=tmp_path / "fp", max_objects=1,
+                               show_progress=False, log=msgs.append)
+    assert [r["train_flow"] for r in rounds] == ["gt", "gt"] and "icp" not in rounds[0]
+    assert rounds[1]["invariance"] and rounds[1]["flow"]["EPE3D"] == 0.0
+    assert "OA-ICP after round 1: skipped, the training flow is the exact flow" in msgs
+    assert not (tmp_path / "fp").exists()
+
+
 def test_refine_flows_in_worker_processes_is_the_same(ds, tmp_path):
     from ogc_ref import segnet
 

@@ -10,9 +10,11 @@ with the `tiny` preset otherwise unchanged:
   `train.epochs` and `train.segnet` set), and
 * `ogc-ref train --supervised` with the same points, epochs and network (`sup.*`),
 
-then segments the **val** split with each kept network and prints, per cell: val F1 of both,
-OGC's segments per val cloud and the share of its largest segment, the ground truth's, the
-one-segment answer's val F1, and the seconds of each training. Test splits are not read unless
+then segments the **val** split with each kept network and prints, per cell: val F1 of both
+(and of OGC's round 1, which has no invariance loss), OGC's segments per val cloud and the
+share of its largest segment, the ground truth's, the one-segment answer's val F1, and the
+seconds of each training. On the exact flow Algorithm 1 skips OA-ICP (docs/train.md): its
+rounds differ by the invariance loss only. Test splits are not read unless
 `--test` is given (the final report). A set is a bundled name, a folder, or a family member
 (generated into `--root` when missing). Finished cells are not run again (`DIR/<cell>/`), so an
 interrupted grid continues. Writes DIR/ceiling.json.
@@ -106,14 +108,16 @@ def run_cell(name, data, cell_dir, points, epochs, net, seed, jobs, split):
 
 def table(rows) -> str:
     head = (
-        "| set | points | epochs | network | seed | OGC F1 | OGC_sup F1 | OGC segments (largest) | "
-        "true segments (largest) | one segment F1 | seconds OGC / sup |"
+        "| set | points | epochs | network | seed | OGC F1 | OGC round 1 F1 (segments) | OGC_sup F1 | "
+        "OGC segments (largest) | true segments (largest) | one segment F1 | seconds OGC / sup |"
     )
-    lines = [head, "|---" * 11 + "|"]
+    lines = [head, "|---" * 12 + "|"]
     for r in rows:
         o, s, t = r["OGC"], r["OGC_sup"], r["truth"]
+        r1 = r.get("OGC_R1")
+        r1 = f"{r1['F1']:.1f} ({r1['segments']:.2f})" if r1 else "–"
         lines.append(
-            f"| {r['set']} | {r['points']} | {r['epochs']} | {r['network']} | {r['seed']} | {o['F1']:.1f} | "
+            f"| {r['set']} | {r['points']} | {r['epochs']} | {r['network']} | {r['seed']} | {o['F1']:.1f} | {r1} | "
             f"{s['F1']:.1f} | {o['segments']:.2f} ({o['largest']:.2f}) | "
             f"{t['segments']:.2f} ({t['largest']:.2f}) | "
             f"{t['one_segment_F1']:.1f} | {o['seconds']:.0f} / {s['seconds']:.0f} |"

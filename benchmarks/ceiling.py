@@ -117,7 +117,8 @@ def table(rows) -> str:
         r1 = r.get("OGC_R1")
         r1 = f"{r1['F1']:.1f} ({r1['segments']:.2f})" if r1 else "–"
         lines.append(
-            f"| {r['set']} | {r['points']} | {r['epochs']} | {r['network']} | {r['seed']} | {o['F1']:.1f} | {r1} | "
+            f"| {r['set']} | {r['points']} | {r['epochs']} | {r['network']} | {r['seed']} | "
+            f"{o['F1']:.1f} | {r1} | "
             f"{s['F1']:.1f} | {o['segments']:.2f} ({o['largest']:.2f}) | "
             f"{t['segments']:.2f} ({t['largest']:.2f}) | "
             f"{t['one_segment_F1']:.1f} | {o['seconds']:.0f} / {s['seconds']:.0f} |"

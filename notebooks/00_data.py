@@ -82,18 +82,23 @@ for split, counts in n_parts.items():
 # camera's coordinates.
 
 # %%
+def show_views(data):
+    """The four views of an object side by side, coloured by part."""
+    xy = viz.principal_plane(data["pc"].reshape(-1, 3)).reshape(4, -1, 2)  # one 2-D view for all four
+    fig, axes = plt.subplots(1, 4, figsize=(12, 3.2), sharex=True, sharey=True)
+    for v, ax in enumerate(axes):
+        ax.scatter(*xy[v].T, c=viz.label_colors(data["segm"][v] - 1), s=6, linewidths=0)
+        ax.set_title(f"view {v}: {np.bincount(data['segm'][v])[1:].tolist()} points per part", fontsize=9)
+        ax.set_aspect("equal")
+        ax.set_xticks([])
+        ax.set_yticks([])
+    plt.tight_layout()
+    plt.show()
+
+
 obj = ds.items("train")[OBJECT]
 data = ds.load_item(obj)  # pc (4, 512, 3), segm (4, 512) raw part ids 1..P, camera and part poses
-xy = viz.principal_plane(data["pc"].reshape(-1, 3)).reshape(4, -1, 2)  # one 2-D view for all four
-fig, axes = plt.subplots(1, 4, figsize=(12, 3.2), sharex=True, sharey=True)
-for v, ax in enumerate(axes):
-    ax.scatter(*xy[v].T, c=viz.label_colors(data["segm"][v] - 1), s=6, linewidths=0)
-    ax.set_title(f"view {v}: {np.bincount(data['segm'][v])[1:].tolist()} points per part", fontsize=9)
-    ax.set_aspect("equal")
-    ax.set_xticks([])
-    ax.set_yticks([])
-plt.tight_layout()
-plt.show()
+show_views(data)
 
 # %% [markdown]
 # **Figure.** The same box in its four views, coloured by part (blue: the base; orange and
@@ -113,16 +118,7 @@ plt.show()
 # %%
 arms = open_dataset("arms_tiny")
 arm = arms.load_item(arms.items("train")[1])
-arm_xy = viz.principal_plane(arm["pc"].reshape(-1, 3)).reshape(4, -1, 2)
-fig, axes = plt.subplots(1, 4, figsize=(12, 3.2), sharex=True, sharey=True)
-for v, ax in enumerate(axes):
-    ax.scatter(*arm_xy[v].T, c=viz.label_colors(arm["segm"][v] - 1), s=6, linewidths=0)
-    ax.set_title(f"view {v}: {np.bincount(arm['segm'][v])[1:].tolist()} points per part", fontsize=9)
-    ax.set_aspect("equal")
-    ax.set_xticks([])
-    ax.set_yticks([])
-plt.tight_layout()
-plt.show()
+show_views(arm)
 arm_parts = [int(np.unique(arms.load_item(it)["segm"][0]).size) for it in arms.items("test")]
 print("arms_tiny test objects by number of parts:", {p: arm_parts.count(p) for p in sorted(set(arm_parts))})
 

@@ -65,14 +65,7 @@ def add_parser(sub):
         "+-10 deg about y/x/z w.p. 0.6/0.2/0.2, x-z shifts 0.02-0.04), FPS-subsampled surface points. "
         "Deterministic.",
     )
-    r.add_argument("out", help="output folder (created)")
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--n-train", type=int, default=20)
-    r.add_argument("--n-val", type=int, default=4)
-    r.add_argument("--n-test", type=int, default=8)
-    r.add_argument(
-        "--n-points", type=int, default=2048, help="points per frame (OGC-DR: 2048; CPU preset: 1024)"
-    )
+    _room_flags(r)
     r.add_argument(
         "--keep-background",
         action="store_true",
@@ -82,7 +75,7 @@ def add_parser(sub):
 
     from . import data_render
 
-    data_render.add_parsers(dsub, _split_flags)
+    data_render.add_parsers(dsub, _split_flags, _room_flags)
 
     i = dsub.add_parser("info", help="layout, split sizes, shapes and label counts of a dataset")
     i.add_argument("data", help="dataset folder or bundled set name (sapien_tiny, ogcdr_tiny)")
@@ -101,23 +94,38 @@ def _split_flags(p, n_train, n_val, n_test):
     p.add_argument("--n-points", type=int, default=512, help="points per view (official: 512)")
 
 
+def _room_flags(p):
+    """The output and counts of a room generator (OGC-DR layout: scenes of frames)."""
+    p.add_argument("out", help="output folder (created)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--n-train", type=int, default=20)
+    p.add_argument("--n-val", type=int, default=4)
+    p.add_argument("--n-test", type=int, default=8)
+    p.add_argument(
+        "--n-points", type=int, default=2048, help="points per frame (OGC-DR: 2048; CPU preset: 1024)"
+    )
+
+
 def _scale_flags(p):
     p.add_argument("--motion-scale", type=float, default=1.0, help="multiplies the motion per view")
     p.add_argument("--camera-scale", type=float, default=1.0, help="multiplies the camera jitter per view")
 
 
 # generate() keywords taken from the parsed arguments when a command has them
-_SETTINGS = ("motion_scale", "camera_scale", "part_scale", "sampling", "n_parts", "keep_background")
+_SETTINGS = ("motion_scale", "camera_scale", "part_scale", "sampling", "n_parts", "keep_background",
+             "image_size", "objects")
 
 
-def _synth(module_name, args) -> int:
-    """Run `ogc_ref.data.<module_name>.generate` with the split sizes and the command's settings."""
+def _synth(module_name, args, **extra) -> int:
+    """Run `ogc_ref.data.<module_name>.generate` (a dotted name: `ogc_ref.<module_name>`, the
+    renderers) with the split sizes, the command's settings and `extra`."""
     import importlib
 
     from . import _guard
 
     _guard.output_dir(args.out, what="OUT", fresh=True)  # a set is never mixed with an older one
-    gen = importlib.import_module(f"ogc_ref.data.{module_name}")
+    name = f"ogc_ref.{module_name}" if "." in module_name else f"ogc_ref.data.{module_name}"
+    gen = importlib.import_module(name)
     kw = {k: getattr(args, k) for k in _SETTINGS if hasattr(args, k)}
     splits = gen.generate(
         args.out,
@@ -127,6 +135,7 @@ def _synth(module_name, args) -> int:
         n_test=args.n_test,
         n_points=args.n_points,
         **kw,
+        **extra,
     )
     print(f"wrote {args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in splits.items()))
     return 0

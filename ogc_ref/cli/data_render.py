@@ -4,7 +4,7 @@ a CPU (pybullet, the `render` extra), written in the official SAPIEN and OGC-DR 
 from __future__ import annotations
 
 
-def add_parsers(dsub, split_flags):
+def add_parsers(dsub, split_flags, room_flags):
     s = dsub.add_parser(
         "render-sapien",
         help="articulated URDF/SDF models rendered as 4 depth scans each, official SAPIEN layout",
@@ -28,17 +28,11 @@ def add_parsers(dsub, split_flags):
         "render-rooms",
         help="rooms of real object meshes moving rigidly, rendered as depth scans, official OGC-DR layout",
         description="4-8 objects of pybullet_data (random_urdfs, duck, teddy, mug) per room, sized, placed "
-        "and "
-        "moved over 4 frames as the official build_ogcdr.py does; points from 8 scans around the room "
+        "and moved over 4 frames as the official build_ogcdr.py does; points from 8 scans around the room "
         "(--sampling surface, OGC-DR-like) or one fixed camera's scan (--sampling scan, OGC-DRSV-like). "
         'Needs pybullet (pip install -e ".[render]"). Deterministic.',
     )
-    r.add_argument("out", help="output folder (created)")
-    r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--n-train", type=int, default=20)
-    r.add_argument("--n-val", type=int, default=4)
-    r.add_argument("--n-test", type=int, default=8)
-    r.add_argument("--n-points", type=int, default=2048, help="points per frame (OGC-DR: 2048)")
+    room_flags(r)
     r.add_argument("--sampling", choices=["surface", "scan"], default="surface")
     r.add_argument(
         "--objects", nargs="+", action="extend", metavar="FILE",
@@ -49,43 +43,17 @@ def add_parsers(dsub, split_flags):
 
 
 def _render_rooms(args) -> int:
-    from ogc_ref.synth import render_rooms
+    from .data import _synth
 
-    from . import _guard
-
-    _guard.output_dir(args.out, what="OUT", fresh=True)  # a set is never mixed with an older one
-    lists = render_rooms.generate(
-        args.out,
-        seed=args.seed,
-        n_train=args.n_train,
-        n_val=args.n_val,
-        n_test=args.n_test,
-        n_points=args.n_points,
-        sampling=args.sampling,
-        objects=args.objects,
-    )
-    print(f"wrote {args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in lists.items()))
-    return 0
+    return _synth("synth.render_rooms", args)
 
 
 def _render_sapien(args) -> int:
     from ogc_ref.synth import render_sapien
 
-    from . import _guard
+    from .data import _synth
 
-    _guard.output_dir(args.out, what="OUT", fresh=True)  # a set is never mixed with an older one
     models = list(args.urdf)
     if args.urdf_dir:
         models += [str(m) for m in render_sapien.find_models(urdf_dir=args.urdf_dir)]
-    meta = render_sapien.generate(
-        args.out,
-        models,
-        seed=args.seed,
-        n_train=args.n_train,
-        n_val=args.n_val,
-        n_test=args.n_test,
-        n_points=args.n_points,
-        image_size=args.image_size,
-    )
-    print(f"wrote {args.out}: " + ", ".join(f"{k} {len(v)}" for k, v in meta.items()))
-    return 0
+    return _synth("synth.render_sapien", args, models=models)

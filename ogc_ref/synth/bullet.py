@@ -108,22 +108,40 @@ def _pose(pos, orn) -> np.ndarray:
     return T
 
 
-class Model:
+class _Server:
+    """A pybullet server of one's own (`p.DIRECT`, CPU); close it (or use `with`) to free it."""
+
+    def _connect(self):
+        self.p = require()
+        with quiet():
+            self.cid = self.p.connect(self.p.DIRECT)
+
+    def close(self):
+        if self.cid is not None:
+            self.p.disconnect(self.cid)
+            self.cid = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class Model(_Server):
     """One model, loaded with a fixed base, in a pybullet server of its own (so that a render
     sees this model alone). `joints`: every revolute or prismatic joint, as dicts with index,
     name, type, lo, hi (lo > hi in the file: unlimited); `parent[l]` is the parent link of
     link l (-1 the base). Close it (or use `with`) to free the server."""
 
     def __init__(self, path):
-        p = require()
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"{self.path}: no such model file")
         if self.path.suffix.lower() not in (".urdf", ".sdf"):
             raise ValueError(f"{self.path}: expected a .urdf or .sdf file")
-        self.p = p
-        with quiet():
-            self.cid = p.connect(p.DIRECT)
+        self._connect()
+        p = self.p
         try:
             self.body = self._load()
         except BaseException:
@@ -171,17 +189,6 @@ class Model:
             raise ValueError(f"{self.path}: pybullet cannot load it")
         return body
 
-    def close(self):
-        if self.cid is not None:
-            self.p.disconnect(self.cid)
-            self.cid = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-
     def set_state(self, q: dict):
         """Joint index -> position (radians or model units)."""
         for j, v in q.items():
@@ -211,14 +218,12 @@ class Model:
         return pts[keep], link[keep]
 
 
-class Scene:
+class Scene(_Server):
     """Rigid models (URDF, each its base only) in one pybullet server, posed freely. Close it
     (or use `with`) to free the server."""
 
     def __init__(self):
-        self.p = require()
-        with quiet():
-            self.cid = self.p.connect(self.p.DIRECT)
+        self._connect()
         self.bodies = []
 
     def add(self, path, scale=1.0) -> int:
@@ -248,17 +253,6 @@ class Scene:
         """As Model.scan; the labels are body ids."""
         pts, body, _ = depth_scan(self.p, self.cid, cam, dist, fov=fov, size=size)
         return pts, body
-
-    def close(self):
-        if self.cid is not None:
-            self.p.disconnect(self.cid)
-            self.cid = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
 
 
 def depth_scan(p, cid, cam, dist, *, fov=40.0, size=200):

@@ -99,10 +99,10 @@ def run_cell(name, data, cell_dir, points, epochs, net, seed, jobs, split):
         if not (out / "summary.json").is_file():
             _run(["train", "--out", str(out), *extra, *common, *[a for s in sets for a in ("--set", s)]], log)
         summary = json.loads((out / "summary.json").read_text())
-        res[kind] = {
-            **_val_scores(summary["best"], open_dataset(data, allow_pickle=True), split),
-            "seconds": summary["seconds"],
-        }
+        ds = open_dataset(data, allow_pickle=True)
+        res[kind] = {**_val_scores(summary["best"], ds, split), "seconds": summary["seconds"]}
+        if kind == "OGC" and len(summary["rounds"]) > 1:  # round 1 alone: no invariance loss
+            res["OGC_R1"] = _val_scores(summary["rounds"][0]["best"], ds, split)
     return res
 
 

@@ -77,6 +77,19 @@ def quiet(fds=(1,)):
         sink.close()
 
 
+def _load_error(path, e, said) -> Exception:
+    """The error of a model pybullet could not load: FileNotFoundError naming the mesh when it
+    says it found none (it looks in the model's folders as URDF resolves them), else ValueError
+    with the last words it printed."""
+    import re
+
+    missing = re.search(r"cannot find '([^']+)'", "".join(said))
+    if missing:
+        return FileNotFoundError(f"{path}: mesh {missing.group(1)!r} not found (pybullet cannot find it)")
+    why = f"{e} {_last_words(said)}".strip()
+    return ValueError(f"{path}: pybullet cannot load it ({why})")
+
+
 def _last_words(said) -> str:
     """What pybullet printed last, without its source-file tags, for an error message."""
     import re
@@ -166,10 +179,9 @@ class Model(_Server):
 
     def _load(self):
         p = self.p
-        # a missing mesh is only a warning to pybullet (the link renders as nothing), so the
-        # meshes are checked first
-        mesh_files(self.path)
         sdf = self.path.suffix.lower() == ".sdf"
+        if sdf:  # pybullet's SDF reader passes over a missing mesh (the link renders as nothing)
+            mesh_files(self.path)
         said = []
         try:
             with quiet() as said:
@@ -178,8 +190,7 @@ class Model(_Server):
                 else:
                     body = p.loadURDF(str(self.path), useFixedBase=True, physicsClientId=self.cid)
         except p.error as e:  # pybullet's one exception type: the file did not parse or load
-            why = f"{e} {_last_words(said)}".strip()
-            raise ValueError(f"{self.path}: pybullet cannot load it ({why})") from None
+            raise _load_error(self.path, e, said) from None
         if sdf:
             bodies = [b for b in bodies if p.getNumJoints(b, physicsClientId=self.cid) > 0] or list(bodies)
             if len(bodies) != 1:
@@ -231,14 +242,12 @@ class Scene(_Server):
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such model file")
-        mesh_files(path)
         said = []
         try:
             with quiet() as said:
                 body = self.p.loadURDF(str(path), globalScaling=float(scale), physicsClientId=self.cid)
         except self.p.error as e:  # pybullet's one exception type: the file did not parse or load
-            why = f"{e} {_last_words(said)}".strip()
-            raise ValueError(f"{path}: pybullet cannot load it ({why})") from None
+            raise _load_error(path, e, said) from None
         self.bodies.append(body)
         return body
 

@@ -303,3 +303,20 @@ def test_a_partnet_mobility_folder_is_read_as_its_objects(tmp_path, capsys):
     assert "101/mobility.urdf" in (out / "README.md").read_text()
     with pytest.raises(FileNotFoundError, match="mobility.urdf"):
         render_sapien.find_models(urdf_dir=tmp_path / "pm" / "notes")
+
+
+def test_a_missing_mesh_of_an_sdf_is_named(tmp_path):
+    path = tmp_path / "m.sdf"
+    path.write_text(textwrap.dedent("""\
+        <?xml version="1.0"?>
+        <sdf version="1.6"><world name="w"><model name="m">
+          <link name="base"><visual name="v">
+            <geometry><box><size>0.3 0.3 0.3</size></box></geometry></visual></link>
+          <link name="lid"><visual name="v">
+            <geometry><mesh><uri>meshes/lid.obj</uri></mesh></geometry></visual></link>
+          <joint name="j" type="revolute"><parent>base</parent><child>lid</child>
+            <axis><xyz>1 0 0</xyz><limit><lower>0</lower><upper>1</upper></limit></axis></joint>
+        </model></world></sdf>
+        """))  # fmt: skip
+    with pytest.raises(FileNotFoundError, match="meshes/lid.obj"):
+        bullet.Model(path)

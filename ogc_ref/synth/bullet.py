@@ -180,8 +180,6 @@ class Model(_Server):
     def _load(self):
         p = self.p
         sdf = self.path.suffix.lower() == ".sdf"
-        if sdf:  # pybullet's SDF reader passes over a missing mesh (the link renders as nothing)
-            mesh_files(self.path)
         said = []
         try:
             with quiet() as said:
@@ -329,8 +327,8 @@ def _libc_flush():
 
 
 def mesh_files(path) -> list:
-    """The mesh files a URDF or SDF refers to, resolved; FileNotFoundError naming the first that
-    is not there (pybullet only warns, and renders the link as nothing)."""
+    """The mesh files a URDF or SDF refers to, resolved against its folder (as pybullet does for
+    pybullet_data's models); FileNotFoundError naming the first that is not there."""
     import re
 
     path = Path(path)

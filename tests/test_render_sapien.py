@@ -320,3 +320,22 @@ def test_a_missing_mesh_of_an_sdf_is_named(tmp_path):
         """))  # fmt: skip
     with pytest.raises(FileNotFoundError, match="meshes/lid.obj"):
         bullet.Model(path)
+
+
+def test_a_model_that_cannot_move_visibly_is_left_out_of_a_set_of_several(tmp_path, capsys):
+    still = _urdf(tmp_path, """\
+        <link name="wheel"><visual><origin rpy="1.5708 0 0"/>
+          <geometry><cylinder radius="0.12" length="0.05"/></geometry></visual></link>
+        <joint name="axle" type="continuous"><parent link="base"/><child link="wheel"/>
+          <origin xyz="0.1 -0.235 0"/><axis xyz="0 1 0"/></joint>
+        """, name="cart.urdf")  # fmt: skip
+    door = _urdf(tmp_path, DOOR_AND_WHEEL, name="door.urdf")
+    out = tmp_path / "set"
+    assert main(["data", "render-sapien", str(out), "--urdf", str(still), str(door),
+                 "--n-train", "2", "--n-val", "0", "--n-test", "0", "--n-points", "256"]) == 0  # fmt: skip
+    cap = capsys.readouterr()
+    assert "left out" in cap.err and "cart.urdf" in cap.err and "axle" in cap.err
+    readme = (out / "README.md").read_text()
+    assert "drawn in turn: " in readme and "Left out:" in readme and "cart.urdf" in readme
+    with pytest.raises(ValueError, match="moves anything visible"):  # alone, it is an error
+        render_sapien.generate(tmp_path / "none", [still], n_train=1, n_val=0, n_test=0)

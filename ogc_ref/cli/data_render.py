@@ -3,6 +3,8 @@ a CPU (pybullet, the `render` extra), written in the official SAPIEN and OGC-DR 
 
 from __future__ import annotations
 
+import sys
+
 
 def add_parsers(dsub, split_flags, room_flags):
     s = dsub.add_parser(
@@ -56,4 +58,4 @@ def _render_sapien(args) -> int:
     models = list(args.urdf)
     if args.urdf_dir:
         models += [str(m) for m in render_sapien.find_models(urdf_dir=args.urdf_dir)]
-    return _synth("synth.render_sapien", args, models=models)
+    return _synth("synth.render_sapien", args, models=models, log=lambda m: print(m, file=sys.stderr))

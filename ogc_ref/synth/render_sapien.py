@@ -323,21 +323,33 @@ def make_object(rng, model, info, cfg: RenderConfig):
 
 # ------------------------------------------------------------------------------ a set
 class Models:
-    """The models of a set, each loaded once in its own server, with its survey."""
+    """The models of a set, each loaded once in its own server, with its survey. A model with no
+    joint that moves anything visible is left out (`skipped`: (path, why)) when others remain;
+    with none left, ValueError names them all."""
 
     def __init__(self, paths, cfg):
         self.paths = [Path(p) for p in paths]
         if not self.paths:
             raise ValueError("no model given (--urdf or --urdf-dir)")
         self.cfg = cfg
-        self.models, self.infos = [], []
+        self.models, self.infos, self.skipped = [], [], []
         try:
             for path in self.paths:
                 m = bullet.Model(path)
-                self.models.append(m)
-                if not m.joints:
-                    raise ValueError(f"{path}: the model has no revolute or prismatic joint")
-                self.infos.append(survey(m, cfg))
+                info = survey(m, cfg) if m.joints else {"motion": {}, "visible": []}
+                if info["visible"]:
+                    self.models.append(m)
+                    self.infos.append(info)
+                    continue
+                m.close()
+                if m.joints:
+                    names = [j["name"] for j in m.joints]
+                    why = f"no revolute or prismatic joint moves anything visible (joints: {names})"
+                else:
+                    why = "the model has no revolute or prismatic joint"
+                self.skipped.append((path, why))
+            if not self.models:
+                raise ValueError("; ".join(f"{p}: {why}" for p, why in self.skipped))
         except BaseException:
             self.close()
             raise
@@ -374,14 +386,18 @@ def find_models(urdf=(), urdf_dir=None) -> list:
     return paths
 
 
-def generate(out_dir, models, *, seed=0, n_train=60, n_val=10, n_test=24, readme=True, **settings):
+def generate(out_dir, models, *, seed=0, n_train=60, n_val=10, n_test=24, readme=True, log=None,
+             **settings):
     """Render a SAPIEN-layout set to out_dir from `models` (model files, or names in
     pybullet_data: `find_models`); returns its meta dict. settings: fields of RenderConfig
-    (n_points, image_size, ...)."""
+    (n_points, image_size, ...). log(str): told of each model left out (no visible joint)."""
     counts = synthset.check_counts(n_train, n_val, n_test)
     cfg = check_config(RenderConfig(**settings))
     paths = find_models(models)
     with Models(paths, cfg) as ms:
+        for path, why in ms.skipped:
+            (log or (lambda *a: None))(f"left out {path}: {why}")
+        used = [m.path for m in ms.models]
 
         def make(rng, k):
             m = k % len(ms.models)
@@ -400,8 +416,9 @@ def generate(out_dir, models, *, seed=0, n_train=60, n_val=10, n_test=24, readme
                 "# Real meshes rendered as depth scans (official SAPIEN / MultiBodySync layout)\n\n"
                 "Rendered by ogc-ref (`ogc_ref.synth.render_sapien`) with pybullet's CPU renderer,\n"
                 f"deterministically (same command and pybullet version -> same bytes):\n\n    {cmd}\n\n"
-                f"Models, drawn in turn: {', '.join(p.parent.name + '/' + p.name for p in paths)}.\n"
-                "Each object: 1-3 visible joints moving over 4 sequential depth scans from one viewpoint,\n"
+                f"Models, drawn in turn: {', '.join(p.parent.name + '/' + p.name for p in used)}.\n"
+                + "".join(f"Left out: {p.parent.name}/{p.name} ({why}).\n" for p, why in ms.skipped)
+                + "Each object: 1-3 visible joints moving over 4 sequential depth scans from one viewpoint,\n"
                 "the other joints at a random state. `trans` is a pickle (as in the official files):\n"
                 "read with allow_pickle=True / --allow-pickle. See docs/data.md.\n"
             )

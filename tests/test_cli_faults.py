@@ -223,10 +223,12 @@ def test_a_full_disk_during_a_checkpoint_keeps_the_last_one_and_the_run_resumes(
     assert "best.npz" in last or "current.npz" in last
     assert checkpoint.load(out / "R1" / "current.npz").state["epoch"] == 1
     assert not [p for p in out.rglob("*.tmp")]
+    assert "--resume" in (out / "INCOMPLETE").read_text()  # the kept run says what it is
     monkeypatch.undo()
     monkeypatch.setenv("OGC_REF_NO_PROGRESS", "1")
     code, err = cli(["train", "--out", out, *two, "--resume"], capsys)
     assert code == 0, err
+    assert not (out / "INCOMPLETE").exists() and (out / "summary.json").is_file()
     a, b = (checkpoint.load(p / "R1" / "best.npz").params for p in (out, tmp_path / "full"))
     assert all(np.array_equal(a[k], b[k]) for k in a)
 

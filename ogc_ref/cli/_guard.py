@@ -13,6 +13,7 @@ from __future__ import annotations
 import errno
 import os
 import shutil
+import time
 from pathlib import Path
 
 __all__ = ["OutputError", "output_dir", "output_file", "check_name", "undo", "commit"]
@@ -81,6 +82,8 @@ def output_dir(path, *, what="--out", inputs=(), fresh=False, keep=None, record=
     if p.is_dir() and not os.access(p, os.W_OK | os.X_OK):
         raise PermissionError(errno.EACCES, "not writable", str(path))
     if record:
+        if not _PENDING:
+            _STARTED[0] = time.time()
         _PENDING.append((p, anc, set(p.iterdir()) if p.is_dir() else None, keep))
     return Path(path)
 
@@ -109,11 +112,12 @@ def undo() -> list[Path]:
     """Remove what the failed command created at its outputs (newest first), except where keep()
     says it holds something to resume from. Returns the outputs kept."""
     kept = []
-    kept = []
     while _PENDING:
         p, anc, before, keep = _PENDING.pop()
         if keep is not None and p.exists() and keep(p):
             kept.append(p)
+            if _written_since(p, _STARTED):  # this command's checkpoints stay, unfinished
+                _mark_incomplete(p)
             continue
         if before is None:  # created by the command, with the folders above it up to `anc`
             _remove(p)
@@ -135,6 +139,29 @@ def _remove(p: Path) -> None:
         p.unlink()
 
 
+INCOMPLETE = "INCOMPLETE"  # the file that marks a kept, unfinished output (a run to resume)
+_STARTED = [0.0]  # when the running command checked its first output (time.time())
+
+
+def _written_since(p: Path, t0) -> bool:
+    """Whether the command wrote a checkpoint (.npz) under p: its work is what stays unfinished."""
+    return any(q.stat().st_mtime >= t0[0] for q in p.rglob("*.npz") if q.is_file())
+
+
+def _mark_incomplete(p: Path) -> None:
+    """Say in the kept folder itself that it holds an unfinished run (`--resume` continues it)."""
+    try:
+        (p / INCOMPLETE).write_text(
+            "This run stopped before it finished. `ogc-ref train --out THIS_FOLDER --resume` (with the\n"
+            "same options) continues it from its last checkpoint; this file goes when it completes.\n"
+        )
+    except OSError:  # the disk that stopped the run may refuse this too: the message still says it
+        pass
+
+
 def commit() -> None:
-    """The command succeeded: its outputs stay."""
+    """The command succeeded: its outputs stay, and a folder it finished is no longer incomplete."""
+    for p, *_ in _PENDING:
+        if (p / INCOMPLETE).is_file():
+            (p / INCOMPLETE).unlink()
     _PENDING.clear()

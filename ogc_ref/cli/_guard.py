@@ -160,7 +160,7 @@ def _mark_incomplete(p: Path) -> None:
 
 
 def commit() -> None:
-    """The command succeeded: its outputs stay, and a folder it finished is no longer incomplete."""
+    """The command succeeded: its outputs stay, and a folder it finished loses its INCOMPLETE file."""
     for p, *_ in _PENDING:
         if (p / INCOMPLETE).is_file():
             (p / INCOMPLETE).unlink()

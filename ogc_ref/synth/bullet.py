@@ -49,6 +49,15 @@ def data_path() -> Path:
     return Path(pybullet_data.getDataPath())
 
 
+def model_path(name) -> Path:
+    """A model file: `name` as given, or, when that does not exist and is relative, the file of
+    that name in pybullet_data (`kuka_iiwa/model.urdf`)."""
+    path = Path(name)
+    if not path.exists() and not path.is_absolute() and (data_path() / path).is_file():
+        return data_path() / path
+    return path
+
+
 @contextlib.contextmanager
 def quiet(fds=(1,)):
     """pybullet's C code prints its build banner (on stderr, at import) and loader notes (on

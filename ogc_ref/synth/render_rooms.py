@@ -67,20 +67,24 @@ def object_pool(objects=None) -> list:
     default pybullet_data's random_urdfs/*/*.urdf and NAMED_OBJECTS, less those whose mesh has
     non-finite vertices (one random object)."""
     if objects is None:
-        root = bullet.data_path()
-        found = sorted(root.glob("random_urdfs/*/*.urdf")) + [root / n for n in NAMED_OBJECTS]
-        return [p for p in found if bullet.finite_obj_meshes(p)]
+        return list(_default_pool())
     out = []
     for o in objects:
-        path = Path(o)
-        if not path.exists() and not path.is_absolute() and (bullet.data_path() / path).is_file():
-            path = bullet.data_path() / path
+        path = bullet.model_path(o)
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no such model file")
         out.append(path)
     if not out:
         raise ValueError("objects must name at least one model file")
     return out
+
+
+@functools.lru_cache(maxsize=1)
+def _default_pool() -> tuple:
+    # reading the 1000 random objects' meshes for NaNs takes a second or two: once per process
+    root = bullet.data_path()
+    found = sorted(root.glob("random_urdfs/*/*.urdf")) + [root / n for n in NAMED_OBJECTS]
+    return tuple(p for p in found if bullet.finite_obj_meshes(p))
 
 
 def _z_up(T):

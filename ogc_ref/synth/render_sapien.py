@@ -331,7 +331,6 @@ class Models:
         self.paths = [Path(p) for p in paths]
         if not self.paths:
             raise ValueError("no model given (--urdf or --urdf-dir)")
-        self.cfg = cfg
         self.models, self.infos, self.skipped = [], [], []
         try:
             for path in self.paths:
@@ -369,12 +368,7 @@ def find_models(urdf=(), urdf_dir=None) -> list:
     """The model files of a set: `urdf` as given (a path that does not exist but names a file
     of pybullet_data, as `kuka_iiwa/model.urdf`, is taken from there), then DIR/*/mobility.urdf
     (PartNet-Mobility's layout) in sorted order."""
-    paths = []
-    for u in urdf:
-        path = Path(u)
-        if not path.exists() and not path.is_absolute() and (bullet.data_path() / path).is_file():
-            path = bullet.data_path() / path
-        paths.append(path)
+    paths = [bullet.model_path(u) for u in urdf]
     if urdf_dir is not None:
         d = Path(urdf_dir)
         if not d.is_dir():

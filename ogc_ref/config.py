@@ -238,7 +238,10 @@ class ExperimentConfig:
     # takes it only where its points land closer to frame 2's surface than before (icp.keep_closer)
     icp_accept: str = "all"
     flow: str = "estimated"  # training flow: "estimated" | "gt" | "gt+noise:STD" | "zero" | flow_preds name
-    flow_preset: str = "default"  # ogc_ref.flow preset of the scene-flow estimator ("default", "fast")
+    # the scene-flow estimator: "multimotion" (ogc_ref.flow, piecewise-rigid multi-motion ICP) or
+    # "prior" (ogc_ref.flow.prior, a neural prior fitted to each pair, NSFP)
+    flow_estimator: str = "multimotion"
+    flow_preset: str = "default"  # preset of the multimotion estimator ("default", "fast")
     # the estimator's length unit (FlowConfig.unit): 1 = the data as it is; 0 = each pair's own
     # (its RMS radius over units.REFERENCE_RADIUS), for data at another scale than the presets'
     flow_unit: float = 1.0
@@ -264,6 +267,7 @@ class ExperimentConfig:
 
 def _validate_experiment(c: ExperimentConfig):
     from .data.base import parse_flow_spec
+    from .flow import ESTIMATORS as FLOW_ESTIMATORS
     from .flow import PRESETS as FLOW_PRESETS
 
     for k in ("train", "sup"):
@@ -281,6 +285,7 @@ def _validate_experiment(c: ExperimentConfig):
             raise ConfigError("flow", f"is not a flow spec: {e}") from None
         if kind == "preds":
             _name("flow", c.flow)
+    _choice("flow_estimator", c.flow_estimator, set(FLOW_ESTIMATORS))
     _choice("flow_preset", c.flow_preset, set(FLOW_PRESETS))
     _num("flow_unit", c.flow_unit, 0)
     _name("flow_name", c.flow_name)

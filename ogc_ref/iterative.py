@@ -71,8 +71,8 @@ def prepare_flow(ds, cfg: ExperimentConfig, flow_root, *, max_objects=None, ids=
     the set `flow.ESTIMATED` that `ogc-ref flow` writes into flow_root), otherwise estimated now into
     flow_root by `jobs` worker processes (the flows do not depend on it). Any other cfg.flow ("gt",
     "zero", a flow_preds name) is returned as it is. flow_cfg: the estimator's settings (default
-    cfg.flow_preset and cfg.flow_unit). Returns (spec, flow_root, {split: estimate_dataset's
-    metrics} of the splits estimated now, or None, seconds).
+    cfg.flow_estimator, cfg.flow_preset and cfg.flow_unit). Returns (spec, flow_root, {split:
+    estimate_dataset's metrics} of the splits estimated now, or None, seconds).
     """
     from . import flow as F
 
@@ -95,7 +95,10 @@ def prepare_flow(ds, cfg: ExperimentConfig, flow_root, *, max_objects=None, ids=
         return F.ESTIMATED, Path(flow_root), None, 0.0
     t0 = time.perf_counter()
     metrics = {}
-    flow_cfg = flow_cfg or {"preset": cfg.flow_preset, "unit": cfg.flow_unit}
+    if flow_cfg is None:
+        flow_cfg = {"estimator": cfg.flow_estimator, "unit": cfg.flow_unit}
+        if cfg.flow_estimator == "multimotion":
+            flow_cfg["preset"] = cfg.flow_preset
     for split in splits:
         sel = subset(ds, split, max_objects, ids)
         if not ds.names(split, **sel):

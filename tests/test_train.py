@@ -323,6 +323,26 @@ def test_prepare_flow_uses_the_jobs_it_is_given(ds, tmp_path, monkeypatch):
     assert seen == [1, min(4, os.cpu_count() or 1)]
 
 
+def test_prepare_flow_runs_the_estimator_the_config_names(ds, tmp_path, monkeypatch):
+    import dataclasses
+
+    from ogc_ref import flow as F
+
+    seen = []
+    quality = {"n_pairs": 0, "estimated": {"EPE3D": 0.0, "AccS": 0.0}, "zero": {"EPE3D": 0.0},
+               "part_contrast": {"contrast": 0.0}}
+    monkeypatch.setattr(F, "estimate_dataset", lambda *a, jobs, **k: seen.append(k) or quality)
+    cfg = config.preset("tiny")
+    for i, est in enumerate(("multimotion", "prior")):
+        c = dataclasses.replace(cfg, flow_estimator=est)
+        iterative.prepare_flow(ds, c, tmp_path / str(i), max_objects=1, show_progress=False, splits=("val",))
+    assert [k["estimator"] for k in seen] == ["multimotion", "prior"]
+    assert seen[0]["preset"] == cfg.flow_preset and "preset" not in seen[1]  # the prior has no presets
+    assert seen[0]["unit"] == seen[1]["unit"] == cfg.flow_unit
+    with pytest.raises(config.ConfigError, match="flow_estimator"):
+        dataclasses.replace(cfg, flow_estimator="flowstep3d")
+
+
 def test_prepare_flow_estimates_the_objects_it_is_given(ds, tmp_path):
     # stage 0 on a selection (ids across splits) estimates those objects only, each as it would alone
     from ogc_ref import flow as F

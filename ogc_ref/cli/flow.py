@@ -1,6 +1,6 @@
 """`ogc-ref flow`: estimate scene flow for every view pair of a split, write flow_preds/NAME.
 
-    ogc-ref flow --data sapien_tiny --split train --out estimated [--json metrics.json]
+    ogc-ref flow --data sapien_tiny --split train --out estimated [--estimator prior] [--json metrics.json]
 
 Prints EPE3D, AccS, AccR, Outlier (official definitions, threshold 0.01) for the estimate and for
 the zero flow, the estimate's part contrast (`ogc_ref.metrics.part_contrast`: the share of the
@@ -25,7 +25,12 @@ def add_parser(subparsers):
     p.add_argument("--json", default=None, help="write the metrics as JSON here")
     p.add_argument("--allow-pickle", action="store_true", help="allow the pickled SAPIEN 'trans'")
     p.add_argument("--max-objects", type=int_at_least(1), default=None, help="only the first N objects")
-    p.add_argument("--preset", default="default", help="FlowConfig preset (see ogc_ref.flow.PRESETS)")
+    p.add_argument("--estimator", default="multimotion", choices=["multimotion", "prior"],
+                   help="multimotion: piecewise-rigid multi-motion ICP (ogc_ref.flow, default); prior: a "
+                   "neural prior fitted to each pair (ogc_ref.flow.prior, NSFP)")
+    p.add_argument("--preset", default=None,
+                   help="FlowConfig preset of the multimotion estimator (ogc_ref.flow.PRESETS; "
+                   "default: default)")
     p.add_argument("--unit", type=float, default=1.0, metavar="U",
                    help="length unit of the estimator: 1 = the data as it is (default); 0 = each pair's own "
                    "(its RMS radius over 0.35), for objects at another scale than SAPIEN's unit box")
@@ -47,15 +52,20 @@ def run(args) -> int:
 
     from . import _guard
 
+    if args.estimator == "prior" and args.preset is not None:
+        raise ValueError("--preset is a setting of the multimotion estimator, not of --estimator prior")
     _guard.check_name(args.out, "--out")
     if args.json:
         _guard.output_file(args.json, what="--json", inputs=[args.data])
     ds = open_dataset(args.data, allow_pickle=args.allow_pickle, flow_root=args.flow_root)
     _guard.output_dir(ds.flow_root, what="--flow-root" if args.flow_root else
                       "DATA/flow_preds (the flow root without --flow-root)", inputs=[ds.root])
+    cfg = {"unit": args.unit}
+    if args.estimator == "multimotion":
+        cfg["preset"] = args.preset or "default"
     res = flow.estimate_dataset(
         ds, args.split, args.out, flow_root=args.flow_root, progress=not args.quiet,
-        max_objects=args.max_objects, preset=args.preset, unit=args.unit, jobs=flow_jobs(args.jobs),
+        max_objects=args.max_objects, jobs=flow_jobs(args.jobs), estimator=args.estimator, **cfg,
     )
     out = {"estimated": _pct(res["estimated"]), "zero": _pct(res["zero"])}
     out["part_contrast"] = res["part_contrast"]

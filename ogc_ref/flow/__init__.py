@@ -1,8 +1,10 @@
 """Scene flow without labels and without training: piecewise-rigid multi-motion ICP.
 
 OGC learns from scene flow that no human labelled (paper Section 3.1); the paper uses FlowStep3D,
-a recurrent network too big to train on a CPU. This estimator uses the structure the data has
-instead: an object is a few rigid parts, each moving by its own rigid motion.
+a recurrent network too big to train on a CPU. This package has two estimators in its place:
+this module's ("multimotion"), which uses the structure the data has (an object is a few rigid
+parts, each moving by its own rigid motion), and `flow.prior` ("prior"), a neural prior fitted to
+each pair (NSFP). `estimate_dataset` runs either over a split (`estimator=`).
 
     flow = estimate(pc1, pc2)                       # pc1 (N, 3), pc2 (M, 3) -> (N, 3) float32
     flow12, flow21 = estimate_pair(pc1, pc2)        # both directions from one solution
@@ -52,6 +54,7 @@ from ogc_ref.units import cloud_scale
 
 __all__ = [
     "ESTIMATED",
+    "ESTIMATORS",
     "FlowConfig",
     "FlowSource",
     "PRESETS",
@@ -337,16 +340,38 @@ def flow_source(spec: str) -> FlowSource:
     return FlowSource(kind, val)
 
 
+ESTIMATORS = ("multimotion", "prior")  # this module's estimator; the neural prior of `flow.prior`
+
+
+def _check_estimator(estimator, cfg):
+    """ValueError for an unknown estimator or a field its config does not have."""
+    from ogc_ref.flow import prior
+
+    if estimator not in ESTIMATORS:
+        raise ValueError(f"estimator must be one of {list(ESTIMATORS)}, got {estimator!r}")
+    if estimator == "prior":
+        prior._config(dict(cfg))
+    else:
+        _config(dict(cfg))
+
+
 def _item_flows(task):
     """One object's rows for `estimate_dataset` (module level, so worker processes can run it).
 
-    task: (views, fwd, rows, cfg): views {view: (N, 3) array} of the object, fwd its view pairs,
-    rows the (i, j) rows wanted. Returns ({(i, j): flow}, seconds of compute)."""
+    task: (views, fwd, rows, cfg, estimator): views {view: (N, 3) array} of the object, fwd its
+    view pairs, rows the (i, j) rows wanted. Returns ({(i, j): flow}, seconds of compute)."""
     import time
 
-    views, fwd, rows, cfg = task
+    from ogc_ref.flow import prior
+
+    views, fwd, rows, cfg, estimator = task
     t0 = time.perf_counter()
-    if _config(dict(cfg)).joint_rows:
+    if estimator == "prior":
+        order = sorted(views)
+        at = {v: n for n, v in enumerate(order)}
+        sol = prior.estimate_views([views[v] for v in order], [(at[i], at[j]) for i, j in fwd], **cfg)
+        est = {(a, b): sol[(at[a], at[b])] for a, b in rows}
+    elif _config(dict(cfg)).joint_rows:
         # one object's view pairs together (multi-view base averaging needs all of them)
         order = sorted(views)
         at = {v: n for n, v in enumerate(order)}
@@ -362,7 +387,7 @@ def _item_flows(task):
     return est, time.perf_counter() - t0
 
 
-def _dataset_tasks(dataset, split, max_objects, ids, cfg):
+def _dataset_tasks(dataset, split, max_objects, ids, cfg, estimator):
     """What `estimate_dataset` computes, read here in this thread (the lazy pair sequence is not
     thread-safe): (rows, fwd, tasks for `_item_flows`, truth [(item name, {(i, j): gt flow})])."""
     rows = [tuple(map(int, s)) for s in dataset.flow_pred_view_sel]
@@ -381,13 +406,13 @@ def _dataset_tasks(dataset, split, max_objects, ids, cfg):
             segm.setdefault(j, p["segm2"])
             gt[(i, j)], gt[(j, i)] = p["flow1"], p["flow2"]
             item_name = p["name"]
-        tasks.append((views, fwd, rows, dict(cfg)))
+        tasks.append((views, fwd, rows, dict(cfg), estimator))
         truth.append((item_name, gt, {r: (views[r[0]], segm[r[0]]) for r in rows}))
     return rows, fwd, tasks, truth
 
 
 def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max_objects=None, ids=None,
-                     jobs=1, **cfg):
+                     jobs=1, estimator="multimotion", **cfg):
     """Estimate every view pair of a split and write them as flow_preds/<name> (official layout).
 
     dataset: an `ogc_ref.data.Dataset`.  split: 'train' | 'val' | 'test'.  name: flow_preds name.
@@ -398,7 +423,8 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
     `joint_rows=False` each row by its own `estimate` solve, from its own first frame.
     jobs: worker processes (items are independent; the result does not depend on it when this
     process has the workers' BLAS thread limit, `threads.limit_threads`, as every ogc-ref command).
-    cfg: FlowConfig fields / `preset=` for `estimate`.
+    estimator: "multimotion" (this module) or "prior" (`flow.prior`, each row its own fit).
+    cfg: FlowConfig fields / `preset=` for "multimotion", PriorConfig fields for "prior".
     Returns {"estimated": metrics, "zero": metrics, "part_contrast": `metrics.part_contrast` of
     the estimate against the ground truth, "seconds_per_pair": float (compute seconds per
     estimated row, summed over workers), "n_pairs": int (estimated rows), "path": str}, metrics
@@ -409,8 +435,8 @@ def estimate_dataset(dataset, split, name, flow_root=None, progress=True, *, max
     from ogc_ref.threads import ordered_map
 
     check_positive("jobs", jobs, integer=True)
-    _config(dict(cfg))  # a bad preset or field fails here, before any work
-    rows, fwd, tasks, truth = _dataset_tasks(dataset, split, max_objects, ids, cfg)
+    _check_estimator(estimator, cfg)  # a bad estimator, preset or field fails here, before any work
+    rows, fwd, tasks, truth = _dataset_tasks(dataset, split, max_objects, ids, cfg, estimator)
     bar = Progress(len(tasks) * len(rows), desc=f"flow {split}", enabled=progress)
     written: dict = {}
     gts, ests, frames, secs = [], [], [], 0.0

@@ -146,3 +146,25 @@ def test_flow_command_runs_the_prior(tmp_path, capsys):
                "--estimator", "prior", "--preset", "fast"])
     assert rc == 2 and "--preset" in capsys.readouterr().err
     assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+def test_flow_command_sets_fields_of_the_estimator(tmp_path, monkeypatch, capsys):
+    from ogc_ref.cli import main
+
+    seen = []
+
+    def fake(*a, jobs, **k):
+        seen.append(k)
+        zero = {"EPE3D": 0.0, "AccS": 0.0, "AccR": 0.0, "Outlier": 0.0}
+        contrast = {"contrast": 0.0, "parts": 0.0, "one": 0.0, "one_exact": 1.0}
+        return {"estimated": zero, "zero": zero, "part_contrast": contrast, "seconds_per_pair": 0.0,
+                "n_pairs": 0, "path": "x"}
+
+    monkeypatch.setattr(flow, "estimate_dataset", fake)
+    base = ["flow", "--data", "sapien_tiny", "--out", "s", "--flow-root", str(tmp_path), "--quiet"]
+    assert main(base + ["--estimator", "prior", "--set", "width=32", "--set", "lr=0.01"]) == 0
+    assert main(base + ["--preset", "fast", "--set", "n_seeds=2"]) == 0
+    assert seen[0]["width"] == 32 and seen[0]["lr"] == 0.01 and seen[0]["estimator"] == "prior"
+    assert seen[1]["n_seeds"] == 2 and seen[1]["preset"] == "fast"
+    assert main(base + ["--estimator", "prior", "--set", "n_seeds=2"]) == 2
+    assert "n_seeds" in capsys.readouterr().err and len(seen) == 2

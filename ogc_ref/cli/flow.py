@@ -31,6 +31,9 @@ def add_parser(subparsers):
     p.add_argument("--preset", default=None,
                    help="FlowConfig preset of the multimotion estimator (ogc_ref.flow.PRESETS; "
                    "default: default)")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="overrides",
+                   help="a field of the estimator's config (FlowConfig, or PriorConfig with --estimator "
+                   "prior), repeatable: --set width=32 --set steps=100")
     p.add_argument("--unit", type=float, default=1.0, metavar="U",
                    help="length unit of the estimator: 1 = the data as it is (default); 0 = each pair's own "
                    "(its RMS radius over 0.35), for objects at another scale than SAPIEN's unit box")
@@ -40,6 +43,24 @@ def add_parser(subparsers):
                    "the flows do not depend on it)")
     p.set_defaults(func=run)
     return p
+
+
+def _overrides(args) -> dict:
+    """The --set fields, parsed against the estimator's config (ValueError naming a bad one)."""
+    from ogc_ref.config import apply_overrides
+    from ogc_ref.flow import PRESETS, prior
+
+    if not args.overrides:
+        return {}
+    if args.estimator == "prior":
+        base = prior.PriorConfig()
+    else:
+        if (args.preset or "default") not in PRESETS:
+            raise ValueError(f"--preset must be one of {sorted(PRESETS)}, got {args.preset!r}")
+        base = PRESETS[args.preset or "default"]
+    changed = apply_overrides(base, args.overrides)
+    keys = [ov.split("=", 1)[0].strip() for ov in args.overrides]
+    return {k: getattr(changed, k) for k in keys}
 
 
 def _pct(m):
@@ -54,15 +75,15 @@ def run(args) -> int:
 
     if args.estimator == "prior" and args.preset is not None:
         raise ValueError("--preset is a setting of the multimotion estimator, not of --estimator prior")
+    cfg = {"unit": args.unit, **_overrides(args)}
+    if args.estimator == "multimotion":
+        cfg["preset"] = args.preset or "default"
     _guard.check_name(args.out, "--out")
     if args.json:
         _guard.output_file(args.json, what="--json", inputs=[args.data])
     ds = open_dataset(args.data, allow_pickle=args.allow_pickle, flow_root=args.flow_root)
     _guard.output_dir(ds.flow_root, what="--flow-root" if args.flow_root else
                       "DATA/flow_preds (the flow root without --flow-root)", inputs=[ds.root])
-    cfg = {"unit": args.unit}
-    if args.estimator == "multimotion":
-        cfg["preset"] = args.preset or "default"
     res = flow.estimate_dataset(
         ds, args.split, args.out, flow_root=args.flow_root, progress=not args.quiet,
         max_objects=args.max_objects, jobs=flow_jobs(args.jobs), estimator=args.estimator, **cfg,

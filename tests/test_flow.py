@@ -300,21 +300,22 @@ def test_flow_command_writes_layout_and_metrics(tmp_path, capsys):
     assert main(["flow", "--data", str(tmp_path / "missing"), "--out", "x"]) == 2
 
 
+def fake_flow_result():
+    """What `flow.estimate_dataset` returns, all zero: for tests of the commands around it."""
+    zero = {"EPE3D": 0.0, "AccS": 0.0, "AccR": 0.0, "Outlier": 0.0}
+    contrast = {"contrast": 0.0, "parts": 0.0, "one": 0.0, "one_exact": 1.0}
+    return {"estimated": zero, "zero": zero, "part_contrast": contrast, "seconds_per_pair": 0.0,
+            "n_pairs": 0, "path": "x"}
+
+
 def test_flow_command_jobs_default_is_one_per_core_up_to_4(tmp_path, monkeypatch, capsys):
     import os
 
     from ogc_ref.cli import main
 
     seen = []
-
-    def fake(*a, jobs, **k):
-        seen.append(jobs)
-        zero = {"EPE3D": 0.0, "AccS": 0.0, "AccR": 0.0, "Outlier": 0.0}
-        contrast = {"contrast": 0.0, "parts": 0.0, "one": 0.0, "one_exact": 1.0}
-        return {"estimated": zero, "zero": zero, "part_contrast": contrast, "seconds_per_pair": 0.0,
-                "n_pairs": 0, "path": "x"}
-
-    monkeypatch.setattr(flow, "estimate_dataset", fake)
+    monkeypatch.setattr(flow, "estimate_dataset",
+                        lambda *a, jobs, **k: seen.append(jobs) or fake_flow_result())
     args = ["flow", "--data", "sapien_tiny", "--split", "val", "--out", "j", "--flow-root", str(tmp_path),
             "--quiet"]
     assert main(args) == 0 and main(args + ["--jobs", "3"]) == 0

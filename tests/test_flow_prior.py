@@ -12,7 +12,7 @@ from ogc_ref.metrics import eval_flow, part_contrast
 
 from .shapes import box as _box
 from .shapes import rotation as _rot
-from .test_flow import _two_boxes
+from .test_flow import _two_boxes, fake_flow_result
 
 SMALL = dict(width=16, depth=2, steps=60, lr=0.01)
 
@@ -152,15 +152,7 @@ def test_flow_command_sets_fields_of_the_estimator(tmp_path, monkeypatch, capsys
     from ogc_ref.cli import main
 
     seen = []
-
-    def fake(*a, jobs, **k):
-        seen.append(k)
-        zero = {"EPE3D": 0.0, "AccS": 0.0, "AccR": 0.0, "Outlier": 0.0}
-        contrast = {"contrast": 0.0, "parts": 0.0, "one": 0.0, "one_exact": 1.0}
-        return {"estimated": zero, "zero": zero, "part_contrast": contrast, "seconds_per_pair": 0.0,
-                "n_pairs": 0, "path": "x"}
-
-    monkeypatch.setattr(flow, "estimate_dataset", fake)
+    monkeypatch.setattr(flow, "estimate_dataset", lambda *a, jobs, **k: seen.append(k) or fake_flow_result())
     base = ["flow", "--data", "sapien_tiny", "--out", "s", "--flow-root", str(tmp_path), "--quiet"]
     assert main(base + ["--estimator", "prior", "--set", "width=32", "--set", "lr=0.01"]) == 0
     assert main(base + ["--preset", "fast", "--set", "n_seeds=2"]) == 0

@@ -9,6 +9,8 @@ from ogc_ref import checkpoint, config, inference, iterative, loop
 from ogc_ref import train as T
 from ogc_ref.data import open_dataset
 
+from .test_flow import fake_flow_result
+
 # A deliberately small network and cloud so a few steps take seconds on 2 cores.
 SMALL = dict(
     segnet="lite",
@@ -314,9 +316,7 @@ def test_prepare_flow_uses_the_jobs_it_is_given(ds, tmp_path, monkeypatch):
     from ogc_ref.cli.train import prepare_flow
 
     seen = []
-    quality = {"n_pairs": 0, "estimated": {"EPE3D": 0.0, "AccS": 0.0}, "zero": {"EPE3D": 0.0},
-               "part_contrast": {"contrast": 0.0}}
-    monkeypatch.setattr(F, "estimate_dataset", lambda *a, jobs, **k: seen.append(jobs) or quality)
+    monkeypatch.setattr(F, "estimate_dataset", lambda *a, jobs, **k: seen.append(jobs) or fake_flow_result())
     cfg = config.preset("tiny")
     prepare_flow(ds, cfg, tmp_path / "a", max_objects=1, show_progress=False, splits=("val",), jobs=1)
     prepare_flow(ds, cfg, tmp_path / "b", max_objects=1, show_progress=False, splits=("val",))
@@ -329,9 +329,7 @@ def test_prepare_flow_runs_the_estimator_the_config_names(ds, tmp_path, monkeypa
     from ogc_ref import flow as F
 
     seen = []
-    quality = {"n_pairs": 0, "estimated": {"EPE3D": 0.0, "AccS": 0.0}, "zero": {"EPE3D": 0.0},
-               "part_contrast": {"contrast": 0.0}}
-    monkeypatch.setattr(F, "estimate_dataset", lambda *a, jobs, **k: seen.append(k) or quality)
+    monkeypatch.setattr(F, "estimate_dataset", lambda *a, jobs, **k: seen.append(k) or fake_flow_result())
     cfg = config.preset("tiny")
     for i, est in enumerate(("multimotion", "prior")):
         c = dataclasses.replace(cfg, flow_estimator=est)

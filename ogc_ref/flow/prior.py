@@ -8,13 +8,13 @@ pc1 (NSFP's cycle term), so that f cannot fold frame 1 onto part of frame 2:
     loss = CD(pc1 + f(pc1), pc2) + CD(q + g(q), pc1),   q = pc1 + f(pc1)
 
 with CD the two-sided Chamfer distance (mean squared distance to the nearest point of the other
-cloud, both ways). Adam runs a fixed number of steps from the same random start for every pair.
+cloud, both ways). Adam runs a fixed number of steps from a seeded random start (`PriorConfig.seed`).
 
     flow = estimate(pc1, pc2)                               # (N, 3) float32
     flows = estimate_views(pcs, [(0, 1), (1, 2), (2, 3)])   # {(i, j), (j, i): flow}
 
 Where it differs from NSFP: a fixed step count instead of early stopping (the result must not
-depend on when a test stops it); no Chamfer truncation (objects, not LiDAR scenes); smaller MLPs
+depend on when a criterion stops it); no Chamfer truncation (objects, not LiDAR scenes); smaller MLPs
 (`PriorConfig`). `fit` runs the loss and its gradient written by hand (`value_and_grad_fast`);
 `objective` is the same loss as a formula, which autograd differentiates to the same numbers.
 """

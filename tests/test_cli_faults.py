@@ -263,7 +263,7 @@ def test_ctrl_c_signal_during_training_then_resume_is_bit_identical(run, tmp_pat
     out = tmp_path / "o"
     env = dict(os.environ, OGC_REF_NO_PROGRESS="1")
     argv = [sys.executable, "-c", "import sys; from ogc_ref.cli import main; sys.exit(main())",
-            "train", "--out", str(out), *TINY, "--epochs", "6"]
+            "train", "--out", str(out), *TINY, "--epochs", "20"]  # 19 epochs left after the first checkpoint
     proc = subprocess.Popen(argv, env=env, stderr=subprocess.PIPE, text=True)
     cur = out / "R1" / "current.json"
     while not cur.exists() and proc.poll() is None:
@@ -275,7 +275,7 @@ def test_ctrl_c_signal_during_training_then_resume_is_bit_identical(run, tmp_pat
     refused(proc.returncode, err, "interrupted", "--resume continues after epoch", rc=130)
     assert subprocess.run(argv + ["--resume"], env=env, capture_output=True).returncode == 0
     full = tmp_path / "full"
-    assert main(["train", "--out", str(full), *TINY, "--epochs", "6"]) == 0
+    assert main(["train", "--out", str(full), *TINY, "--epochs", "20"]) == 0
     a, b = (checkpoint.load(p / "R1" / "best.npz").params for p in (out, full))
     assert all(np.array_equal(a[k], b[k]) for k in a)
 

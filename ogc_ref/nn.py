@@ -363,6 +363,16 @@ def _lgn_coefs(s_g, s_gd, gamma, mu_c, rstd_c, groups, n):
     return A, coef, k
 
 
+def _lgn_affine_grad(a, s_g, s_gd, rstd_c, dt):
+    """The gradient of linear_group_norm wrt gamma (a == 2) or beta (a == 3), the same in both
+    routes: sums over positions s_g = sum gu, s_gd = sum gu (z - mu), both (B, C)."""
+    if a == 2:
+        return (s_gd * rstd_c).sum(axis=0).astype(dt)
+    if a == 3:
+        return s_g.sum(axis=0).astype(dt)
+    raise NotImplementedError("linear_group_norm has no gradient wrt its statistics or options")
+
+
 def _linear_group_norm_vjp(argnums, ans, args, kwargs):
     x, W, gamma, _, (sx, G, mu_c, rstd_c), groups, do_relu = args
     B, P, _ = x.shape
@@ -389,12 +399,8 @@ def _linear_group_norm_vjp(argnums, ans, args, kwargs):
             elif a == 1:
                 gW = A[:, :, None] * H64 + coef[:, :, None] * (W64[None] @ G) + k[:, :, None] * sx[:, None, :]
                 out.append(gW.sum(axis=0).astype(dt))
-            elif a == 2:
-                out.append((s_gd * rstd_c).sum(axis=0).astype(dt))
-            elif a == 3:
-                out.append(s_g.sum(axis=0).astype(dt))
             else:
-                raise NotImplementedError("linear_group_norm has no gradient wrt its statistics or options")
+                out.append(_lgn_affine_grad(a, s_g, s_gd, rstd_c, dt))
         return tuple(out)
 
     return vjp
@@ -458,12 +464,8 @@ def _linear_group_norm_direct_vjp(argnums, ans, args, kwargs):
                 out.append((gz2 @ W).reshape(x.shape))
             elif a == 1:
                 out.append(gz2.T @ x.reshape(-1, Cin))
-            elif a == 2:
-                out.append((s_gd * rstd_c).sum(axis=0).astype(dt))
-            elif a == 3:
-                out.append(s_g.sum(axis=0).astype(dt))
             else:
-                raise NotImplementedError("linear_group_norm has no gradient wrt its statistics or options")
+                out.append(_lgn_affine_grad(a, s_g, s_gd, rstd_c, dt))
         return tuple(out)
 
     return vjp

@@ -47,17 +47,16 @@ def add_parser(subparsers):
 
 def _overrides(args) -> dict:
     """The --set fields, parsed against the estimator's config (ValueError naming a bad one)."""
+    from ogc_ref import flow
     from ogc_ref.config import apply_overrides
-    from ogc_ref.flow import PRESETS, prior
+    from ogc_ref.flow import prior
 
     if not args.overrides:
         return {}
     if args.estimator == "prior":
         base = prior.PriorConfig()
     else:
-        if (args.preset or "default") not in PRESETS:
-            raise ValueError(f"--preset must be one of {sorted(PRESETS)}, got {args.preset!r}")
-        base = PRESETS[args.preset or "default"]
+        base = flow._config({"preset": args.preset or "default"})  # a bad preset fails here
     changed = apply_overrides(base, args.overrides)
     keys = [ov.split("=", 1)[0].strip() for ov in args.overrides]
     return {k: getattr(changed, k) for k in keys}

@@ -366,16 +366,13 @@ def _item_flows(task):
 
     views, fwd, rows, cfg, estimator = task
     t0 = time.perf_counter()
-    if estimator == "prior":
+    if estimator == "prior" or _config(dict(cfg)).joint_rows:
+        # one object's view pairs together (multi-view base averaging needs all of them; the
+        # prior fits each row on its own either way)
+        solve = prior.estimate_views if estimator == "prior" else estimate_views
         order = sorted(views)
         at = {v: n for n, v in enumerate(order)}
-        sol = prior.estimate_views([views[v] for v in order], [(at[i], at[j]) for i, j in fwd], **cfg)
-        est = {(a, b): sol[(at[a], at[b])] for a, b in rows}
-    elif _config(dict(cfg)).joint_rows:
-        # one object's view pairs together (multi-view base averaging needs all of them)
-        order = sorted(views)
-        at = {v: n for n, v in enumerate(order)}
-        sol = estimate_views([views[v] for v in order], [(at[i], at[j]) for i, j in fwd], **cfg)
+        sol = solve([views[v] for v in order], [(at[i], at[j]) for i, j in fwd], **cfg)
         est = {(a, b): sol[(at[a], at[b])] for a, b in rows}
     else:
         est = {}

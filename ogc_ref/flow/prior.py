@@ -202,12 +202,6 @@ def fit(p1, p2, cfg: PriorConfig, row=(0, 1)):
     return flow, float(chamfer(p1 + flow, p2, trees[0]))
 
 
-def _unit(c: PriorConfig, clouds) -> float:
-    from ogc_ref.units import cloud_scale
-
-    return c.unit if c.unit > 0 else cloud_scale(clouds)
-
-
 def estimate_views(pcs, view_pairs, **cfg):
     """Flows of several view pairs of one object, both directions of each (one fit per direction).
 
@@ -216,7 +210,7 @@ def estimate_views(pcs, view_pairs, **cfg):
     Returns {(i, j): flow (N_i, 3), (j, i): flow (N_j, 3)} in float32 for every given pair.
     Deterministic: the fit of (i, j) starts from numpy.random.default_rng([seed, i, j]).
     """
-    from ogc_ref.flow import _check_views  # the same checks as the multi-motion estimator's
+    from ogc_ref.flow import _check_views, _unit  # the multi-motion estimator's checks and unit
 
     c = _config(cfg)
     pts, pairs = _check_views(pcs, view_pairs)
@@ -236,6 +230,8 @@ def estimate(pc1, pc2, **cfg):
     Returns flow (N, 3) float32 so that pc1 + flow lies on pc2. Deterministic (`seed`): equals
     `estimate_views([pc1, pc2], [(0, 1)])[(0, 1)]`.
     """
+    from ogc_ref.flow import _unit
+
     dims: dict = {}
     check_array("pc1", pc1, ("N", 3), dims)
     check_array("pc2", pc2, ("M", 3), dims)

@@ -34,6 +34,8 @@ from autograd.tracer import getval
 
 __all__ = [
     "unpack",
+    "basic_index",
+    "sliced",
     "relu",
     "linear",
     "group_norm",
@@ -94,6 +96,54 @@ def unpack(params):
     value = getval(params)
     vs = vspace(value)
     return {k: _take(params, k, vs) for k in value}
+
+
+def _check_basic(idx):
+    for i in idx if isinstance(idx, tuple) else (idx,):
+        if not (i is None or i is Ellipsis or isinstance(i, slice | int | onp.integer)):
+            raise ValueError(f"idx must be a basic index (slices, integers, None, ...), got {idx!r}")
+
+
+@primitive
+def basic_index(x, idx):
+    """x[idx] for a basic index `idx` (slices, integers, None, Ellipsis: a view of x, no repeats).
+
+    Why: autograd's VJP of x[idx] adds the gradient back through np.add.at, which is slow even for a
+    slice; a basic index selects each entry of x at most once, so the gradient can be added into
+    the slice of the accumulated gradient in place (as `unpack` does for dict entries). The value
+    and the gradient are those of x[idx].
+    """
+    _check_basic(idx)
+    return x[idx]
+
+
+def _basic_index_vjp(ans, x, idx):
+    vs = vspace(x)
+
+    def vjp(g):
+        def mut_add(A):
+            # A is autograd's own accumulator (a fresh vs.zeros() or its mutable copy)
+            A[idx] += g
+            return A
+
+        return SparseObject(vs, mut_add)
+
+    return vjp
+
+
+defvjp(basic_index, _basic_index_vjp)
+
+
+class sliced:
+    """`sliced(x)[idx]` is `basic_index(x, idx)`, written as the slice it takes: `sliced(w)[:, :3]`."""
+
+    __slots__ = ("x",)
+
+    def __init__(self, x):
+        self.x = x
+
+    def __getitem__(self, idx):
+        return basic_index(self.x, idx)
 
 
 # --------------------------------------------------------------------------- ReLU
@@ -641,11 +691,13 @@ def multi_head_attention(query, key, value, p, n_head=8):
     w, b = p["in_proj_weight"], p["in_proj_bias"]
     if query is key and key is value:  # self-attention: one packed projection
         qkv = linear(query, w, b)
+        qkv = sliced(qkv)
         q, k, v = qkv[..., :E], qkv[..., E : 2 * E], qkv[..., 2 * E :]
     else:
+        w, b = sliced(w), sliced(b)
         q = linear(query, w[:E], b[:E])
         if key is value:
-            kv = linear(key, w[E:], b[E:])
+            kv = sliced(linear(key, w[E:], b[E:]))
             k, v = kv[..., :E], kv[..., E:]
         else:
             k = linear(key, w[E : 2 * E], b[E : 2 * E])

@@ -306,9 +306,9 @@ def _set_abstraction(params, cfg, i, xyz, feats, npoint, inter):
             idx = ops.knn_within_radius(ns, r, getval(new_xyz), getval(xyz))  # (B, M, S)
             if inter is not None:
                 inter[f"SA_modules.{i}/group_idx.{j}"] = idx
-            wx, wf = w0[:, :3], w0[:, 3:]
+            wx, wf = nn.sliced(w0)[:, :3], nn.sliced(w0)[:, 3:]
             per_point = nn.linear(xyz, wx) + nn.linear(feats, wf)  # (B, N, C1)
-            h = ops.gather(per_point, idx) - nn.linear(new_xyz, wx)[:, :, None, :]  # (B, M, S, C1)
+            h = ops.gather(per_point, idx) - nn.sliced(nn.linear(new_xyz, wx))[:, :, None]  # (B, M, S, C1)
             h = nn.group_norm(anp.reshape(h, (B, M * S, c1)), *_gn(params, _sa_name(i, j, 0)),
                               groups=cfg.gn_groups, relu=len(widths) > 1)
         n_layer = len(widths)
@@ -354,8 +354,8 @@ def _feature_propagation(params, cfg, i, unknown, known, skip, coarse):
     c_int, _ = _fp_in_channels(cfg, i)
     w0 = _w2(params, f"{_fp_name(i, 0)}.conv.weight")
     # first conv before the (linear) interpolation: on M coarse points instead of N
-    h = ops.interpolate_features(getval(unknown), getval(known), nn.linear(coarse, w0[:, :c_int]))
-    h = h + nn.linear(skip, w0[:, c_int:])
+    h = ops.interpolate_features(getval(unknown), getval(known), nn.linear(coarse, nn.sliced(w0)[:, :c_int]))
+    h = h + nn.linear(skip, nn.sliced(w0)[:, c_int:])
     for k in range(len(cfg.fp_mlps[i])):
         name = _fp_name(i, k)
         g, b = _gn(params, name)

@@ -38,6 +38,29 @@ def test_unpack_gives_the_gradient_of_plain_indexing():
     assert nn.unpack(params) is params  # untraced: returned as it is
 
 
+def test_basic_index_gives_the_gradient_of_plain_indexing():
+    r = _rng()
+    x = r.normal(size=(4, 3, 6))
+    idxs = [(slice(None), 1), (Ellipsis, slice(2, 5)), (slice(1, None), None, slice(None, None, 2)), 2]
+
+    def loss(x, take):
+        # overlapping slices of one array, read several times: their gradients add
+        parts = [take(x, i) for i in idxs]
+        twice = anp.sum(take(x, idxs[1]) ** 2)
+        return sum(anp.sum(anp.tanh(p) * (k + 1)) for k, p in enumerate(parts)) + twice
+
+    g_plain = grad(lambda x: loss(x, lambda a, i: a[i]))(x)
+    g_fast = grad(lambda x: loss(x, nn.basic_index))(x)
+    np.testing.assert_allclose(g_fast, g_plain, rtol=1e-14, atol=1e-14)
+    assert g_fast.dtype == x.dtype
+    for i in idxs:
+        np.testing.assert_array_equal(nn.basic_index(x, i), x[i])
+    np.testing.assert_array_equal(grad(lambda x: loss(x, lambda a, i: nn.sliced(a)[i]))(x), g_fast)
+    check_grads(lambda x: loss(x, nn.basic_index), modes=["rev"], order=1)(x)
+    with pytest.raises(ValueError, match="idx must be a basic index"):
+        nn.basic_index(x, (slice(None), np.array([0, 0])))  # repeats: not a basic index
+
+
 def test_relu_grad():
     x = _away_from_zero(_rng().normal(size=(4, 5)))
     check_grads(nn.relu, modes=["rev"], order=1)(x)

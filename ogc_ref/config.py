@@ -400,8 +400,8 @@ def at_budget(tc: TrainConfig, n_pairs: int, ref_pairs: int, epochs: int | None 
     """tc for a run on n_pairs training pairs and `epochs` epochs (default tc.epochs), when its
     sample counts were written for ref_pairs pairs and tc.epochs epochs (a preset: the whole
     training split of its dataset). start_steps and decay_step scale with the samples the run sees,
-    aug_transform_epoch with its epochs, so every loss joins, and the learning rate decays, at the
-    same fraction of the run."""
+    aug_transform_epoch and restart_epochs (the seed probe's) with its epochs, so every loss joins,
+    the learning rate decays and the probe chooses at the same fraction of the run."""
     epochs = epochs or tc.epochs
     if n_pairs < 1 or ref_pairs < 1 or epochs < 1:
         raise ValueError(f"n_pairs, ref_pairs and epochs must be >= 1, got {n_pairs}, {ref_pairs}, {epochs}")
@@ -412,6 +412,7 @@ def at_budget(tc: TrainConfig, n_pairs: int, ref_pairs: int, epochs: int | None 
         start_steps=[round(s * f) for s in tc.start_steps],
         decay_step=max(1, round(tc.decay_step * f)),
         aug_transform_epoch=round(tc.aug_transform_epoch * epochs / tc.epochs),
+        restart_epochs=min(epochs, max(1, round(tc.restart_epochs * epochs / tc.epochs))),
     )
 
 

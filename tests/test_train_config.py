@@ -89,13 +89,15 @@ def test_presets_and_paper_values():
 def test_at_budget_keeps_the_run_shape():
     tc = C.preset("tiny").train
     same = C.at_budget(tc, 120, 120)
-    assert (same.start_steps, same.decay_step, same.aug_transform_epoch) == (tc.start_steps, tc.decay_step,
-                                                                            tc.aug_transform_epoch)
+    assert (same.start_steps, same.decay_step, same.aug_transform_epoch, same.restart_epochs) == (
+        tc.start_steps, tc.decay_step, tc.aug_transform_epoch, tc.restart_epochs)
     # a quarter of the pairs for twice the epochs: half the samples, the invariance epoch doubled
     b = C.at_budget(tc, 30, 120, 2 * tc.epochs)
     assert b.epochs == 2 * tc.epochs and b.aug_transform_epoch == 2 * tc.aug_transform_epoch
     assert b.start_steps == [round(s / 2) for s in tc.start_steps]
     assert b.decay_step == round(tc.decay_step / 2)
+    assert b.restart_epochs == 2 * tc.restart_epochs  # the probe still ends one past the invariance onset
+    assert C.at_budget(tc, 120, 120, 1).restart_epochs == 1  # never more than the run's epochs
     assert C.at_budget(tc, 1, 10**9).decay_step == 1  # never 0: the schedule divides by it
     with pytest.raises(ValueError, match="n_pairs"):
         C.at_budget(tc, 0, 120)

@@ -33,7 +33,8 @@ from .inference import fps_subsample
 from .optim import adam_init, adam_update, lr_at, tree_all_finite
 from .progress import Progress
 
-__all__ = ["TrainState", "fresh_state", "train_epochs", "objective", "validation_loss", "degenerate",
+__all__ = ["TrainState", "fresh_state", "train_epochs", "objective", "unsup_loss_kwargs", "validation_loss",
+           "degenerate",
            "one_motion_residual", "mean_dynamic", "effective_weights", "stack_pairs", "invariance_epoch"]
 
 
@@ -80,7 +81,9 @@ def _augment(pcs, flows, rng, cfg):
 
 
 # ------------------------------------------------------------------------------------- objective
-def _unsup_kwargs(cfg: TrainConfig) -> dict:
+def unsup_loss_kwargs(cfg: TrainConfig) -> dict:
+    """The keyword arguments of `losses.ogc_unsup_loss` that cfg sets: weights, start_steps, ramps
+    and the dicts `dynamic`, `smooth` (`losses.smooth_loss`'s keywords) and `invariance`."""
     return dict(
         weights=tuple(cfg.weights),
         start_steps=tuple(cfg.start_steps),
@@ -106,7 +109,7 @@ def objective(params, batch, it, net_cfg, cfg: TrainConfig, terms_out, masks_out
     pair only, the one-hot of its own labels (max K objects), `losses.supervised_mask_loss`
     (official train_seg_sup.py).
     """
-    from . import losses, segnet
+    from . import losses, nn, segnet
 
     pcs = batch["pcs"][:, :1] if cfg.objective == "sup" else batch["pcs"]
     B, T, N, _ = pcs.shape
@@ -123,9 +126,9 @@ def objective(params, batch, it, net_cfg, cfg: TrainConfig, terms_out, masks_out
         )
     else:
         masks = masks.reshape(B, T, N, K)
-        frames = lambda a: [a[:, t] for t in range(T)]  # noqa: E731
+        frames = lambda a: [nn.sliced(a)[:, t] for t in range(T)]  # noqa: E731
         loss, terms = losses.ogc_unsup_loss(
-            frames(pcs), frames(masks), frames(batch["flows"]), it, **_unsup_kwargs(cfg)
+            frames(pcs), frames(masks), frames(batch["flows"]), it, **unsup_loss_kwargs(cfg)
         )
     terms_out.update({k: float(autograd.tracer.getval(v)) for k, v in terms.items() if k != "sum"})
     return loss

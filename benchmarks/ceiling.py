@@ -2,6 +2,7 @@
 
     python benchmarks/ceiling.py --runs DIR [--sets sapien_tiny,arms_tiny] [--root FAMILY_DIR]
         [--points 128,256] [--epochs 15] [--networks lite] [--seeds 0,1] [--jobs 2] [--test]
+        [--set train.FIELD=VALUE ...] [--tag NAME]
 
 Each cell of the grid (set x points x epochs x network x seed) runs, in its own process and
 with the `tiny` preset otherwise unchanged:
@@ -10,7 +11,13 @@ with the `tiny` preset otherwise unchanged:
   `train.epochs` and `train.segnet` set), and
 * `ogc-ref train --supervised` with the same points, epochs and network (`sup.*`),
 
-then segments the **val** split with each kept network and prints, per cell: val F1 of both
+`--epochs` changes the number of updates, not the shape of the schedule: the preset's sample
+counts scale with it (`config.at_budget`: the learning rate decays, the smoothness loss starts
+and the invariance loss joins at the same fraction of the run; the seed probe's epochs too).
+
+`--set` passes further config changes to both commands (`train.*` reaches OGC, `sup.*`
+OGC_sup); `--tag` names them in the cells' folders, so that grids with different changes can
+share DIR. Then it segments the **val** split with each kept network and prints, per cell: val F1 of both
 (and of OGC's round 1, which has no invariance loss), OGC's segments per val cloud and the
 share of its largest segment, the ground truth's, the one-segment answer's val F1, and the
 seconds of each training. On the exact flow Algorithm 1 skips OA-ICP (docs/train.md): its
@@ -37,7 +44,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_family import _run  # noqa: E402
 
-from ogc_ref import checkpoint, inference, metrics  # noqa: E402
+from ogc_ref import checkpoint, config, inference, metrics  # noqa: E402
 from ogc_ref.data import family, open_dataset  # noqa: E402
 from ogc_ref.paths import resolve_data  # noqa: E402
 
@@ -78,7 +85,18 @@ def _truth(ds, split):
     }
 
 
-def run_cell(name, data, cell_dir, points, epochs, net, seed, jobs, split):
+def budget_sets(prefix, epochs):
+    """--set changes of the `tiny` preset's section `prefix` ("train" | "sup") for `epochs` epochs
+    at the preset's schedule shape (`config.at_budget` on its own pairs)."""
+    tc = getattr(config.preset("tiny"), prefix)
+    b = config.at_budget(tc, 1, 1, epochs)
+    return [f"{prefix}.epochs={epochs}", f"{prefix}.decay_step={b.decay_step}",
+            f"{prefix}.start_steps={json.dumps(b.start_steps)}",
+            f"{prefix}.aug_transform_epoch={b.aug_transform_epoch}",
+            f"{prefix}.restart_epochs={b.restart_epochs}"]
+
+
+def run_cell(name, data, cell_dir, points, epochs, net, seed, jobs, split, overrides=()):
     cell_dir.mkdir(parents=True, exist_ok=True)
     log = cell_dir / "log.txt"
     common = [
@@ -95,7 +113,8 @@ def run_cell(name, data, cell_dir, points, epochs, net, seed, jobs, split):
     res = {}
     for kind, prefix, extra in (("OGC", "train", ["--flow", "gt"]), ("OGC_sup", "sup", ["--supervised"])):
         out = cell_dir / kind
-        sets = [f"{prefix}.n_points={points}", f"{prefix}.epochs={epochs}", f'{prefix}.segnet="{net}"']
+        sets = [f"{prefix}.n_points={points}", *budget_sets(prefix, epochs), f'{prefix}.segnet="{net}"',
+                *overrides]
         if not (out / "summary.json").is_file():
             _run(["train", "--out", str(out), *extra, *common, *[a for s in sets for a in ("--set", s)]], log)
         summary = json.loads((out / "summary.json").read_text())
@@ -137,8 +156,13 @@ def main(argv=None):
     ap.add_argument("--seeds", default="0,1")
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--test", action="store_true", help="score the test splits (the final report only)")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                    help="a further config change for both runs (train.* for OGC, sup.* for OGC_sup)")
+    ap.add_argument("--tag", default="", help="a name for the --set changes in the cells' folder names")
     a = ap.parse_args(argv)
     split = "test" if a.test else "val"
+    if a.set and not a.tag:
+        ap.error("--set needs --tag, so that its cells do not share a folder with cells without it")
     runs = Path(a.runs)
     rows = []
     grid = itertools.product(
@@ -146,8 +170,9 @@ def main(argv=None):
     )
     for name, points, epochs, net, seed in grid:
         data = _data(name, a.root)
-        cell = runs / f"{name}_p{points}_e{epochs}_{net}_s{seed}"
-        res = run_cell(name, data, cell, int(points), int(epochs), net, int(seed), a.jobs, split)
+        tag = f"_{a.tag}" if a.tag else ""
+        cell = runs / f"{name}_p{points}_e{epochs}_{net}{tag}_s{seed}"
+        res = run_cell(name, data, cell, int(points), int(epochs), net, int(seed), a.jobs, split, a.set)
         rows.append(
             {
                 "set": name,
@@ -156,6 +181,7 @@ def main(argv=None):
                 "network": net,
                 "seed": int(seed),
                 "split": split,
+                "changes": a.set,
                 **res,
                 "truth": _truth(open_dataset(data, allow_pickle=True), split),
             }

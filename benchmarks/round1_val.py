@@ -8,7 +8,11 @@ measurement behind the `tiny` preset's values (docs/experiments.md, "Does the re
 Trains one network (no seed probe: `train.restarts=1`; no invariance loss: round 1) on the
 train pairs with the `tiny` preset and the `--set` changes, keeps the epoch the label-free
 criterion selects (ogc_ref.loop), and scores it on the val frames: F1 / Pre / Rec / AP, segments
-per frame, the largest segment's share of the points. `--flow flowstep3d` reads (or first
+per frame, the largest segment's share of the points; and OGC's loss (eq. 1 and eq. 2 with the
+run's weights, `loss_balance.masks_loss`) of the kept network's masks, of the true parts and of
+one segment on frame 1 of the val pairs, which says whether a network that misses the parts
+stops at a lower loss than theirs (the loss prefers it) or a higher one (the optimisation stops
+short). `--flow flowstep3d` reads (or first
 estimates, with the preset's flow estimator, no labels) the estimated flows under --flow-root.
 Appends one JSON line to --out; the test split is never read.
 """
@@ -17,11 +21,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
-from ogc_ref import config, flow, inference, iterative, loop, metrics, train
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from loss_balance import masks_loss, smooth_terms  # noqa: E402
+
+from ogc_ref import config, flow, inference, iterative, loop, metrics, train  # noqa: E402
 from ogc_ref.data import open_dataset
 from ogc_ref.threads import limit_threads
 
@@ -38,6 +47,22 @@ def scores(params, net_cfg, tc, scale, pcs, segms):
     ev = inference.evaluate_segmentation(m, segms)
     nseg, share, ngt = segment_stats(m, segms)
     return {k: float(ev[k]) for k in ("F1", "Pre", "Rec", "AP")} | {"nseg": nseg, "share": share, "ngt": ngt}
+
+
+def loss_comparison(params, net_cfg, tc, scale, val_pairs):
+    """OGC's loss (no invariance) of the network's masks, the true parts' and one segment's, on
+    frame 1 of the val pairs subsampled as trained, in the run's length unit: {name: terms}."""
+    pcs, flows, segms = loop.stack_pairs(val_pairs, tc.n_points)
+    pcs, flows, segms = pcs[:, 0], flows[:, 0], segms[:, 0]
+    net = inference.segment(params, net_cfg, pcs, tc.val_batch_size, tc.n_points, scale)
+    K = net.shape[-1]
+    truth = np.stack([np.eye(K)[np.minimum(np.unique(s, return_inverse=True)[1], K - 1)] for s in segms])
+    one = np.zeros_like(truth)
+    one[..., 0] = 1
+    terms = smooth_terms(tc)
+    p, f = (pcs / scale).astype(np.float64), (flows / scale).astype(np.float64)
+    return {name: masks_loss(p, np.asarray(m, np.float64), f, terms, tc.weights, tc.dynamic_loss_norm)
+            for name, m in (("network", net), ("truth", truth), ("one", one))}
 
 
 def main(argv=None):
@@ -82,12 +107,16 @@ def main(argv=None):
         res = train.train_model(tr, va, tc, invariance=False, show_progress=False, on_epoch=on_epoch)
         if res.input_scale != unit:
             raise RuntimeError(f"training resolved the length unit {res.input_scale}, expected {unit}")
+        seconds = time.perf_counter() - t0
         best = scores(res.params, res.net_cfg, tc, unit, pcs, segms)
+        losses = loss_comparison(res.params, res.net_cfg, tc, unit, va)
     out = {"tag": a.tag, "data": a.data, "flow": a.flow, "set": a.set, "seed": a.seed, "unit": unit,
-           "val": best, "curve": curve, "selected": res.selected, "seconds": time.perf_counter() - t0}
+           "val": best, "curve": curve, "selected": res.selected, "loss": losses, "seconds": seconds}
     print(f"{a.tag or a.data} seed {a.seed}: val F1 {best['F1']:.1f} Pre {best['Pre']:.1f} "
           f"Rec {best['Rec']:.1f} segments {best['nseg']:.2f} / {best['ngt']:.2f} "
           f"largest {best['share']:.2f}")
+    print("  loss (eq. 1, eq. 2, total) of the network / the true parts / one segment: " + " / ".join(
+        f"{v['dynamic']:.4f}, {v['smooth']:.3f}, {v['total']:.4f}" for v in losses.values()))
     with open(a.out, "a") as f:
         f.write(json.dumps(out) + "\n")
 

@@ -264,7 +264,11 @@ def test_ctrl_c_signal_during_training_then_resume_is_bit_identical(run, tmp_pat
     env = dict(os.environ, OGC_REF_NO_PROGRESS="1")
     argv = [sys.executable, "-c", "import sys; from ogc_ref.cli import main; sys.exit(main())",
             "train", "--out", str(out), *TINY, "--epochs", "20"]  # 19 epochs left after the first checkpoint
-    proc = subprocess.Popen(argv, env=env, stderr=subprocess.PIPE, text=True)
+    # a shell without job control starts background commands with SIGINT ignored, and the child
+    # would inherit that (Python installs its KeyboardInterrupt handler only over SIG_DFL): give
+    # the child the disposition of a foreground process, so that the signal is the user's Ctrl-C
+    proc = subprocess.Popen(argv, env=env, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     cur = out / "R1" / "current.json"
     while not cur.exists() and proc.poll() is None:
         time.sleep(0.02)

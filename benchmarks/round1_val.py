@@ -110,13 +110,21 @@ def main(argv=None):
         seconds = time.perf_counter() - t0
         best = scores(res.params, res.net_cfg, tc, unit, pcs, segms)
         losses = loss_comparison(res.params, res.net_cfg, tc, unit, va)
+        tr_frames = ds.frames("train")
+        fit = scores(res.params, res.net_cfg, tc, unit, np.asarray([f["pc"] for f in tr_frames], np.float32),
+                     np.asarray([f["segm"] for f in tr_frames], np.int64))
+        losses_fit = loss_comparison(res.params, res.net_cfg, tc, unit, tr)
     out = {"tag": a.tag, "data": a.data, "flow": a.flow, "set": a.set, "seed": a.seed, "unit": unit,
-           "val": best, "curve": curve, "selected": res.selected, "loss": losses, "seconds": seconds}
+           "val": best, "curve": curve, "selected": res.selected, "loss": losses,
+           "train": fit, "loss_train": losses_fit, "seconds": seconds}
     print(f"{a.tag or a.data} seed {a.seed}: val F1 {best['F1']:.1f} Pre {best['Pre']:.1f} "
           f"Rec {best['Rec']:.1f} segments {best['nseg']:.2f} / {best['ngt']:.2f} "
           f"largest {best['share']:.2f}")
-    print("  loss (eq. 1, eq. 2, total) of the network / the true parts / one segment: " + " / ".join(
-        f"{v['dynamic']:.4f}, {v['smooth']:.3f}, {v['total']:.4f}" for v in losses.values()))
+    print(f"  train F1 {fit['F1']:.1f} segments {fit['nseg']:.2f} / {fit['ngt']:.2f} "
+          f"largest {fit['share']:.2f}")
+    for split, ls in (("val", losses), ("train", losses_fit)):
+        print(f"  {split} loss (eq. 1, eq. 2, total) of the network / the true parts / one segment: "
+              + " / ".join(f"{v['dynamic']:.4f}, {v['smooth']:.3f}, {v['total']:.4f}" for v in ls.values()))
     with open(a.out, "a") as f:
         f.write(json.dumps(out) + "\n")
 

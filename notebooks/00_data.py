@@ -51,6 +51,7 @@ from ogc_ref.golden import format as gformat
 # %% tags=["parameters"]
 FAST, HAVE_TORCH = viz.notebook_setup()  # FAST: a shorter run of the same notebook
 OBJECT = 37  # the train object shown (a box with two lids)
+print(viz.setting_line(FAST))
 
 # %% [markdown]
 # ## A dataset of articulated objects

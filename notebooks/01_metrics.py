@@ -39,6 +39,8 @@ from ogc_ref.metrics import eval_flow, segmentation_metrics
 FAST, HAVE_TORCH = viz.notebook_setup()  # FAST: a shorter run of the same notebook
 K = 8  # slots of a prediction
 N_FRAMES = 8 if FAST else 48  # test frames for the comparison with ogc_ref
+PAIR_STRIDE = 6 if FAST else 1  # every PAIR_STRIDE-th test pair in the flow metrics
+print(viz.setting_line(FAST, N_FRAMES=N_FRAMES, PAIR_STRIDE=PAIR_STRIDE))
 
 # %% [markdown]
 # ## Segmentation: objects found, objects missed
@@ -207,7 +209,8 @@ plt.show()
 # %% [markdown]
 # **Figure.** Each metric punishes a different mistake: fragmenting costs precision, F1 and PQ
 # but not recall or AP; a confident spurious segment costs AP, an unsure one does not; the one
-# segment keeps a third of the RI while scoring 0 elsewhere.
+# segment scores 0 on AP, PQ, F1, Pre and Rec, yet keeps a third of the RI and an mIoU of 0.13
+# (the largest part's IoU, spread over the three parts).
 #
 # ## On a real object
 #
@@ -284,7 +287,7 @@ def flow_scores(gt, pred, thr=0.01):
 
 # %%
 pairs = ds.pairs("test", flow="gt")
-gt_flow = np.stack([pairs[i]["flow1"] for i in range(0, len(pairs), 1 if not FAST else 6)])
+gt_flow = np.stack([pairs[i]["flow1"] for i in range(0, len(pairs), PAIR_STRIDE)])
 speed = np.linalg.norm(gt_flow, axis=-1)
 rng = np.random.default_rng(0)
 noise = np.array([0, 0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02])

@@ -48,6 +48,7 @@ N_SAMPLE = 64  # FPS centres to show
 K = 16  # neighbours per centre
 if HAVE_TORCH:
     import torch
+print(viz.setting_line(FAST))
 
 # %%
 ds = open_dataset("sapien_tiny")

@@ -53,6 +53,7 @@ GD_STEPS = 60 if FAST else 200  # gradient steps on the objective
 PRESET = "fast" if FAST else "default"  # the estimator's preset (the short run takes the quicker one)
 if HAVE_TORCH:
     import torch
+print(viz.setting_line(FAST, N_PAIRS=N_PAIRS, GD_STEPS=GD_STEPS, PRESET=PRESET))
 
 
 # %%

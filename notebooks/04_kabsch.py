@@ -48,6 +48,7 @@ FAST, HAVE_TORCH = viz.notebook_setup()  # FAST: a shorter run of the same noteb
 N_EPS = 12 if FAST else 25  # points of the sweep towards repeated singular values
 if HAVE_TORCH:
     import torch
+print(viz.setting_line(FAST, N_EPS=N_EPS))
 
 
 # %%

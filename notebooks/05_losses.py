@@ -41,6 +41,7 @@ FAST, HAVE_TORCH = viz.notebook_setup()  # FAST: a shorter run of the same noteb
 K = 8  # slots
 if HAVE_TORCH:
     import torch
+print(viz.setting_line(FAST))
 
 # %% [markdown]
 # ## A pair and four hand-made masks
@@ -162,8 +163,9 @@ plt.show()
 
 # %% [markdown]
 # **Figure.** $\ell_{dynamic}$ punishes the merged lids (two motions in one slot) and the one
-# segment; it does not see the fragmented base. $\ell_{smooth}$ punishes the cut and nothing else:
-# the one segment is perfectly smooth.
+# segment; it does not see the fragmented base. $\ell_{smooth}$ charges every boundary between
+# slots, the true parts' too: the cut base costs the most, the true parts and the merged lids
+# less, and only the one segment is free of it.
 #
 # ## Between the two: the weight of the smoothness
 #

@@ -51,6 +51,7 @@ EPOCHS = 8 if FAST else 25
 if HAVE_TORCH:
     import torch
     import torch.nn.functional as F
+print(viz.setting_line(FAST, N_OBJECTS=N_OBJECTS, EPOCHS=EPOCHS))
 
 # %% [markdown]
 # ## The stages in code

@@ -61,6 +61,7 @@ TAU = 0.01  # temperature
 K = 8
 if HAVE_TORCH:
     import torch
+print(viz.setting_line(FAST, N_PAIRS=N_PAIRS, last_iteration=ITERS[-1]))
 
 
 # %%

@@ -360,3 +360,14 @@ def notebook_setup(torch_threads=1, dpi=100, blas_threads=None):
 
     matplotlib.rcParams.update({"figure.dpi": dpi, "savefig.dpi": dpi, "patch.antialiased": False})
     return fast, have_torch
+
+
+def setting_line(fast: bool, **sizes) -> str:
+    """The line a notebook prints first: which setting ran ("full", or "short" under
+    OGC_REF_FAST=1) and the sizes it chose, e.g. ``setting_line(False, N_PAIRS=24)`` ->
+    "full setting: N_PAIRS = 24". The committed outputs are the full setting's; the short one
+    only checks that a notebook runs."""
+    if not isinstance(fast, bool):
+        raise ValueError(f"fast must be a bool, got {fast!r}")
+    name = "short setting (OGC_REF_FAST=1)" if fast else "full setting"
+    return name + (": " + ", ".join(f"{k} = {v}" for k, v in sizes.items()) if sizes else "")

@@ -116,3 +116,13 @@ def test_show_segmentation_grid_keeps_the_backend(monkeypatch):
         matplotlib.use(before)
     (image,) = shown
     assert image.data[:8] == b"\x89PNG\r\n\x1a\n" and len(image.data) > 1000
+
+
+def test_setting_line_names_the_setting_and_its_sizes():
+    from ogc_ref import viz
+
+    assert viz.setting_line(False) == "full setting"
+    assert viz.setting_line(True, N_PAIRS=3, PRESET="fast") == (
+        "short setting (OGC_REF_FAST=1): N_PAIRS = 3, PRESET = fast")
+    with pytest.raises(ValueError, match="fast"):
+        viz.setting_line("0")

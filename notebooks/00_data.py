@@ -251,7 +251,7 @@ print("test pairs (frame 1 is scored):", TEST_VIEW_SEL, "->", len(ds.frames("tes
 # ## How much is the base?
 #
 # Two numbers to remember for everything that follows: how many parts an object has, and how
-# much of it is base. The base is the largest part in every frame and often holds more than half
+# much of it is base. The largest part of a frame, usually its base, often holds more than half
 # of the points — so a "segmentation" that puts *every* point in one segment already finds one
 # object per frame (notebook 1 scores it).
 
@@ -276,7 +276,7 @@ print(
 
 # %% [markdown]
 # **Figure.** Left: most test objects have two to four parts. Right: in most frames one part
-# (the base) holds more than half of the points.
+# (usually the base) holds more than half of the points.
 #
 # ## The layout on disk
 #

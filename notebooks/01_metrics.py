@@ -164,6 +164,9 @@ def pieces(frac):
     return out
 
 
+# %%
+
+# %%
 spur = np.array([5, 2, 7])[gt]
 spur[:5] = 3
 conf_hi, conf_lo = np.full(100, 0.9), np.full(100, 0.9)
@@ -196,6 +199,10 @@ print(f"{'':20s}" + "".join(f"{n:>7s}" for n in NAMES))
 for case, r in results.items():
     print(f"{case:20s}" + "".join(f"{r[n]:7.3f}" for n in NAMES))
 
+
+# %%
+
+# %%
 fig, ax = plt.subplots(figsize=(9, 3))
 w = 0.16
 for i, (case, r) in enumerate(results.items()):
@@ -208,9 +215,9 @@ plt.show()
 
 # %% [markdown]
 # **Figure.** Each metric punishes a different mistake: fragmenting costs precision, F1 and PQ
-# but not recall or AP; a confident spurious segment costs AP, an unsure one does not; the one
-# segment scores 0 on AP, PQ, F1, Pre and Rec, yet keeps a third of the RI and an mIoU of 0.13
-# (the largest part's IoU, spread over the three parts).
+# (and some mIoU and RI) but not recall or AP; a confident spurious segment costs AP, an unsure
+# one does not; the one segment scores 0 on AP, PQ, F1, Pre and Rec, yet keeps a third of the RI
+# and an mIoU of 0.13 (the largest part's IoU, spread over the three parts).
 #
 # ## On a real object
 #

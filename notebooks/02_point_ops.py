@@ -231,9 +231,9 @@ print(
 # %% [markdown]
 # > **Paper vs code.** The operations follow the official CUDA kernels exactly (CPU versions,
 # > checked against the recorded cases): FPS breaks exact ties in the kernel's (bit-reversed
-# > thread) order; the ball query keeps the *first* points in index order, not the nearest; and
-# > the network's grouping is the kNN within a radius, not the ball query the table's wording
-# > suggests.
+# > thread) order; the ball query keeps the *first* points in index order, not the nearest. The
+# > network's grouping is the kNN within a radius, as the paper's Table 6 describes it ("the $K$
+# > nearest neighbors selected within a ball with radius $r$").
 #
 # ## Verification
 #
@@ -276,6 +276,8 @@ if HAVE_TORCH:  # gradients of sum(W * output) wrt the inputs, autograd vs torch
         np.abs(gp[0] - Pt.grad.numpy()).max(), np.abs(gf[0] - Ftq.grad.numpy()).max()
     )
 
+
+# %%
 GOLDEN = paths.tiny_data() / "golden" / "official"
 OPS = {
     "furthest_point_sample",

@@ -105,6 +105,8 @@ for k, fl in table.items():
     e = eval_flow(GT, fl)
     print(f"{k:28s} {float(objective(fl)):7.4f} {e['EPE3D']:7.4f} {100 * e['AccR']:7.1f}")
 
+
+# %%
 fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
 axes[0].plot(hist_loss, label="gradient descent")
 axes[0].axhline(float(objective(GT)), color="C2", ls="--", label="at the ground truth")
@@ -195,7 +197,7 @@ print(
 # label's motion $T_k$, frame 2's points its inverse $T_k^{-1}$ (`flow.estimate_pair`). And the
 # base of an object (the part that moves only with the camera) is seen in four views: its six
 # view-pair motions are averaged into four consistent poses (`flow.estimate_views`), which lowers
-# the base's error.
+# the base's error on average (not on every pair: below, one pair's error rises).
 
 # %%
 f12, f21 = flow.estimate_pair(pair["pc1"], pair["pc2"], preset=PRESET)

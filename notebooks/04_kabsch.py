@@ -176,7 +176,7 @@ plt.show()
 print(f"best relative error {fd_err.min():.1e} at h = {hs[fd_err.argmin()]:.0e}")
 
 # %% [markdown]
-# **Figure.** Finite differences agree with the analytic gradient to $10^{-10}$ at the best step:
+# **Figure.** Finite differences agree with the analytic gradient to about $10^{-11}$ at the best step:
 # truncation error on the right, rounding error on the left.
 #
 # ## Repeated singular values
@@ -187,7 +187,8 @@ print(f"best relative error {fd_err.min():.1e} at h = {hs[fd_err.argmin()]:.0e}"
 # every $\varepsilon$, including 0. Through the SVD it is a difference of two terms of size
 # $1/(\sigma_i^2-\sigma_j^2) \sim 1/\varepsilon$ that cancel: in floating point the cancellation
 # leaves an error of about $u/\varepsilon$ (machine precision $u$) — catastrophic in float32 —
-# and at $\varepsilon = 0$ it is $0/0$ = NaN. The analytic rule never forms those terms. The
+# and at $\varepsilon = 0$ it is $0/0$: NaN in float64, and in float32, where rounding keeps the
+# singular values apart, a finite but wrong value. The analytic rule never forms those terms. The
 # reference is a central finite difference of $R$ (float64, $h = 10^{-6}$).
 
 # %%
@@ -214,6 +215,9 @@ def directional(eps, h=1e-6):
     return np.sum(grad(LR)(a, b) * Eq), (LR(a + h * Eq, b) - LR(a - h * Eq, b)) / (2 * h)
 
 
+# %%
+
+# %%
 ours_err = np.array([abs(np.subtract(*directional(e))) for e in eps_list])
 g0 = grad(LR)(*stretched(0.0))
 svd_err = {}
@@ -228,6 +232,10 @@ if HAVE_TORCH:  # the same gradient through torch.linalg.svd (kabsch_eq with uni
             errs.append(abs(float((pa.grad.double() * torch.tensor(Eq[0])).sum()) - directional(eps)[1]))
         svd_err[str(dtype)[6:]] = np.array(errs)
 
+
+# %%
+
+# %%
 plt.figure(figsize=(5.5, 3.6))
 plt.loglog(eps_list, np.maximum(ours_err, 1e-17), "o-", label="ogc_ref, analytic (float64)")
 for name, e in svd_err.items():

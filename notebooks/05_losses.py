@@ -170,10 +170,11 @@ plt.show()
 # ## Between the two: the weight of the smoothness
 #
 # $\ell = w_{dyn}\,\ell_{dynamic} + w_{smooth}\,\ell_{smooth}$ for each mask as $w_{smooth}$
-# grows ($w_{dyn} = 10$). Without smoothness the fragmented mask is as good as the truth —
-# over-segmentation is free; with too much smoothness the one segment wins — everything collapses
-# into one object. The weight has to sit in the window between, whose width depends on how much
-# the parts move relative to each other.
+# grows ($w_{dyn} = 10$). Without smoothness the fragmented mask ties the truth (the same
+# dynamic loss) — over-segmentation is free; any smoothness weight breaks the tie towards the
+# truth, and too much of it makes the one segment win — everything collapses into one object. So
+# the weight has to sit in a window from 0 up to an edge that depends on how much the parts move
+# relative to each other.
 
 # %%
 w_smooth = np.logspace(-3, 2, 60)
@@ -367,6 +368,9 @@ if HAVE_TORCH:
         lambda o: invariance_eq(o, torch.tensor(M2[0])),
         tm,
     )
+
+
+# %%
 GOLDEN = paths.tiny_data() / "golden" / "official"
 OPS = {"dynamic_loss", "smooth_loss", "knn_loss", "ballq_loss", "invariance_loss"}
 rows = [

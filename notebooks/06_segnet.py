@@ -131,8 +131,9 @@ print(f"CPU recipe: segnet {tc.segnet!r}, {n_lite:,} parameters, {tc.n_points or
 # Training is the subject of notebooks 8 and 9; here the CPU recipe's network is fitted for a few
 # epochs on the ground-truth flow of a few objects with the losses of notebook 5 — a quick recipe
 # for this demo: a larger learning rate (3e-3), the official smoothness (radii 0.1 / 0.2, weight
-# 0.1) switched on early — and evaluated on the same objects' frames. Enough to see the masks go
-# from position-dependent noise to parts.
+# 0.1) switched on early — and evaluated on the same objects' frames. Enough to see the masks
+# change from position-dependent noise towards segments that follow the parts; not yet to find
+# them (notebooks 8 and 9 train for real).
 
 # %%
 tr_cfg = dataclasses.replace(
@@ -160,6 +161,8 @@ hist = [h["train_loss"] for h in res.history]
 for k, v in scores.items():
     print(f"{k:10s} F1 {v['F1']:5.1f}  mIoU {v['mIoU']:5.1f}  RI {v['RI']:5.1f}")
 
+
+# %%
 rows = []
 for i in (0, len(pairs) - 1):  # the first and the last training pair's frame 1
     pc = frames[i]["pc"][None]
@@ -193,9 +196,10 @@ plt.show()
 #
 # > **Paper vs code.** Where the paper and the official `MaskFormer3D` differ, `ogc_ref` follows
 # > the code: the mask head is a cosine softmax with temperature 0.05, not a plain dot product;
-# > the SA grouping is kNN within a radius (not a ball query); the decoder reads the last SA
-# > level's features (not the FP output) and its layers are pre-LayerNorm (cross-attention,
-# > self-attention, MLP, each with a residual); the input features are the coordinates. The CPU
+# > the decoder's layers are pre-LayerNorm (cross-attention, self-attention, MLP, each with a
+# > residual); the input features are the coordinates. As the paper describes them, the SA
+# > grouping is the kNN within a radius and the decoder reads the last SA level's features (the
+# > $N'$ points), not the FP output. The CPU
 # > recipe's `lite` network is smaller than the paper's and sees a subsample of each frame.
 #
 # ## Verification
@@ -238,6 +242,9 @@ if HAVE_TORCH:
         rng.uniform(0.5, 1.5, 16),
         0.1 * rng.standard_normal(16),
     )
+
+# %%
+if HAVE_TORCH:  # the attention of the decoder, and against torch.nn.MultiheadAttention
     E, H = 16, 4
     p = {
         "in_proj_weight": 0.3 * rng.standard_normal((3 * E, E)),
@@ -259,6 +266,9 @@ if HAVE_TORCH:
         dev["vs torch.nn.MultiheadAttention"] = float(
             (mha(tq, tkv, tkv, need_weights=False)[0] - attention(tq, tkv, tp, H)).abs().max()
         )
+
+
+# %%
 GOLDEN = paths.tiny_data() / "golden" / "official"
 rows_g = [
     r

@@ -135,9 +135,10 @@ for k, v in res.items():
 
 # %% [markdown]
 # Weighted Kabsch removes the noise (one rigid motion per part averages it out) but keeps each
-# part's shift; object-aware ICP removes much of the shift too. (The Outlier rate stays high
-# after both: it counts every point whose error exceeds 10 % of its flow, and these flows are a
-# few centimetres long — notebook 1.)
+# part's shift, so EPE3D falls a little and AccS, which counts only the points within a
+# centimetre, does not rise; object-aware ICP removes much of the shift too. (The Outlier rate
+# stays high after both: it counts every point whose error exceeds 10 % of its flow, and these
+# flows are a few centimetres long — notebook 1.)
 #
 # ## The error, iteration by iteration
 #

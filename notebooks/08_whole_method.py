@@ -40,7 +40,20 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ogc_ref import baselines, config, flow, icp, inference, iterative, kabsch, metrics, paths, train, viz
+from ogc_ref import (
+    baselines,
+    config,
+    flow,
+    icp,
+    inference,
+    iterative,
+    kabsch,
+    loop,
+    metrics,
+    paths,
+    train,
+    viz,
+)
 from ogc_ref.data import open_dataset
 from ogc_ref.golden import check as gcheck
 from ogc_ref.golden import format as gformat
@@ -51,6 +64,8 @@ SEEDS = [0, 1] if FAST else [0, 1, 2]
 N_TRAIN, N_VAL, N_TEST = (1, 1, 2) if FAST else (8, 3, 8)  # objects per split (each: 4 views)
 EPOCHS = 2 if FAST else None  # epochs per round; None: the recipe's own
 STAGE0 = "gt+noise:0.01" if FAST else "estimated"  # the flow of round 1
+print(viz.setting_line(FAST, SEEDS=SEEDS, N_TRAIN=N_TRAIN, N_VAL=N_VAL, N_TEST=N_TEST, EPOCHS=EPOCHS,
+                       STAGE0=STAGE0))
 
 # %% [markdown]
 # The outputs shown are those of the full run: the objects of the parameters cell, three seeds,
@@ -88,10 +103,22 @@ print(
 )
 
 # %% [markdown]
-# The recipe's sample counts (when the smoothness starts, when the learning rate decays) are
-# written for the whole training split of `sapien_tiny`. This notebook trains on fewer objects,
-# so those counts — and the epoch at which the invariance loss joins, if the number of epochs
-# changes — are scaled to keep the run's shape. The recipe also probes two seeds and keeps the
+# **The length unit.** The recipe's lengths (smoothness radii, the network's grouping radii,
+# OA-ICP's temperature, the estimator's cut-offs) are made for objects of RMS radius
+# $r_{ref}$ = `units.REFERENCE_RADIUS` = 0.35, the scale of the official SAPIEN data. With
+# `input_scale` 0 the network and OA-ICP work on clouds divided by
+# $s = \operatorname{median}_k \sqrt{\tfrac{1}{N}\sum_i \lVert p^k_i - \bar p^k\rVert^2}\,/\,r_{ref}$,
+# the median over the training clouds $P^k$ of their RMS radius over $r_{ref}$, and multiply the
+# flows they return by $s$; `flow_unit` 0 does the same for the flow estimator. No label enters
+# $s$, and a set and any scaled copy of it give the same segmentation. For `sapien_tiny`
+# $s \approx 1$.
+#
+# **The budget.** The recipe's sample counts — when the smoothness starts ($c_{smooth}$), when
+# the learning rate decays ($c_{decay}$) — are written for $P_{ref}$ pairs (the whole training
+# split of `sapien_tiny`) and $E$ epochs. A run on $P$ pairs for $E'$ epochs sees
+# $f = P E' / (P_{ref} E)$ as many samples, so `config.at_budget` multiplies both counts by $f$,
+# and the epoch at which the invariance loss joins by $E'/E$: every loss joins, and the learning
+# rate decays, at the same fraction of the run. The recipe also probes two seeds and keeps the
 # one with the lower validation loss (`ogc_ref.probe`, not in the paper); here every seed is
 # shown instead, and the same label-free choice is made at the end.
 
@@ -105,18 +132,23 @@ def at_budget(tc, n_pairs, epochs=None):
 
 # %% [markdown]
 # ## Stage 0: the initial flow
+#
+# The estimator of notebook 3 on the six flow rows of each training and validation object (view
+# pairs (0,1), (1,0), (1,2), (2,1), (2,3), (3,2)); training reads three of them per object
+# (`TrainConfig.view_sels`), each with the flow in both directions.
 
 # %%
 work = Path(tempfile.mkdtemp(prefix="ogc_nb8_"))  # estimated flows go here, never into the bundled data
-# both directions of every training pair of the training and validation objects (if estimated)
-objects = ds.names("train")[:N_TRAIN] + ds.names("val")[:N_VAL]
-FLOW0, _, q, _ = iterative.prepare_flow(
-    ds, dataclasses.replace(cfg, flow=STAGE0), work, ids=objects, splits=("train", "val"), show_progress=False
-)  # FLOW0: the flow_preds name the estimates are written under (STAGE0 itself when not estimated)
-for split, m in (q or {}).items():
+# stage 0: every flow row of the training and validation objects, estimated without labels
+# (flow.estimate_dataset writes them in the official flow_preds layout under `work`)
+FLOW0 = cfg.flow_name if STAGE0 == "estimated" else STAGE0  # the flow_preds name of round 1's flow
+for split, n_obj in (("train", N_TRAIN), ("val", N_VAL)) if STAGE0 == "estimated" else ():
+    m = flow.estimate_dataset(ds, split, FLOW0, flow_root=work, progress=False, max_objects=n_obj,
+                              estimator=cfg.flow_estimator, preset=cfg.flow_preset, unit=cfg.flow_unit)
     print(
         f"{split:5s}: {m['n_pairs']} flows, EPE3D {m['estimated']['EPE3D']:.4f} (zero flow "
-        f"{m['zero']['EPE3D']:.4f}), AccS {100 * m['estimated']['AccS']:.1f} %"
+        f"{m['zero']['EPE3D']:.4f}), AccS {100 * m['estimated']['AccS']:.1f} %, part contrast "
+        f"{m['part_contrast']['contrast']:.2f}"
     )
 TRAIN0 = iterative.flow_pairs(
     ds, "train", FLOW0, work, iterative.subset(ds, "train", N_TRAIN), view_sel=rec.view_sels
@@ -133,9 +165,9 @@ print(f"{len(TRAIN0)} training pairs, {len(VAL0)} validation pairs, {len(test_fr
 #
 # Stage 2 needs the masks of *every* point of both frames, so the network segments the full
 # frames there; object-aware ICP runs in the network's length unit (`TrainResult.input_scale`,
-# which the recipe derives from the training clouds) and refines both flows of each pair. Every round trains
-# a fresh network from the same seed (as the official scripts do): rounds differ only by their
-# flow.
+# which the recipe derives from the training clouds) and refines both flows of each pair. Every
+# round trains a fresh network from the same seed (as the official scripts do): rounds differ by
+# their flow and, in the last round, by the invariance loss.
 
 
 # %%
@@ -152,14 +184,19 @@ def oa_icp(res, pairs, n_iter, accept=cfg.icp_accept):
     return [dict(p, flow1=out[0][k], flow2=out[1][k]) for k, p in enumerate(pairs)]
 
 
-def algorithm_1(seed, train_pairs, val_pairs, tc, test):
-    rounds = []
-    for r in range(1, cfg.rounds + 1):
+# %%
+
+# %%
+def algorithm_1(seed, train_pairs, val_pairs, tc, test, rounds=cfg.rounds):
+    """Algorithm 1 with `rounds` rounds for one seed: a list of each round's network, training
+    pairs, training-flow quality, test masks and scores."""
+    out = []
+    for r in range(1, rounds + 1):
         res = train.train_model(
             train_pairs,
             val_pairs,
             dataclasses.replace(tc, seed=seed),  # stage 1
-            invariance=(r == cfg.rounds),
+            invariance=(r == rounds),  # the invariance loss in the last round only
             show_progress=False,
         )
         masks = inference.segment(
@@ -169,19 +206,20 @@ def algorithm_1(seed, train_pairs, val_pairs, tc, test):
             n_points=res.n_points,
             input_scale=res.input_scale,
         )
-        rounds.append(
+        out.append(
             {
                 "res": res,
                 "pairs": train_pairs,
                 "flow": iterative.flow_quality(train_pairs),
+                "masks": masks,
                 "test": inference.evaluate_segmentation(masks, np.stack([f["segm"] for f in test])),
                 "segments": metrics.mask_statistics(masks)["segments"],
             }
         )
-        if r < cfg.rounds:  # stage 2
+        if r < rounds:  # stage 2
             n_iter = cfg.icp_iters[r - 1]
             train_pairs, val_pairs = oa_icp(res, train_pairs, n_iter), oa_icp(res, val_pairs, n_iter)
-    return rounds
+    return out
 
 
 runs = {seed: algorithm_1(seed, TRAIN0, VAL0, tc, test_frames) for seed in SEEDS}
@@ -189,12 +227,51 @@ runs = {seed: algorithm_1(seed, TRAIN0, VAL0, tc, test_frames) for seed in SEEDS
 # %% [markdown]
 # ## What each round gives
 #
-# Test scores after each round, per seed; and what the network was selected on, without labels:
-# the validation loss of the kept epoch, its segments per cloud, and its **dynamic gain** — the
-# share of what one rigid motion leaves of the validation flow that the masks' motions explain (0
-# for a network that puts everything in one slot, 1 for masks that explain the flow exactly). The
-# label-free choice among the seeds takes the lowest validation loss of round 1, where every seed
-# learns from the same flow.
+# Each round keeps one epoch of its network, chosen without labels from two numbers that every
+# epoch records on the validation pairs:
+#
+# * the **validation loss** $L_e$: the training objective of epoch $e$'s network on the
+#   validation pairs (eq. 1 and eq. 2 with the recipe's weights, and eq. 3 once it has joined);
+# * the **dynamic gain**, with $\hat{\boldsymbol O}_e$ the one-hot argmax of the masks and
+#   $\boldsymbol 1$ every point in one slot:
+#   $$g_e = 1 - \frac{\ell_{dynamic}(\hat{\boldsymbol O}_e)}{\ell_{dynamic}(\boldsymbol 1)},$$
+#   the share of what one rigid motion per frame leaves of the flow that the segments' motions
+#   explain: 0 for everything in one slot, 1 for segments that explain the flow exactly. An epoch
+#   with $g_e <$ `min_dynamic_gain` (0.05) is **degenerate**.
+#
+# The kept epoch is the one of lowest $L_e$ among the epochs that are not degenerate (a
+# degenerate one only if all are). When the invariance loss joins, $L_e$ changes meaning, so the
+# comparison starts afresh from that epoch (as the official script resets its best loss), except
+# that a kept epoch that is not degenerate stays kept over later epochs that are. In code, from
+# the epoch records, against the epoch `train.train_model` kept:
+
+
+# %%
+def kept_epoch(history, restart_at, min_gain=rec.min_dynamic_gain):
+    """The epoch kept from the records {epoch, val_loss, val_dynamic_gain}; restart_at: the epoch
+    the invariance loss joins (None: it never does)."""
+    best = None  # (degenerate, validation loss, epoch)
+    for h in history:
+        if h["epoch"] == restart_at:
+            best = (best[0], np.inf, best[2])
+        key = (bool(h["val_dynamic_gain"] < min_gain), h["val_loss"], h["epoch"])
+        if best is None or key[:2] < best[:2]:
+            best = key
+    return best[2]
+
+
+for s in SEEDS:
+    for r, rd in enumerate(runs[s]):
+        onset = loop.invariance_epoch(tc, invariance=(r == cfg.rounds - 1))
+        mine, lib = kept_epoch(rd["res"].history, onset), rd["res"].selected["epoch"]
+        print(f"seed {s}, round {r + 1}: kept epoch {mine} (train_model kept {lib}), invariance from {onset}")
+        assert mine == lib
+
+# %% [markdown]
+# Test scores after each round, per seed; and what the network was selected on: the validation
+# loss of the kept epoch, its segments per cloud and its dynamic gain. The label-free choice among
+# the seeds takes the lowest validation loss of round 1, where every seed learns from the same
+# flow.
 
 # %%
 R = cfg.rounds
@@ -226,6 +303,9 @@ print(
     + ", ".join(map(str, range(1, R + 1)))
 )
 
+# %%
+
+# %%
 fig, axes = plt.subplots(1, 2, figsize=(11, 3.3))
 for i, s in enumerate(SEEDS):
     for r, rd in enumerate(runs[s]):
@@ -252,21 +332,17 @@ plt.show()
 #
 # * **The seeds differ by several points of test F1** in round 1, with the same data, flow and
 #   recipe: one run would rank methods by chance, which is why three are shown.
-# * **Round 2 raises the mean F1 a little and narrows the spread**, and most of its networks
-#   explain their training flow far *better*: their dynamic gain is several times round 1's. But
-#   much of the rise is not a better segmentation:
-# * **A collapse can look like a gain.** In the round 2 of one seed the dynamic gain drops to 0
-#   when the invariance loss joins (notebook 9: one segment has no smoothness and no invariance
-#   loss), and the selection, which starts afresh when the loss changes, keeps an epoch of that
-#   collapsed network: almost one segment per frame. Its precision is the highest of the OGC
-#   runs, and its F1 rises towards that of one segment, the floor of notebook 1 (below) — a
-#   higher F1 without a better segmentation, and more than the mean's rise; the label-free
-#   columns (segments, gain) show it without looking at a label.
+# * **Round 2 raises the mean F1 and narrows the spread**, and its networks explain their
+#   validation flow far *better*: their dynamic gain is several times round 1's. That flow is
+#   round 1's after object-aware ICP, rigid per segment of round 1's masks (below), so the gain
+#   says how well round 2 learnt round 1's segments back, not how well it found the parts. Round
+#   2 keeps about two segments per validation cloud on every seed, where the test frames have
+#   about three parts (the ranking below).
 # * **The label-free choice** among the seeds, the lowest round-1 validation loss, picks the seed
-#   with the fewest segments: a coarser segmentation has a lower smoothness loss, so a lower
-#   validation loss does not mean better masks.
+#   with the fewest segments, and its round 2 is the lowest of the three: a coarser segmentation
+#   has a lower smoothness loss, so a lower validation loss does not mean better masks.
 #
-# Why does round 2 gain so little? It learns from round 1's flow after object-aware ICP.
+# Why does round 2 gain only this much? It learns from round 1's flow after object-aware ICP.
 #
 # ## What object-aware ICP did to the flow
 #
@@ -307,6 +383,9 @@ def flow_row(pairs):
     }
 
 
+# %%
+
+# %%
 n_iter = cfg.icp_iters[0]
 stats = {(s, r): flow_row(rd["pairs"]) for s in SEEDS for r, rd in enumerate(runs[s])}
 other = "closer" if cfg.icp_accept == "all" else "all"  # the other acceptance rule, on the same round-1 masks
@@ -330,6 +409,10 @@ for s in SEEDS:
             + (f" | {runs[s][0]['segments']:.2f} segments per test frame" if key == 0 else "")
         )
 
+
+# %%
+
+# %%
 pair_i = 0
 xy = viz.principal_plane(TRAIN0[pair_i]["pc1"])
 maps = [
@@ -405,6 +488,71 @@ for s in SEEDS:
 # ground truth: round 2 has learnt back much of round 1's segmentation, its mistakes included.
 # The rounds pass on only what round 1's masks contain, and at this scale that is little.
 #
+# ## Table 5: one, two or three rounds
+#
+# The paper's Table 5 runs Algorithm 1 with $R = 1, 2, 3$ rounds, the invariance loss in the last
+# round of each run. So $R = 1$ is one round with the invariance loss; $R = 3$ trains two rounds
+# without it, each followed by object-aware ICP (20, then 10 iterations), and a third with it. The
+# flow a round learns from depends only on the rounds before it, so the runs share it. Below:
+# each run's test scores after its last round (mean over the seeds), the same F1 on the test
+# frames with at least three true parts (the appendix's harder subset), the quality of the flow
+# its last round learnt from (EPE3D, AccS and the part contrast of notebook 3: the share of the
+# true parts' relative motion that the flow carries), and the paper's row.
+
+# %%
+ROUNDS, COLS = (1, 2, 3), ["AP", "PQ", "F1", "Pre", "Rec", "mIoU", "RI"]
+PAPER_T5 = {  # the paper's Table 5 (SAPIEN): AP, PQ, F1, Pre, Rec, mIoU, RI
+    1: (45.9, 47.7, 62.3, 60.2, 64.5, 60.2, 72.3),
+    2: (55.6, 50.6, 65.1, 65.0, 65.2, 60.9, 73.4),
+    3: (56.3, 50.7, 65.4, 65.1, 65.8, 61.1, 73.7),
+}
+by_R = {n: {} for n in ROUNDS}
+for n in ROUNDS:  # the runs of the sections above are Algorithm 1 with cfg.rounds rounds
+    for sd in SEEDS:
+        by_R[n][sd] = runs[sd] if n == cfg.rounds else algorithm_1(sd, TRAIN0, VAL0, tc, test_frames, n)
+test_segms = np.stack([f["segm"] for f in test_frames])
+hard = np.array([len(np.unique(g)) >= 3 for g in test_segms])  # frames with >= 3 true parts
+one_masks = np.eye(cfg.train.n_slot)[np.zeros_like(test_segms)]  # every point in one segment
+
+
+def scores_of(masks):
+    """Test scores on all frames, and F1 on the frames with >= 3 true parts."""
+    return inference.evaluate_segmentation(masks, test_segms) | {
+        "hard F1": inference.evaluate_segmentation(masks[hard], test_segms[hard])["F1"]}
+
+
+t5 = {}
+for n in ROUNDS:
+    last = [by_R[n][s][-1] for s in SEEDS]
+    sc = [scores_of(rd["masks"]) for rd in last]
+    t5[n] = {k: np.mean([x[k] for x in sc]) for k in [*COLS, "hard F1"]} | {
+        "F1 std": np.std([x["F1"] for x in sc]),
+        **{k: np.mean([rd["flow"][k] for rd in last]) for k in ("EPE3D", "AccS", "part_contrast")},
+    }
+t5["one segment"] = scores_of(one_masks)
+print(f"{hard.sum()} of {len(hard)} test frames have >= 3 true parts")
+print(f"{'R':>11s}" + "".join(f"{c:>6s}" for c in COLS) + f" {'± F1':>5s} {'F1>=3':>6s} | last round's flow: "
+      f"{'EPE3D':>6s} {'AccS %':>6s} {'contrast':>8s} | paper F1 (AP)")
+for n, r in t5.items():
+    flow_cols = f"{r['EPE3D']:6.4f} {100 * r['AccS']:6.1f} {r['part_contrast']:8.2f}" if n in PAPER_T5 else ""
+    paper = f"{PAPER_T5[n][2]:.1f} ({PAPER_T5[n][0]:.1f})" if n in PAPER_T5 else ""
+    std = f"{r['F1 std']:5.1f}" if "F1 std" in r else " " * 5
+    row = "".join(f"{r[c]:6.1f}" for c in COLS) + f" {std} {r['hard F1']:6.1f}"
+    print(f"{n:>11}{row} | {'':19s}{flow_cols:22s} | {paper}")
+
+# %% [markdown]
+# **Table 5 at this scale.** As in the paper, the second round adds the most and the third
+# little: mean F1 up by several points from $R = 1$ to $R = 2$, and by less than a point from 2 to 3
+# (the paper: 62.3, 65.1, 65.4). And the flow sharpens round by round in the sense that matters
+# here: object-aware ICP raises the share of the parts' relative motion the flow carries (the
+# part contrast) after each round, while AccS stays below stage 0's (the base's alignment,
+# above). But every row
+# stays below the one-segment floor on all frames, and 15 or more points below the paper's row;
+# on the frames with at least three parts, where one segment is a poor answer, the third round
+# is the only one above it. $R = 1$, one round with the invariance loss, is below round 1 of the
+# two-round runs, trained alike without it (the table "What each round gives"): on the
+# estimator's flow alone the invariance loss does not help a single round here.
+#
 # ## The ranking against the baselines
 #
 # The paper's Table 1 baselines: WardLinkage and DBSCAN cluster the geometry of a frame; TrajAffn
@@ -432,6 +580,11 @@ NAMES = {
 }
 if FAST:
     NAMES.pop("ssc")
+
+
+# %%
+
+# %%
 segms = np.stack([p["segm1"] for p in test_with_flow])
 table, chosen_param, labels_of, segments = (
     {},
@@ -464,6 +617,9 @@ for k in order:
     print(f"{k:28s}" + "".join(f"{table[k][c]:7.1f}" for c in cols) + f"  {segments[k]:5.2f}" + extra)
 print(f"{'ground truth':28s}" + " " * 7 * len(cols) + f"  {segments['ground truth']:5.2f}")
 
+# %%
+
+# %%
 fig, ax = plt.subplots(figsize=(7.5, 3))
 ax.barh(
     range(len(order)),
@@ -520,13 +676,21 @@ viz.show_segmentation_grid(rows, dpi=100)
 # ## What the outputs say
 #
 # At this scale — a few objects, minutes of training, a flow estimator that misses most of the
-# moving parts' motions (above) — OGC segments single frames better than every classical
-# baseline, whether it reads the same flow (TrajAffn, SSC) or only the geometry (WardLinkage,
-# DBSCAN); but it does not clear the floor of notebook 1: one segment per frame scores at least
-# as high an F1, because the bases hold most of the points and the flow separates only a
-# minority of the moving parts. Round 2 adds little here, and part of what it adds is a collapse,
-# for the reasons shown above. The paper's numbers
-# (Table 1: OGC F1 65.1 on SAPIEN) come from 13,682 training objects, 40 epochs per round and
+# moving parts' motions (above):
+#
+# * **Against the classical baselines**, on F1: OGC's round 2 ties TrajAffn, which clusters the
+#   same flow at test time, and is ahead of SSC and of the two geometric baselines (WardLinkage,
+#   DBSCAN); round 1 is below TrajAffn. On the per-frame mIoU, TrajAffn, WardLinkage and SSC
+#   score higher than either round of OGC, and TrajAffn also on RI: they split each frame into
+#   more pieces that overlap the parts, where OGC keeps a frame in about two segments.
+# * **Nothing here clears the floor of notebook 1**: one segment per frame has the highest F1
+#   (and the lowest mIoU), because the bases hold most of the points and the flow separates only
+#   a minority of the moving parts.
+# * **Round 2 adds a few points** on average, narrows the spread between seeds, and on every
+#   seed agrees with its own round 1 far better than with the truth.
+#
+# The paper's Table 1 (F1 on SAPIEN: OGC 65.1, OGC_sup 62.0, WardLinkage 40.1, SSC 28.2,
+# TrajAffn 22.0, DBSCAN 20.4) comes from 13,682 training objects, 40 epochs per round and
 # FlowStep3D's flow; notebook 9 shows what the losses do when the flow is the true one.
 #
 # > **Paper vs code.** Algorithm 1 as the official scripts run it: every round trains a fresh
@@ -581,24 +745,14 @@ assert all(np.isfinite(v) for k in table for v in table[k].values())
 assert all(stats[s, 1]["EPE3D"] != stats[s, 0]["EPE3D"] for s in SEEDS)  # stage 2 changed the flow
 if not FAST:  # the claims of the text, on the full run
     gain = {(s, r): runs[s][r]["res"].selected["dynamic_gain"] for s in SEEDS for r in range(R)}
-    collapsed = [s for s in SEEDS if runs[s][-1]["res"].selected["segments"] < 1.2]
     ogc, ogc1 = table[f"OGC, round {R} (Algorithm 1)"], table["OGC, round 1"]
     assert f1[:, 0].max() - f1[:, 0].min() > 3  # seeds differ by several points
-    assert f1[:, 1].mean() > f1[:, 0].mean() and f1[:, 1].std() < f1[:, 0].std()  # a little higher, narrower
-    assert all(gain[s, 1] > 3 * gain[s, 0] for s in SEEDS if s not in collapsed)  # explains its flow better
-    assert len(collapsed) == 1  # one seed collapses when the invariance loss joins
-    c, inv_ep = collapsed[0], tc.aug_transform_epoch  # epochs 1..inv_ep without the invariance loss
-    h = runs[c][-1]["res"].history
-    assert h[inv_ep - 1]["val_dynamic_gain"] > 0.3 and all(x["val_dynamic_gain"] < 0.1 for x in h[inv_ep:])
-    assert runs[c][-1]["res"].selected["epoch"] > inv_ep and gain[c, 1] < 0.05
-    assert runs[c][1]["test"]["Pre"] == max(runs[s][r]["test"]["Pre"] for s in SEEDS for r in range(R))
-    assert runs[c][0]["test"]["F1"] < runs[c][1]["test"]["F1"] <= table["one segment"]["F1"]
-    assert (
-        runs[c][1]["test"]["F1"] - runs[c][0]["test"]["F1"] > f1[:, 1].mean() - f1[:, 0].mean()
-    )  # > the rise
-    assert runs[chosen][0]["res"].selected["segments"] == min(
-        runs[s][0]["res"].selected["segments"] for s in SEEDS
-    )
+    assert 1 < f1[:, 1].mean() - f1[:, 0].mean() < 8 and f1[:, 1].std() < f1[:, 0].std()  # higher, narrower
+    assert all(gain[s, 1] > 3 * gain[s, 0] for s in SEEDS)  # several times round 1's gain
+    assert all(1.9 <= runs[s][1]["res"].selected["segments"] <= 2.2 for s in SEEDS)  # about two per cloud
+    assert 2.5 < segments["ground truth"] < 3.5  # ... where the test frames have about three parts
+    seg1 = {s: runs[s][0]["res"].selected["segments"] for s in SEEDS}
+    assert seg1[chosen] == min(seg1.values()) and f1[SEEDS.index(chosen), 1] == f1[:, 1].min()
     for s in SEEDS:  # OA-ICP: EPE3D falls, on the moving parts; the base's error rises; AccS falls
         st0, st1, oth = stats[s, 0], stats[s, 1], stats[s, other]
         assert st1["EPE3D"] < st0["EPE3D"] and st1["AccS"] < st0["AccS"]
@@ -607,12 +761,24 @@ if not FAST:  # the claims of the text, on the full run
         if other == "closer":  # the closer rule keeps the base's alignment, lowers EPE3D almost as much
             assert oth["AccS"] > st1["AccS"] + 0.05 and oth["base"] < st1["base"]
             assert oth["EPE3D"] < st0["EPE3D"] and oth["EPE3D"] - st1["EPE3D"] < 0.002
-    classical = ("WardLinkage", "DBSCAN", "TrajAffn", "SSC")
-    assert all(
-        min(ogc["F1"], ogc1["F1"]) > table[k]["F1"] for k in classical
-    )  # above the classical baselines
-    assert table["one segment"]["F1"] >= max(ogc["F1"], ogc1["F1"])  # ... not above the floor
     assert all(agree[s] > runs[s][1]["test"]["F1"] + 15 for s in SEEDS)  # round 2 learns round 1 back
+    # the ranking: round 2 ties TrajAffn on F1 and beats the other baselines; the per-frame metrics
+    assert abs(ogc["F1"] - table["TrajAffn"]["F1"]) < 1 and ogc1["F1"] < table["TrajAffn"]["F1"]
+    assert all(ogc["F1"] > table[k]["F1"] for k in ("WardLinkage", "DBSCAN", "SSC"))
+    assert all(table[k]["mIoU"] > max(ogc["mIoU"], ogc1["mIoU"]) for k in ("TrajAffn", "WardLinkage", "SSC"))
+    assert table["TrajAffn"]["RI"] > max(ogc["RI"], ogc1["RI"])
+    assert segments[f"OGC, round {R} (Algorithm 1)"] < 2.2  # about two segments per frame
+    one = table["one segment"]  # the floor: the highest F1, the lowest mIoU
+    assert one["F1"] == max(t["F1"] for t in table.values())
+    assert one["mIoU"] == min(t["mIoU"] for t in table.values())
+    assert all(runs[chosen][r]["segments"] < 2.5 for r in range(R))  # the figure: one or two segments
+    # Table 5
+    assert t5[2]["F1"] - t5[1]["F1"] > 3 and 0 <= t5[3]["F1"] - t5[2]["F1"] < 1
+    assert t5[1]["part_contrast"] < t5[2]["part_contrast"] < t5[3]["part_contrast"]
+    assert max(t5[2]["AccS"], t5[3]["AccS"]) < t5[1]["AccS"]
+    assert all(t5[n]["F1"] < t5["one segment"]["F1"] and PAPER_T5[n][2] - t5[n]["F1"] > 15 for n in ROUNDS)
+    assert [n for n in ROUNDS if t5[n]["hard F1"] > t5["one segment"]["hard F1"]] == [3]
+    assert t5[1]["F1"] < f1[:, 0].mean()  # R = 1 (with the invariance loss) below round 1 without it
 print("all checks passed")
 
 # %% [markdown]

@@ -54,6 +54,7 @@ FAST, HAVE_TORCH = viz.notebook_setup()  # FAST: a shorter run of the same noteb
 N_TRAIN, N_VAL, N_TEST = (2, 1, 2) if FAST else (8, 2, 12)  # objects per split (each: 4 views)
 EPOCHS = 3 if FAST else 10
 SEED = 0
+print(viz.setting_line(FAST, N_TRAIN=N_TRAIN, N_VAL=N_VAL, N_TEST=N_TEST, EPOCHS=EPOCHS))
 
 # %% [markdown]
 # ## Four runs, alike but for one loss
@@ -190,6 +191,10 @@ for name, res in runs.items():
         f"{k['gain']:7.2f}{k['invariance']:19.4f}"
     )
 
+
+# %%
+
+# %%
 unit = np.float32(runs["full"].input_scale)  # the recipe's length unit, derived from the training clouds
 val = stack_pairs(val_pairs, base.n_points)  # epoch 0: the untrained network every run starts from
 val = (val[0] / unit, val[1] / unit, val[2])
@@ -201,6 +206,8 @@ print(
     f"untrained: {t0['segments']:.2f} segments per validation cloud, the largest holding "
     f"{100 * t0['largest']:.0f} % of its points; dynamic gain {t0['dynamic_gain']:.2f}"
 )
+
+# %%
 fig, axes = plt.subplots(1, 2, figsize=(10, 3.2))
 for i, (name, res) in enumerate(runs.items()):
     ep = [0] + [h["epoch"] for h in res.history]
@@ -255,12 +262,14 @@ print(
 #   curves coincide up to the grey line). After it, the full run's masks of two augmented views
 #   of a test frame agree better (the invariance column), and the full run ends several F1 points
 #   higher — more than the paper's 3.8, but from one seed on a few objects, and notebook 8 shows
-#   seeds that differ by as much.
-# * **The floor.** At this scale even the best run, the full loss, only about reaches the F1 of
-#   the one-segment answer (and so of the collapsed run): on frames of two or three parts, one
-#   segment still matches the base with IoU above 0.5 (notebook 1) — the reason the paper gives
-#   for the fair score of its row without $\ell_{dynamic}$, and why the paper adds tables on
-#   frames of three or more parts.
+#   seeds that differ by as much. It also ends with fewer segments per frame, further from the
+#   truth's count, and most of its gain is precision, little of it recall: part of what the
+#   invariance loss adds here is segments merged, not parts found.
+# * **The floor.** The full loss, the best of the four runs on F1, ties the one-segment answer
+#   (and so the collapsed run), with about two segments per frame where the truth has about
+#   three: on frames of two or three parts, one segment still matches the base with IoU above
+#   0.5 (notebook 1) — the reason the paper gives for the fair score of its row without
+#   $\ell_{dynamic}$, and why the paper adds tables on frames of three or more parts.
 #
 # > **Paper vs code.** The paper's ablation trains the official network for the full schedule on
 # > SAPIEN's 13,682 training objects with FlowStep3D's flow. Here: the CPU recipe's network on a
@@ -342,7 +351,12 @@ if not FAST:  # the claims of the text, on the full run
     assert k["full"]["invariance"] < k["w/o invariant"]["invariance"]  # the full run is more invariant
     assert t["full"]["F1"] > t["w/o invariant"]["F1"] + 3  # several points higher
     assert t["full"]["F1"] == max(t[n]["F1"] for n in others)  # the best run
-    assert abs(t["full"]["F1"] - t["one segment"]["F1"]) < 2  # about the floor
+    assert abs(t["full"]["F1"] - t["one segment"]["F1"]) < 2  # ties the floor
+    full, noinv = t["full"], t["w/o invariant"]  # fewer segments, further from the truth's count
+    assert full["segments"] < noinv["segments"]
+    assert abs(full["segments"] - gt_segments) > abs(noinv["segments"] - gt_segments)
+    assert full["Pre"] - noinv["Pre"] > 2 * (full["Rec"] - noinv["Rec"]) > 0  # most of the gain is precision
+    assert abs(full["segments"] - 2) < 0.25 and 2.5 < gt_segments < 3.5  # about two, the truth about three
 print("all checks passed")
 
 # %% [markdown]

@@ -19,7 +19,8 @@
 # each moving rigidly and on its own between the four frames of a sequence. The segments to find
 # are now whole objects, not parts of one — the use of OGC beyond articulated objects. The paper's
 # Table 2 (F1 on OGC-DR): OGC 89.4, its supervised counterpart OGC_sup 87.6, SSC 84.2,
-# WardLinkage 82.5, DBSCAN 81.6, TrajAffn 57.8 — OGC ahead of every classical method.
+# WardLinkage 82.5, DBSCAN 81.6, TrajAffn 57.8 — OGC ahead of every classical method on F1 (on
+# precision alone WardLinkage's 93.9, SSC's 92.5 and DBSCAN's 85.8 are above OGC's 85.6).
 #
 # `ogc_ref` bundles `ogcdr_tiny`: rooms built the same way from simple procedural shapes (not
 # ShapeNet), in the official OGC-DR layout, with the official generator's dynamics. This
@@ -34,8 +35,10 @@ from pathlib import Path
 import numpy as np
 from IPython.display import Image, display
 
-from ogc_ref import baselines, config, inference, iterative, ops, viz
+from ogc_ref import baselines, config, flow, inference, iterative, losses, ops, paths, viz
 from ogc_ref.data import open_dataset
+from ogc_ref.golden import check as gcheck
+from ogc_ref.golden import format as gformat
 
 # %% tags=["parameters"]
 FAST, HAVE_TORCH = viz.notebook_setup()  # FAST: a shorter run of the same notebook
@@ -43,6 +46,7 @@ N_TRAIN, N_VAL, N_TEST = (1, 1, 2) if FAST else (6, 1, 8)  # rooms per split (ea
 EPOCHS = 2 if FAST else None  # epochs per round; None: the recipe's own
 STAGE0 = "gt+noise:0.01" if FAST else "estimated"  # the flow of round 1
 SEED = 0
+print(viz.setting_line(FAST, N_TRAIN=N_TRAIN, N_VAL=N_VAL, N_TEST=N_TEST, EPOCHS=EPOCHS, STAGE0=STAGE0))
 
 # %% [markdown]
 # ## A room
@@ -70,10 +74,11 @@ print(
 # reference radius), and its smoothness radii scaled to that density. The official OGC-DR radii (0.02 /
 # 0.04) are meant for 2048 points per room; with $N$ points on the same surfaces the $k$ nearest
 # neighbours of a point lie about $\sqrt{2048/N}$ times farther (surface spacing
-# $\sim 1/\sqrt{N}$), so the same neighbourhoods need radii that much larger: $\times 2.8$ at 256
-# points. The check, on a room of the set: the share of each point's 8 nearest neighbours that
-# fall inside the kNN radius, at the set's 1024 points with the radius scaled to them, and at 256
-# points with the official and with the recipe's radius.
+# $\sim 1/\sqrt{N}$), so the same neighbourhoods need radii about that much larger: $\times 2.8$
+# at 256 points, which the recipe rounds to $\times 3$ (0.06 / 0.12). The check, on a room of
+# the set: the share of each point's 8 nearest neighbours that fall inside the kNN radius, at
+# the set's 1024 points with the radius scaled to them, and at 256 points with the official and
+# with the recipe's radius.
 
 # %%
 cfg = config.preset("tiny-ogcdr")
@@ -102,14 +107,15 @@ dense_share, official_share, recipe_share = share.values()
 # Stage 0 estimates the flow of every training and validation pair without labels (notebook 3);
 # then `iterative.run_ogc` runs the loop that notebook 8 writes out: train, segment, refine the
 # flow by object-aware ICP, train again, the invariance loss in the last round. One seed; the
-# recipe's sample counts scaled to the rooms used here, as in notebook 8.
+# recipe's sample counts scaled to the rooms used here by `config.at_budget`, as in notebook 8
+# (every count times the share of the recipe's samples the run sees).
 
 # %%
 objects = ds.names("train")[:N_TRAIN] + ds.names("val")[:N_VAL]
-FLOW0, _, q, _ = iterative.prepare_flow(
-    ds, dataclasses.replace(cfg, flow=STAGE0), work, ids=objects, splits=("train", "val"), show_progress=False
-)  # FLOW0: the flow_preds name the estimates are written under (STAGE0 itself when not estimated)
-for split, m in (q or {}).items():
+FLOW0 = cfg.flow_name if STAGE0 == "estimated" else STAGE0  # the flow_preds name of round 1's flow
+for split, n_obj in (("train", N_TRAIN), ("val", N_VAL)) if STAGE0 == "estimated" else ():
+    m = flow.estimate_dataset(ds, split, FLOW0, flow_root=work, progress=False, max_objects=n_obj,
+                              estimator=cfg.flow_estimator, preset=cfg.flow_preset, unit=cfg.flow_unit)
     print(
         f"{split:5s}: {m['n_pairs']} flows, EPE3D {m['estimated']['EPE3D']:.4f} (zero flow "
         f"{m['zero']['EPE3D']:.4f}), AccS {100 * m['estimated']['AccS']:.1f} %"
@@ -219,10 +225,11 @@ print(
 # ## What the outputs show
 #
 # * **Object-aware ICP helps on rooms, and so does round 2**: it lowers the training flow's
-#   EPE3D, its AccS rises with it, and round 2 — trained on the refined flow — scores a higher test
-#   F1 than round 1. Each object of a room is a solid moving on its own, and no object dominates a
-#   room the way the base dominates an articulated object (notebook 8, where the refit raised the
-#   error on the base and AccS fell).
+#   EPE3D, its AccS rises with it (round 1's training pairs against round 2's, the lines
+#   "round 1" and "round 2"; stage 0's line pools all six flow rows of each room), and round 2
+#   — trained on the refined flow — scores a higher test F1 than round 1. Each object of a room
+#   is a solid moving on its own, and no object dominates a room the way the base dominates an
+#   articulated object (notebook 8, where the refit raised the error on the base and AccS fell).
 # * **OGC under-segments**: about half as many segments per room as there are objects; in the
 #   figure one slot holds several pieces of furniture, even far apart ones — a slot is a mask
 #   over the whole room, and nothing in the losses asks for a slot to be connected.
@@ -236,11 +243,54 @@ print(
 #   segment rarely matches an object with IoU above 0.5.
 #
 # > **Paper vs code.** OGC-DR's rooms hold ShapeNet furniture and 2048 points per frame, and
-# > OGC trains on 3,750 training rooms with FlowStep3D's flow for 40 epochs per round. Here:
+# > OGC trains on 3,750 training rooms with FlowStep3D's flow for 40 epochs. Here:
 # > procedural furniture, the CPU recipe's network on 256-point subsamples, a few rooms, the
 # > scene-flow estimator of notebook 3, one seed.
+#
+# ## Verification
+#
+# What changes for rooms is the smoothness loss's neighbourhoods (eq. 2 with the recipe's radii)
+# and the official OGC-DR network. Eq. 2 on a room written in a few lines of PyTorch from its
+# definition — per point, the L1 distance of its mask to its neighbours' masks, averaged; the
+# $k$ nearest neighbours within the kNN radius (a neighbour beyond it counts as the point
+# itself) weighted 3, and the first $k$ points within the ball radius weighted 1 — against
+# `losses.smooth_loss`, value and gradient; and the recorded official cases for OGC-DR (its
+# smoothness losses at 1024 points and the OGC-DR network) through `ogc_ref.golden`.
 
 # %%
+P = sub[None].astype(np.float64)
+M = np.random.default_rng(2).dirichlet(np.ones(rec.n_slot), rec.n_points)[None]
+hoods = dict(knn=dict(k=rec.knn_k, radius=rec.knn_radius),
+             ball_q=dict(k=rec.ball_q_k, radius=rec.ball_q_radius))  # the recipe's neighbourhoods
+dev = None
+if HAVE_TORCH:
+    import torch
+    from autograd import grad
+
+    nb_knn = ops.knn_within_radius(rec.knn_k, rec.knn_radius, P, P)[0]  # beyond the radius: the point itself
+    nb_ball = ops.ball_query(rec.ball_q_radius, rec.ball_q_k, P, P)[0]
+    tm = torch.tensor(M[0], requires_grad=True)
+    eq2 = sum(w * (tm[:, None] - tm[idx]).abs().sum(-1).mean() for w, idx in ((3.0, nb_knn), (1.0, nb_ball)))
+    eq2.backward()
+    ours = losses.smooth_loss(P, M, **hoods)
+    g = grad(lambda m: losses.smooth_loss(P, m, **hoods))(M)
+    dev = max(abs(float(ours) - eq2.item()), np.abs(g[0] - tm.grad.numpy()).max())
+GOLDEN = paths.tiny_data() / "golden" / "official"
+rows_g = [
+    r
+    for c in gformat.load_manifest(GOLDEN)["cases"]
+    if c["op"] in {"smooth_loss", "knn_loss", "ballq_loss", "segnet"} and "ogcdr" in c["name"]
+    for r in gcheck.check_case(c, gformat.load_case(GOLDEN, c))
+]
+print(
+    (f"eq. 2 in PyTorch vs ogc_ref on a room (value and gradient): max |difference| {dev:.1e}; "
+     if dev is not None else "")
+    + f"official OGC-DR cases: {sum(r.ok for r in rows_g)} of {len(rows_g)} outputs agree"
+)
+
+# %%
+assert dev is None or dev < 1e-12
+assert len(rows_g) >= 10 and all(r.ok for r in rows_g), [r for r in rows_g if not r.ok]
 assert all(np.isfinite(v) for t in table.values() for v in t.values())
 assert (
     abs(recipe_share - dense_share) < 0.15 and official_share < 0.5 * recipe_share

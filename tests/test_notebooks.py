@@ -7,7 +7,8 @@ forced by OGC_REF_NO_TORCH=1; without torch only the golden path runs.
 
 The notebooks are executed from their paired jupytext sources' .ipynb files (what GitHub
 shows); when jupytext is importable, the .ipynb cells are also checked to be in sync with the
-.py sources.
+.py sources. The committed outputs must be the full setting's (each notebook prints its setting
+first); `pytest -m slow` executes the full setting, whose claims cells check the text's numbers.
 """
 
 from __future__ import annotations
@@ -29,13 +30,13 @@ HAVE_TORCH = importlib.util.find_spec("torch") is not None
 BUDGET_S = 90.0  # per notebook, fast setting, 2 cores
 
 
-def _run(path: Path, env: dict) -> float:
+def _run(path: Path, env: dict, timeout: int = 300) -> float:
     nb = nbformat.read(path, as_version=4)
     old = {k: os.environ.get(k) for k in env}
     os.environ.update(env)  # the kernel inherits the environment of this process
     try:
         client = nbclient.NotebookClient(
-            nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(NB_DIR)}}
+            nb, timeout=timeout, kernel_name="python3", resources={"metadata": {"path": str(NB_DIR)}}
         )
         t0 = time.perf_counter()
         client.execute()  # raises CellExecutionError on any failing cell (incl. the asserts)
@@ -88,3 +89,33 @@ def test_notebook_in_sync_with_source(path):
 def test_notebooks_small():
     total = sum(p.stat().st_size for p in NB_DIR.rglob("*") if p.is_file())
     assert total <= 3.5e6, f"notebooks/ is {total / 1e6:.1f} MB"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_committed_outputs_are_the_full_setting(path):
+    """The parameters cell prints the setting it ran (viz.setting_line); what is committed, and
+    what the text describes, is the full setting's run, never the short one."""
+    nb = nbformat.read(path, as_version=4)
+    (params,) = [c for c in nb.cells if c.cell_type == "code" and "parameters" in c.metadata.get("tags", [])]
+    assert "viz.setting_line(FAST" in params.source, f"{path.name}: its parameters cell prints no setting"
+    text = "".join(o.get("text", "") for o in params.outputs if o.get("output_type") == "stream")
+    assert text.startswith("full setting"), f"{path.name} is committed with the outputs of: {text.strip()!r}"
+
+
+MAX_CELL_LINES = 40  # a code cell a reader can hold in view
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_code_cells_are_short(path):
+    nb = nbformat.read(path, as_version=4)
+    long = [(i, c.source.split("\n")[0]) for i, c in enumerate(nb.cells)
+            if c.cell_type == "code" and len(c.source.rstrip("\n").split("\n")) > MAX_CELL_LINES]
+    assert not long, f"{path.name}: code cells over {MAX_CELL_LINES} lines: {long}"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_notebook_full_setting(path):
+    """The full setting, whose outputs are committed: its claims cells (`if not FAST`) check that
+    every sentence of the text that states a result holds of the outputs beside it."""
+    _run(path, {"OGC_REF_FAST": "0", "OGC_REF_NO_TORCH": "0" if HAVE_TORCH else "1"}, timeout=3600)

@@ -42,9 +42,12 @@ from ._validate import check_array, check_positive
 
 __all__ = [
     "furthest_point_sample",
+    "furthest_point_sample_reference",
     "knn",
+    "knn_reference",
     "three_nn",
     "ball_query",
+    "ball_query_reference",
     "knn_within_radius",
     "gather",
     "gather_reference",
@@ -286,6 +289,29 @@ def _fps_raw(x, npoint):
     return out
 
 
+def furthest_point_sample_reference(xyz, npoint: int):
+    """`furthest_point_sample` as its rule reads, one cloud and one pick at a time (slow).
+
+    xyz: (B, N, 3).  Returns idx (B, npoint) int64: point 0 first; each next pick the point whose
+    squared distance to the nearest pick so far is the largest, equal maxima broken by the
+    kernel's order (`_fps_priority`). Equals `furthest_point_sample`.
+    """
+    x = onp.asarray(xyz)
+    b, n, _ = x.shape
+    out = onp.zeros((b, npoint), dtype=onp.int64)
+    if n == 0:
+        return out
+    rank = onp.empty(n, dtype=onp.int64)
+    rank[_fps_priority(n)] = onp.arange(n)
+    for bi in range(b):
+        nearest = onp.full(n, 1e10, dtype=x.dtype)  # d^2 to the nearest pick
+        for j in range(1, npoint):
+            nearest = onp.minimum(nearest, _pair_sqdist(x[bi], x[bi, out[bi, j - 1]]))
+            ties = onp.flatnonzero(nearest == nearest.max())
+            out[bi, j] = ties[onp.argmin(rank[ties])]
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # neighbour searches
 # ----------------------------------------------------------------------------------------------
@@ -403,6 +429,26 @@ def knn(k: int, unknown, known, *, method: str = "auto"):
     _check_points("known", known, "M", dims)
     dt = _common_float(unknown, known)
     d2, idx = _knn_raw(int(k), _as_raw(unknown, dt), _as_raw(known, dt), method)
+    return onp.sqrt(d2), idx
+
+
+def knn_reference(k: int, unknown, known):
+    """`knn` as its rule reads, one query at a time (slow): the k points of `known` of smallest
+    d^2, equal d^2 in index order; a slot with no point (k > M) or a d^2 not below the kernel's
+    initial 1e40 holds dist +inf and index 0. unknown: (B, N, 3), known: (B, M, 3); returns
+    (dist (B, N, k), idx (B, N, k) int64). Equals `knn`."""
+    u, kn = onp.asarray(unknown), onp.asarray(known)
+    dt = u.dtype
+    lim = dt.type(_KNN_INIT) if float(onp.finfo(dt).max) > _KNN_INIT else dt.type(onp.inf)
+    b, n, _ = u.shape
+    d2 = onp.full((b, n, k), onp.inf, dtype=dt)
+    idx = onp.zeros((b, n, k), dtype=onp.int64)
+    for bi in range(b):
+        for q in range(n):
+            d = _pair_sqdist(kn[bi], u[bi, q])
+            order = onp.lexsort((onp.arange(len(d)), d))[:k]  # by d^2, then by index
+            order = order[d[order] < lim]
+            d2[bi, q, : len(order)], idx[bi, q, : len(order)] = d[order], order
     return onp.sqrt(d2), idx
 
 
@@ -574,6 +620,23 @@ def ball_query(radius: float, nsample: int, xyz, new_xyz, *, method: str = "auto
     for bi in range(b):
         out[bi] = _SEARCH_CACHE.get(("ball", r2.item(), int(nsample), method), (x[bi], c[bi]),
                                     lambda bi=bi: one(bi))[0]
+    return out
+
+
+def ball_query_reference(radius: float, nsample: int, xyz, new_xyz):
+    """`ball_query` as its rule reads, one centre at a time (slow): the first `nsample` indices k
+    (in index order) with d^2 < radius^2, every slot first filled with the first of them; all
+    zeros for a centre with none. xyz: (B, N, 3), new_xyz: (B, M, 3); returns (B, M, nsample)
+    int64. Equals `ball_query`."""
+    x, c = onp.asarray(xyz), onp.asarray(new_xyz)
+    r = onp.asarray(radius, dtype=x.dtype)
+    out = onp.zeros(c.shape[:2] + (nsample,), dtype=onp.int64)
+    for bi in range(len(x)):
+        for m in range(c.shape[1]):
+            hits = onp.flatnonzero(_pair_sqdist(x[bi], c[bi, m]) < r * r)[:nsample]
+            if len(hits):
+                out[bi, m] = hits[0]
+                out[bi, m, : len(hits)] = hits
     return out
 
 

@@ -1,8 +1,10 @@
 """Tests of ogc_ref.ops against literal, loop-by-loop transcriptions of the kernels' rules.
 
 The references below follow the rules of tiny_data/golden/official/README.md ("Point
-operations") one query / one thread at a time; ogc_ref.ops is vectorised and must agree
-exactly (indices) on random inputs, lattices with exact ties and duplicated points.
+operations") one query / one thread at a time, as literal transcriptions of the kernels;
+ogc_ref.ops is vectorised and must agree exactly (indices) on random inputs, lattices with exact
+ties and duplicated points, and so must the readable forms beside it
+(`furthest_point_sample_reference`, `knn_reference`, `ball_query_reference`).
 """
 
 from __future__ import annotations
@@ -123,6 +125,7 @@ def test_fps_matches_thread_reference(n, m, kind):
     idx = ops.furthest_point_sample(x, m)
     for b in range(2):
         assert idx[b].tolist() == fps_ref(x[b], m).tolist()
+    np.testing.assert_array_equal(ops.furthest_point_sample_reference(x, m), idx)  # the readable form
 
 
 def test_fps_tail_is_zero_once_all_locations_taken():
@@ -132,6 +135,7 @@ def test_fps_tail_is_zero_once_all_locations_taken():
     idx = ops.furthest_point_sample(x, 20)[0]
     assert len({tuple(p) for p in x[0, idx[:12]]}) == 12
     assert np.all(idx[12:] == 0)
+    np.testing.assert_array_equal(ops.furthest_point_sample_reference(x, 20)[0], idx)
 
 
 def test_fps_float64_and_large_n_thread_cap():
@@ -139,6 +143,7 @@ def test_fps_float64_and_large_n_thread_cap():
     x = _clouds(rng, 1, 1500, "lattice", np.float64)  # T = 1024 threads, 476 threads own 2 points
     idx = ops.furthest_point_sample(x, 12)
     assert idx[0].tolist() == fps_ref(x[0], 12).tolist()
+    np.testing.assert_array_equal(ops.furthest_point_sample_reference(x, 12), idx)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -158,6 +163,10 @@ def test_knn_matches_insertion_reference(kind, method, k, dtype):
         rd, ri = knn_ref(k, unknown[b], known[b])
         np.testing.assert_array_equal(idx[b], ri)
         np.testing.assert_array_equal(dist[b], rd)
+    if method == "auto":  # the readable form, once per input
+        rd, ri = ops.knn_reference(k, unknown, known)
+        np.testing.assert_array_equal(ri, idx)
+        np.testing.assert_array_equal(rd, dist)
 
 
 @pytest.mark.parametrize("method", ["brute", "tree"])
@@ -169,6 +178,9 @@ def test_knn_k_greater_than_m_fills_inf_and_zero(method):
     assert np.all(np.isinf(dist[..., 3:])) and np.all(idx[..., 3:] == 0)
     assert np.all(np.isfinite(dist[..., :3]))
     assert sorted(idx[0, 0, :3].tolist()) == [0, 1, 2]
+    rd, ri = ops.knn_reference(8, unknown, known)
+    np.testing.assert_array_equal(ri, idx)
+    np.testing.assert_array_equal(rd, dist)
 
 
 def test_knn_large_clouds_tree_equals_brute():
@@ -228,6 +240,8 @@ def test_ball_query_matches_scan_reference(kind, method, radius, nsample, dtype)
     assert idx.dtype == np.int64 and idx.shape == (2, 20, nsample)
     for b in range(2):
         np.testing.assert_array_equal(idx[b], ball_ref(radius, nsample, xyz[b], centres[b]))
+    if method == "auto":  # the readable form, once per input
+        np.testing.assert_array_equal(ops.ball_query_reference(radius, nsample, xyz, centres), idx)
 
 
 @pytest.mark.parametrize("method", ["brute", "scan", "tree"])
@@ -247,6 +261,7 @@ def test_ball_query_padding_and_strictness(method):
     # 0.5 is exactly on the sphere: excluded (strict); pad with the FIRST hit (2), not the nearest (3)
     assert idx[0, 0].tolist() == [2, 3, 2, 2]
     assert idx[0, 1].tolist() == [0, 0, 0, 0]  # no hit: all zeros
+    np.testing.assert_array_equal(ops.ball_query_reference(0.5, 4, xyz, c), idx)
 
 
 # ----------------------------------------------------------------------------------------------

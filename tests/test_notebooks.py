@@ -119,3 +119,16 @@ def test_notebook_full_setting(path):
     """The full setting, whose outputs are committed: its claims cells (`if not FAST`) check that
     every sentence of the text that states a result holds of the outputs beside it."""
     _run(path, {"OGC_REF_FAST": "0", "OGC_REF_NO_TORCH": "0" if HAVE_TORCH else "1"}, timeout=3600)
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_every_notebook_has_math_a_figure_a_verification_and_asserts(path):
+    nb = nbformat.read(path, as_version=4)
+    md = "\n".join(c.source for c in nb.cells if c.cell_type == "markdown")
+    code = "\n".join(c.source for c in nb.cells if c.cell_type == "code")
+    assert "$" in md, f"{path.name}: no formula"
+    assert any(f in code for f in ("plt.show()", "viz.show_", "display(Image")), f"{path.name}: no figure"
+    assert "## Verification" in md and "check_case" in code, (
+        f"{path.name}: no check against the official cases")
+    last_code = [c for c in nb.cells if c.cell_type == "code"][-1]
+    assert "assert " in last_code.source, f"{path.name}: its last code cell asserts nothing"

@@ -245,6 +245,9 @@ print(
 # %% [markdown]
 # ## What the outputs show
 #
+# These statements describe the full setting's outputs (the first printed line says which
+# setting ran); the short setting only checks that the code runs.
+#
 # * **Without $\ell_{dynamic}$ the network never leaves one segment.** The untrained network
 #   already puts almost every point in one slot (epoch 0 of the figure; notebook 6), and neither
 #   remaining loss gives it a reason to leave: one segment has no smoothness loss and no

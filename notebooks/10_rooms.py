@@ -224,6 +224,9 @@ print(
 # %% [markdown]
 # ## What the outputs show
 #
+# These statements describe the full setting's outputs (the first printed line says which
+# setting ran); the short setting only checks that the code runs.
+#
 # * **Object-aware ICP helps on rooms, and so does round 2**: it lowers the training flow's
 #   EPE3D, its AccS rises with it (round 1's training pairs against round 2's, the lines
 #   "round 1" and "round 2"; stage 0's line pools all six flow rows of each room), and round 2

@@ -16,9 +16,8 @@ Per-slot fits and the mask blend (the losses, OA-ICP and the flow all fit one mo
 arrays (no gradient; object-aware ICP), and `blend(pc, mask, R, t)` / `blend_fast` move every
 point by the mask-weighted blend of the slots' motions, sum_k m_nk (R_k p_n + t_k).
 
-The same fit with point-to-plane residuals has no closed form; `point_to_plane_system` and
-`gauss_newton_update` (end of this file) are one Gauss-Newton step of it, what the scene-flow
-estimator's ICP iterates (`ogc_ref.registration`).
+The same fit with point-to-plane residuals has no closed form: `ogc_ref.registration` (the
+scene-flow estimator's ICP) takes Gauss-Newton steps of it.
 
 Gradient (docs/kabsch_icp.md has the derivation). Differentiating through U and V separately
 blows up when singular values repeat (an isotropic cloud), although R itself is smooth there.
@@ -56,10 +55,6 @@ __all__ = [
     "apply_transform",
     "kabsch_forward",
     "rotation_from_covariance",
-    "rotvec_to_matrix",
-    "invert_motions",
-    "point_to_plane_system",
-    "gauss_newton_update",
 ]
 
 # Relative threshold on lambda_i + lambda_j (in units of s1) below which the rotation about the
@@ -255,15 +250,6 @@ def apply_transform(R, t, pc):
     return np.matmul(pc, np.swapaxes(R, 1, 2)) + t[:, None, :]
 
 
-# -- rigid fit with point-to-plane residuals: one Gauss-Newton step (plain NumPy, no gradient) ----
-#
-# Residual of a pair (source point q, target point y, unit normal n): r = (q - y) . n. A small
-# motion x = (omega, delta) moves q to q + omega x q + delta, so dr/dx = (q x n, n) when the normal
-# belongs to the fixed target. When it belongs to the moving point (it turns with q), then
-# d r / d omega = q x n + n x (q - y) = y x n. Each pair has the IRLS weight w min(1, huber / |r|)
-# (Huber), and the step solves (A + damping I) x = -b with A = sum w a a^T, b = sum w a r.
-
-
 def _slot_layout(pc, target, mask):
     """The official layout of per-slot fits: rows b*K + k -> (pc_rep, target_rep (B*K, N, 3), w (B*K, N))."""
     B, N, K = np.shape(mask)
@@ -336,49 +322,3 @@ def blend_fast(pc, mask, R, t):
     B, K = t.shape[:2]
     Rn = (m @ onp.asarray(R, onp.float64).reshape(B, K, 9)).reshape(B, -1, 3, 3)  # blended matrix per point
     return (Rn @ p[..., None])[..., 0] + m @ onp.asarray(t, onp.float64)
-
-
-def rotvec_to_matrix(w):
-    """Rodrigues' formula: rotation vectors w (H, 3) (axis times angle) -> rotations (H, 3, 3)."""
-    w = onp.asarray(w, onp.float64)
-    th = onp.linalg.norm(w, axis=-1)[:, None, None]
-    k = w / onp.maximum(th[:, :, 0], 1e-12)
-    K = onp.zeros(w.shape[:-1] + (3, 3))
-    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    K = K - onp.swapaxes(K, -1, -2)
-    return onp.eye(3) + onp.sin(th) * K + (1 - onp.cos(th)) * (K @ K)
-
-
-def invert_motions(R, t):
-    """Inverse rigid motions: R (H, 3, 3), t (H, 3) -> (R^T (H, 3, 3), -R^T t (H, 3))."""
-    Ri = onp.swapaxes(R, -1, -2)
-    return Ri, -onp.einsum("hij,hj->hi", Ri, t)
-
-
-def point_to_plane_system(q, y, normals, weights, huber, *, normals_move=False):
-    """Normal equations of one Gauss-Newton step of a weighted point-to-plane fit (Huber IRLS).
-
-    q: (..., n, 3) moved source points; y: (..., n, 3) the target point matched to each;
-    normals: (..., n, 3) unit normals of the pairs, of the target (normals_move=False) or of the
-    source point, turning with it (normals_move=True); weights: (..., n) >= 0 per pair;
-    huber > 0: residual scale beyond which a pair's weight falls off as huber / |r|.
-    Returns (A (..., 6, 6), b (..., 6)) float64 for the step x = (omega, delta) of
-    `gauss_newton_update` (see the comment above).
-    """
-    r = onp.einsum("...ni,...ni->...n", q - y, normals)
-    a = onp.concatenate([onp.cross(y if normals_move else q, normals), normals], -1)  # dr / dx
-    w = weights * onp.minimum(1.0, huber / onp.maximum(onp.abs(r), 1e-12))
-    A = onp.einsum("...n,...ni,...nj->...ij", w, a, a)
-    b = onp.einsum("...n,...ni,...n->...i", w, a, r)
-    return A, b
-
-
-def gauss_newton_update(R, t, A, b, damping):
-    """Apply the damped Gauss-Newton step of the systems (A (H, 6, 6), b (H, 6)) to the motions
-    R (H, 3, 3), t (H, 3): x = -(A + damping I)^-1 b, R <- exp(omega) R, t <- exp(omega) t + delta.
-    damping: (H,) > 0; it keeps under-constrained fits (a flat region slides in its plane) and
-    empty ones finite. Returns the new (R, t)."""
-    A = A + damping[:, None, None] * onp.eye(6)
-    x = -onp.linalg.solve(A, b[..., None])[..., 0]
-    dR = rotvec_to_matrix(x[:, :3])
-    return dR @ R, onp.einsum("hij,hj->hi", dR, t) + x[:, 3:]

@@ -37,9 +37,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .kabsch import invert_motions
 from .ops import furthest_point_sample, knn
-from .registration import icp, search_motion, transform_points, two_sided_chamfer
+from .registration import icp, invert_motions, search_motion, transform_points, two_sided_chamfer
 from .surface import knn_graph, surface_distance, surface_normals
 
 __all__ = ["Frame", "energy", "frame", "refit_base", "restricted_costs", "solve", "solve_pair", "with_base"]

@@ -6,7 +6,7 @@ an exhaustive pose search for motions outside ICP's basin.
     R, t = icp(x, y, nx, ny, W, R0, t0, 20, (0.15, 0.05), trim=0.5)   # H hypotheses, (H, N) weights
     R, t = search_motion(x, y, ny)                                      # (1, 3, 3), (1, 3)
 
-ICP (Chen-Medioni point-to-plane, Gauss-Newton steps of `kabsch.point_to_plane_system`). Each
+ICP (Chen-Medioni point-to-plane, Gauss-Newton steps of `point_to_plane_system`). Each
 iteration matches every moved point to its nearest target point, drops matches beyond a cut-off
 (annealed geometrically from dmax[0] to dmax[1]), keeps with `trim` < 1 only the best-matching
 fraction of each hypothesis' points (trimmed ICP: where a hypothesis covers two parts, the one
@@ -27,10 +27,65 @@ from __future__ import annotations
 
 import numpy as np
 
-from .kabsch import gauss_newton_update, point_to_plane_system, rotvec_to_matrix
 from .surface import nearest
 
-__all__ = ["icp", "rotation_starts", "search_motion", "transform_points", "two_sided_chamfer"]
+__all__ = ["icp", "rotation_starts", "search_motion", "transform_points", "two_sided_chamfer",
+           "point_to_plane_system", "gauss_newton_update", "rotvec_to_matrix", "invert_motions"]
+
+
+# -- rigid fit with point-to-plane residuals: one Gauss-Newton step (plain NumPy, no gradient) ----
+#
+# Residual of a pair (source point q, target point y, unit normal n): r = (q - y) . n. A small
+# motion x = (omega, delta) moves q to q + omega x q + delta, so dr/dx = (q x n, n) when the normal
+# belongs to the fixed target. When it belongs to the moving point (it turns with q), then
+# d r / d omega = q x n + n x (q - y) = y x n. Each pair has the IRLS weight w min(1, huber / |r|)
+# (Huber), and the step solves (A + damping I) x = -b with A = sum w a a^T, b = sum w a r.
+
+
+def rotvec_to_matrix(w):
+    """Rodrigues' formula: rotation vectors w (H, 3) (axis times angle) -> rotations (H, 3, 3)."""
+    w = np.asarray(w, np.float64)
+    th = np.linalg.norm(w, axis=-1)[:, None, None]
+    k = w / np.maximum(th[:, :, 0], 1e-12)
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
+    K = K - np.swapaxes(K, -1, -2)
+    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * (K @ K)
+
+
+def invert_motions(R, t):
+    """Inverse rigid motions: R (H, 3, 3), t (H, 3) -> (R^T (H, 3, 3), -R^T t (H, 3))."""
+    Ri = np.swapaxes(R, -1, -2)
+    return Ri, -np.einsum("hij,hj->hi", Ri, t)
+
+
+def point_to_plane_system(q, y, normals, weights, huber, *, normals_move=False):
+    """Normal equations of one Gauss-Newton step of a weighted point-to-plane fit (Huber IRLS).
+
+    q: (..., n, 3) moved source points; y: (..., n, 3) the target point matched to each;
+    normals: (..., n, 3) unit normals of the pairs, of the target (normals_move=False) or of the
+    source point, turning with it (normals_move=True); weights: (..., n) >= 0 per pair;
+    huber > 0: residual scale beyond which a pair's weight falls off as huber / |r|.
+    Returns (A (..., 6, 6), b (..., 6)) float64 for the step x = (omega, delta) of
+    `gauss_newton_update` (see the comment above).
+    """
+    r = np.einsum("...ni,...ni->...n", q - y, normals)
+    a = np.concatenate([np.cross(y if normals_move else q, normals), normals], -1)  # dr / dx
+    w = weights * np.minimum(1.0, huber / np.maximum(np.abs(r), 1e-12))
+    A = np.einsum("...n,...ni,...nj->...ij", w, a, a)
+    b = np.einsum("...n,...ni,...n->...i", w, a, r)
+    return A, b
+
+
+def gauss_newton_update(R, t, A, b, damping):
+    """Apply the damped Gauss-Newton step of the systems (A (H, 6, 6), b (H, 6)) to the motions
+    R (H, 3, 3), t (H, 3): x = -(A + damping I)^-1 b, R <- exp(omega) R, t <- exp(omega) t + delta.
+    damping: (H,) > 0; it keeps under-constrained fits (a flat region slides in its plane) and
+    empty ones finite. Returns the new (R, t)."""
+    A = A + damping[:, None, None] * np.eye(6)
+    x = -np.linalg.solve(A, b[..., None])[..., 0]
+    dR = rotvec_to_matrix(x[:, :3])
+    return dR @ R, np.einsum("hij,hj->hi", dR, t) + x[:, 3:]
 
 
 def transform_points(R, t, pc):

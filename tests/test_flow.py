@@ -6,8 +6,8 @@ import pytest
 
 from ogc_ref import flow
 from ogc_ref import multimotion as mm
-from ogc_ref.kabsch import invert_motions
 from ogc_ref.metrics import eval_flow
+from ogc_ref.registration import invert_motions
 from ogc_ref.surface import nearest
 
 from .shapes import box as _box

@@ -1,8 +1,9 @@
 """Registration without correspondences: ICP of several hypotheses, the exhaustive pose search,
-the two-sided Chamfer distance."""
+the two-sided Chamfer distance; the point-to-plane Gauss-Newton step ICP iterates."""
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from ogc_ref.registration import icp, search_motion, transform_points, two_sided_chamfer
 from ogc_ref.surface import surface_normals
@@ -57,3 +58,66 @@ def test_two_sided_chamfer_and_transform_points():
     assert q.shape == (2, 3, 3)
     np.testing.assert_allclose(q[0], a[:3])
     np.testing.assert_allclose(q[1], a[:3] @ R[1].T + [1.0, 0.0, 0.0])
+
+
+# -- the point-to-plane Gauss-Newton step -----------------------------------------------------------
+
+
+def test_rotvec_to_matrix_and_invert_motions():
+    from ogc_ref.registration import invert_motions, rotvec_to_matrix
+
+    w = np.random.default_rng(0).normal(size=(5, 3))
+    w[0] = 0.0
+    R = rotvec_to_matrix(w)
+    np.testing.assert_allclose(R, Rotation.from_rotvec(w).as_matrix(), atol=1e-12)
+    t = np.random.default_rng(1).normal(size=(5, 3))
+    Ri, ti = invert_motions(R, t)
+    np.testing.assert_allclose(Ri @ R, np.tile(np.eye(3), (5, 1, 1)), atol=1e-12)
+    np.testing.assert_allclose(np.einsum("hij,hj->hi", Ri, t) + ti, 0.0, atol=1e-12)
+
+
+@pytest.mark.parametrize("normals_move", [False, True])
+def test_point_to_plane_system_is_the_linearised_residual(normals_move):
+    """b and A are the gradient and Gauss-Newton Hessian of 1/2 sum w r^2, r = (q - y) . n, with
+    q (and, when normals_move, n) moved by a small motion x = (omega, delta)."""
+    from ogc_ref.registration import point_to_plane_system, rotvec_to_matrix
+
+    rng = np.random.default_rng(2)
+    q, y = rng.normal(size=(1, 30, 3)), rng.normal(size=(1, 30, 3))
+    n = rng.normal(size=(1, 30, 3))
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    w = rng.uniform(0.5, 1.0, (1, 30))
+
+    def residuals(x):
+        dR = rotvec_to_matrix(x[None, :3])[0]
+        nn = n @ dR.T if normals_move else n
+        return np.einsum("hni,hni->hn", q @ dR.T + x[3:] - y, nn)
+
+    A, b = point_to_plane_system(q, y, n, w, 1e3, normals_move=normals_move)  # 1e3: no Huber weights
+    J = np.stack([(residuals(e) - residuals(-e)) / 2e-6 for e in 1e-6 * np.eye(6)], -1)  # (1, 30, 6)
+    np.testing.assert_allclose(b, np.einsum("hn,hnk,hn->hk", w, J, residuals(np.zeros(6))), rtol=1e-6)
+    np.testing.assert_allclose(A, np.einsum("hn,hnk,hnl->hkl", w, J, J), rtol=1e-6)
+    # Huber: a pair with |r| beyond the scale pulls with weight scale / |r|
+    r = residuals(np.zeros(6))
+    A_h, _ = point_to_plane_system(q, y, n, w, 0.1, normals_move=normals_move)
+    ws = w * np.minimum(1.0, 0.1 / np.abs(r))
+    np.testing.assert_allclose(A_h, np.einsum("hn,hnk,hnl->hkl", ws, J, J), rtol=1e-6)
+
+
+def test_gauss_newton_steps_recover_a_rigid_motion_on_planes():
+    from ogc_ref.registration import gauss_newton_update, point_to_plane_system
+
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-0.5, 0.5, (200, 3))
+    face = rng.integers(0, 3, 200)
+    x[np.arange(200), face] = np.where(rng.random(200) < 0.5, -0.5, 0.5)  # on a cube's faces
+    n = np.eye(3)[face]
+    R_true = Rotation.from_rotvec([0.05, -0.08, 0.03]).as_matrix()
+    t_true = np.array([0.02, 0.01, -0.03])
+    y, ny = x @ R_true.T + t_true, n @ R_true.T  # exact correspondences and target normals
+    R, t = np.eye(3)[None], np.zeros((1, 3))
+    for _ in range(6):
+        A, b = point_to_plane_system((x @ R[0].T + t[0])[None], y[None], ny[None], np.ones((1, 200)), 1.0)
+        R, t = gauss_newton_update(R, t, A, b, np.array([1e-12]))
+    np.testing.assert_allclose(R[0], R_true, atol=1e-10)
+    np.testing.assert_allclose(t[0], t_true, atol=1e-10)

@@ -49,7 +49,7 @@ import numpy as np
 
 from ogc_ref import multimotion as mm
 from ogc_ref._validate import check_array, check_positive
-from ogc_ref.kabsch import invert_motions
+from ogc_ref.registration import invert_motions
 from ogc_ref.units import cloud_scale
 
 __all__ = [

@@ -24,7 +24,7 @@ import autograd.numpy as anp
 import numpy as np
 from autograd import grad
 
-from ogc_ref import nn, segnet
+from ogc_ref import interop, nn, segnet
 
 ORACLE = os.environ.get("OGC_ORACLE", "/work/shared/oracle")
 OGC_SRC = os.environ.get("OGC_SRC", "/work/ogc_src")
@@ -141,7 +141,7 @@ def bench(cfg_name, B, N, repeat, use_official, rng):
     ours_fwd()
     ours_bwd()  # warm-up
     floor_f, floor_fb = _floor_fn(_matmul_shapes(params, pc, cfg), rng)
-    off = _official(cfg_name, cfg, segnet.to_official_state_dict(params), B) if use_official else None
+    off = _official(cfg_name, cfg, interop.to_official_state_dict(params), B) if use_official else None
     if off is not None:
         torch, net = off
         pct = torch.from_numpy(pc)

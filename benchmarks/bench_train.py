@@ -44,7 +44,7 @@ import warnings
 import autograd
 import numpy as np
 
-from ogc_ref import config, loop, ops, segnet
+from ogc_ref import config, interop, loop, ops, segnet
 from ogc_ref.optim import adam_init, adam_update, lr_at, tree_all_finite
 from ogc_ref.threads import limit_threads
 
@@ -187,7 +187,7 @@ def bench(cfg_name, n_frames, a):
     first = batch(0)
     params = segnet.init(np.random.default_rng(0), net_cfg)
     ours = ours_step(params, net_cfg, cfg)
-    sd = segnet.to_official_state_dict(params)
+    sd = interop.to_official_state_dict(params)
     off = None if a.no_official else official_step(cfg_name, net_cfg, cfg, sd)
     l_ours = ours(first)
     line = f"\n{cfg_name}, {n_frames} frames: B={cfg.batch_size} pairs, N={cfg.n_points}, K={cfg.n_slot}, " \

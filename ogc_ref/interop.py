@@ -19,6 +19,9 @@ import pickle
 import tempfile
 from pathlib import Path
 
+import numpy as np
+from autograd.tracer import getval
+
 from . import official_config, segnet
 from ._validate import first_few
 
@@ -31,6 +34,9 @@ __all__ = [
     "read_state_dict",
     "load_official",
     "read_official",
+    "load_official_state_dict",
+    "to_official_state_dict",
+    "unwrap_state_dict",
 ]
 
 PTH_SUFFIXES = (".pth", ".pth.tar")
@@ -57,7 +63,7 @@ def checkpoint_state(params, cfg: segnet.SegNetConfig) -> dict:
     has no official counterpart or params do not fit cfg.
     """
     official_config.official_name(cfg)
-    checked = segnet.load_official_state_dict(segnet.to_official_state_dict(params), cfg)
+    checked = load_official_state_dict(to_official_state_dict(params), cfg)
     return {"model_state": checked}
 
 
@@ -164,7 +170,7 @@ def read_state_dict(path) -> dict:
             f"{path} is not a readable PyTorch checkpoint ({type(e).__name__}: {_first_line(e)})"
         ) from None
     try:
-        sd = segnet.unwrap_state_dict(obj)
+        sd = unwrap_state_dict(obj)
     except ValueError as e:  # a list, a tensor, ...: name the file
         raise ValueError(f"{path}: {e}") from None
     out, bad = {}, []
@@ -207,7 +213,7 @@ def load_official(path, cfg: segnet.SegNetConfig) -> dict:
     shapes that differ (and which official network the file fits, if one does)."""
     sd = read_state_dict(path)
     try:
-        return segnet.load_official_state_dict(sd, cfg)
+        return load_official_state_dict(sd, cfg)
     except ValueError as e:  # keys or shapes differ from cfg's
         fit = official_config.describe_fit({k: tuple(v.shape) for k, v in sd.items()})
         hint = f"; its shapes are those of {fit} (--segnet, or the YAML it was trained with)" if fit else ""
@@ -222,3 +228,61 @@ def read_official(path, segnet_spec=None):
         raise FileNotFoundError(f"checkpoint not found: {path}")
     cfg = architecture(path, segnet_spec)
     return load_official(path, cfg), cfg
+
+
+# ------------------------------------------------------------ the state dict (weights only)
+def load_official_state_dict(sd, cfg: segnet.SegNetConfig | None = None) -> dict[str, np.ndarray]:
+    """Official `MaskFormer3D.state_dict()` (names unchanged; numpy arrays or CPU tensors) -> params.
+
+    cfg: the architecture to check against (default `segnet.CONFIGS["sapien"]`, which has the same
+    shapes as "ogcdr"). A `{"model_state": sd}` checkpoint dict and DataParallel's `module.`
+    prefix are accepted. Raises ValueError naming missing, unexpected and wrongly shaped keys.
+    Values are returned as float32 arrays with the official shapes.
+    """
+    cfg = segnet.CONFIGS["sapien"] if cfg is None else cfg
+    sd = unwrap_state_dict(sd)
+    want = segnet.param_shapes(cfg)
+    missing = [k for k in want if k not in sd]
+    extra = [k for k in sd if k not in want]
+    arrays = {}
+    bad = []
+    for k, shape in want.items():
+        if k in sd:
+            v = sd[k]
+            if hasattr(v, "detach"):  # a torch tensor
+                v = v.detach().cpu().numpy()
+            a = np.asarray(v)
+            if a.shape != shape:
+                bad.append(f"{k}: expected {shape}, got {a.shape}")
+            elif not np.issubdtype(a.dtype, np.floating):
+                bad.append(f"{k}: expected a float array, got {a.dtype}")
+            else:
+                arrays[k] = np.ascontiguousarray(a, dtype=np.float32)
+    if missing or extra or bad:
+        parts = []
+        if missing:
+            parts.append(f"missing keys {first_few(missing)}")
+        if extra:
+            parts.append(f"unexpected keys {first_few(extra)}")
+        if bad:
+            parts.append(f"wrong shapes/dtypes {first_few(bad)}")
+        raise ValueError("state dict does not match the segnet config: " + "; ".join(parts))
+    return arrays
+
+
+def unwrap_state_dict(sd) -> dict:
+    """The state dict inside an official checkpoint dict, with DataParallel's `module.` dropped."""
+    if isinstance(sd, dict) and "model_state" in sd and not any(
+        isinstance(k, str) and k.startswith("SA_modules") for k in sd
+    ):
+        sd = sd["model_state"]
+    if not isinstance(sd, dict):
+        raise ValueError(f"state dict must be a dict of arrays, got {type(sd).__name__}")
+    return {(k[len("module.") :] if isinstance(k, str) and k.startswith("module.") else k): v
+            for k, v in sd.items()}
+
+
+def to_official_state_dict(params) -> dict[str, np.ndarray]:
+    """params -> {official state_dict name: float32 array} (a copy, loadable into MaskFormer3D
+    with `{k: torch.from_numpy(v)}`)."""
+    return {k: np.array(getval(v), dtype=np.float32) for k, v in params.items()}

@@ -6,15 +6,16 @@ Paper Sec. 3.1 and Appendix A.1 (Table "config_segnet"); the official `MaskForme
 masks (B, N, K) whose rows sum to 1.
 
 Parameters are a flat dict keyed by the official `state_dict` names, with the official shapes
-(1x1 conv weights keep their trailing singleton axes), so official weights load unchanged and
-`grad(...)` returns gradients under the same names.
+(1x1 conv weights keep their trailing singleton axes), so official weights load unchanged
+(`interop.load_official_state_dict`) and `grad(...)` returns gradients under the same names.
 
-Where the code and the paper differ, this follows the code:
+As the paper describes it, the SA grouping is the kNN (nsample) within the radius, neighbours
+beyond it replaced by the nearest one (`ops.knn_within_radius`), and the MaskFormer head reads the
+last SA level's features (the N' points), not the FP output. Where the code and the paper
+differ, this follows the code:
 * the input features are the coordinates themselves (`forward(pc, pc)`);
-* the SA grouping is kNN (nsample) with neighbours beyond the radius replaced by the nearest
-  one, not a ball query (`ops.knn_within_radius`);
-* the MaskFormer head reads the last SA level's features (not the FP output), and every
-  decoder layer is pre-LayerNorm cross-attention -> self-attention -> MLP, each with a residual;
+* every decoder layer is pre-LayerNorm cross-attention -> self-attention -> MLP, each with a
+  residual;
 * mask = softmax_K(<normalize(point_emb), normalize(object_emb)> / 0.05).
 
 Computation order differs from the official code in exact-arithmetic-neutral ways, for
@@ -41,7 +42,7 @@ import numpy as onp
 from autograd.tracer import getval
 
 from . import nn, ops
-from ._validate import check_array, first_few
+from ._validate import check_array
 
 __all__ = [
     "SegNetConfig",
@@ -49,9 +50,6 @@ __all__ = [
     "param_shapes",
     "init",
     "apply",
-    "load_official_state_dict",
-    "to_official_state_dict",
-    "unwrap_state_dict",
 ]
 
 
@@ -461,61 +459,3 @@ def apply(params, pc, cfg: SegNetConfig, return_intermediates: bool = False):
         inter["point_emb"] = l_feats[0]
         return mask, inter
     return mask
-
-
-# ------------------------------------------------------------------------------- weights I/O
-def load_official_state_dict(sd, cfg: SegNetConfig | None = None) -> dict[str, onp.ndarray]:
-    """Official `MaskFormer3D.state_dict()` (names unchanged; numpy arrays or CPU tensors) -> params.
-
-    cfg: the architecture to check against (default `CONFIGS["sapien"]`, which has the same
-    shapes as "ogcdr"). A `{"model_state": sd}` checkpoint dict and DataParallel's `module.`
-    prefix are accepted. Raises ValueError naming missing, unexpected and wrongly shaped keys.
-    Values are returned as float32 arrays with the official shapes.
-    """
-    cfg = CONFIGS["sapien"] if cfg is None else cfg
-    sd = unwrap_state_dict(sd)
-    want = param_shapes(cfg)
-    missing = [k for k in want if k not in sd]
-    extra = [k for k in sd if k not in want]
-    arrays = {}
-    bad = []
-    for k, shape in want.items():
-        if k in sd:
-            v = sd[k]
-            if hasattr(v, "detach"):  # a torch tensor
-                v = v.detach().cpu().numpy()
-            a = onp.asarray(v)
-            if a.shape != shape:
-                bad.append(f"{k}: expected {shape}, got {a.shape}")
-            elif not onp.issubdtype(a.dtype, onp.floating):
-                bad.append(f"{k}: expected a float array, got {a.dtype}")
-            else:
-                arrays[k] = onp.ascontiguousarray(a, dtype=onp.float32)
-    if missing or extra or bad:
-        parts = []
-        if missing:
-            parts.append(f"missing keys {first_few(missing)}")
-        if extra:
-            parts.append(f"unexpected keys {first_few(extra)}")
-        if bad:
-            parts.append(f"wrong shapes/dtypes {first_few(bad)}")
-        raise ValueError("state dict does not match the segnet config: " + "; ".join(parts))
-    return arrays
-
-
-def unwrap_state_dict(sd) -> dict:
-    """The state dict inside an official checkpoint dict, with DataParallel's `module.` dropped."""
-    if isinstance(sd, dict) and "model_state" in sd and not any(
-        isinstance(k, str) and k.startswith("SA_modules") for k in sd
-    ):
-        sd = sd["model_state"]
-    if not isinstance(sd, dict):
-        raise ValueError(f"state dict must be a dict of arrays, got {type(sd).__name__}")
-    return {(k[len("module.") :] if isinstance(k, str) and k.startswith("module.") else k): v
-            for k, v in sd.items()}
-
-
-def to_official_state_dict(params) -> dict[str, onp.ndarray]:
-    """params -> {official state_dict name: float32 array} (a copy, loadable into MaskFormer3D
-    with `{k: torch.from_numpy(v)}`)."""
-    return {k: onp.array(getval(v), dtype=onp.float32) for k, v in params.items()}

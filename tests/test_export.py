@@ -142,7 +142,7 @@ def test_official_checkpoint_needs_its_network(tmp_path):
 
 def test_mismatch_names_keys_shapes_and_the_network_that_fits(tmp_path, monkeypatch):
     """The report, from state-dict shapes alone (the .pth reader is replaced: no torch needed)."""
-    sd = segnet.to_official_state_dict(segnet.init(np.random.default_rng(2), KITTI15))
+    sd = interop.to_official_state_dict(segnet.init(np.random.default_rng(2), KITTI15))
     monkeypatch.setattr(interop, "read_state_dict", lambda path: sd)
     with pytest.raises(ValueError) as e:
         interop.load_official(tmp_path / "k.pth", SAPIEN)
@@ -156,7 +156,7 @@ def test_mismatch_names_keys_shapes_and_the_network_that_fits(tmp_path, monkeypa
     with pytest.raises(ValueError, match=r"MF_head.query.weight: expected \(10, 128\), got \(15, 128\)"):
         interop.load_official(tmp_path / "k.pth", segnet.CONFIGS["kitti"])
     # a sapien file asked for as kitti: the third level is missing
-    monkeypatch.setattr(interop, "read_state_dict", lambda path: segnet.to_official_state_dict(
+    monkeypatch.setattr(interop, "read_state_dict", lambda path: interop.to_official_state_dict(
         segnet.init(np.random.default_rng(2), SAPIEN)))
     with pytest.raises(ValueError, match=r"missing keys \['SA_modules.2.mlps.0.layer0.conv.weight'.*"
                        r"its shapes are those of the official sapien \(or ogcdr"):

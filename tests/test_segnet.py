@@ -10,7 +10,7 @@ import pytest
 from autograd import grad
 from autograd.test_util import check_grads
 
-from ogc_ref import paths, segnet
+from ogc_ref import interop, paths, segnet
 from ogc_ref.golden import check as gcheck
 from ogc_ref.golden import format as gformat
 
@@ -151,25 +151,25 @@ def test_same_rng_same_params():
 def test_state_dict_round_trip_and_errors():
     cfg = segnet.CONFIGS["sapien"]
     params = segnet.init(np.random.default_rng(0), cfg)
-    sd = segnet.to_official_state_dict(params)
-    back = segnet.load_official_state_dict(sd)
+    sd = interop.to_official_state_dict(params)
+    back = interop.load_official_state_dict(sd)
     assert list(back) == list(params) and all(np.array_equal(back[k], params[k]) for k in params)
     # checkpoint wrapper and DataParallel prefix
     wrapped = {"model_state": {"module." + k: v for k, v in sd.items()}}
-    assert all(np.array_equal(segnet.load_official_state_dict(wrapped)[k], params[k]) for k in params)
+    assert all(np.array_equal(interop.load_official_state_dict(wrapped)[k], params[k]) for k in params)
 
     missing = dict(sd)
     del missing["MF_head.query.weight"]
     with pytest.raises(ValueError, match="missing keys.*MF_head.query.weight"):
-        segnet.load_official_state_dict(missing)
+        interop.load_official_state_dict(missing)
     extra = dict(sd, **{"foo.weight": np.zeros(3, np.float32)})
     with pytest.raises(ValueError, match="unexpected keys.*foo.weight"):
-        segnet.load_official_state_dict(extra)
+        interop.load_official_state_dict(extra)
     bad = dict(sd, **{"object_mlp.1.conv.bias": np.zeros(5, np.float32)})
     with pytest.raises(ValueError, match=r"object_mlp.1.conv.bias: expected \(64,\), got \(5,\)"):
-        segnet.load_official_state_dict(bad)
+        interop.load_official_state_dict(bad)
     with pytest.raises(ValueError, match="missing keys"):  # a kitti net is not a sapien net
-        segnet.load_official_state_dict(sd, segnet.CONFIGS["kitti"])
+        interop.load_official_state_dict(sd, segnet.CONFIGS["kitti"])
 
 
 def test_bad_input_shapes():

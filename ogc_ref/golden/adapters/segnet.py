@@ -14,7 +14,7 @@ import autograd.numpy as anp
 import numpy as np
 from autograd import grad
 
-from ... import segnet
+from ... import interop, segnet
 
 _CHANNELS_FIRST = ("/feats", "FP_modules.", "object_mlp/out")
 
@@ -45,7 +45,7 @@ def _segnet(inputs: dict, params: dict) -> dict:
     cfg = _config(params)
     pc = inputs["in/pc"]
     sd = {k[len("param/") :]: v for k, v in inputs.items() if k.startswith("param/")}
-    weights = segnet.load_official_state_dict(sd, cfg)
+    weights = interop.load_official_state_dict(sd, cfg)
     if pc.dtype == np.float64:  # golden export: compute in float64 throughout
         weights = {k: v.astype(np.float64) for k, v in weights.items()}
     mask, inter = segnet.apply(weights, pc, cfg, return_intermediates=True)

@@ -2,7 +2,7 @@
 
     python benchmarks/ceiling.py --runs DIR [--sets sapien_tiny,arms_tiny] [--root FAMILY_DIR]
         [--points 128,256] [--epochs 15] [--networks lite] [--seeds 0,1] [--jobs 2] [--test]
-        [--set train.FIELD=VALUE ...] [--tag NAME]
+        [--set train.FIELD=VALUE ...] [--tag NAME] [--plot ceiling.png]
 
 Each cell of the grid (set x points x epochs x network x seed) runs, in its own process and
 with the `tiny` preset otherwise unchanged:
@@ -24,7 +24,8 @@ seconds of each training. On the exact flow Algorithm 1 skips OA-ICP (docs/train
 rounds differ by the invariance loss only. Test splits are not read unless
 `--test` is given (the final report). A set is a bundled name, a folder, or a family member
 (generated into `--root` when missing). Finished cells are not run again (`DIR/<cell>/`), so an
-interrupted grid continues. Writes DIR/ceiling.json.
+interrupted grid continues. Writes DIR/ceiling.json, and with `--plot` a figure of every cell's
+F1: OGC (round 2 and round 1) beside OGC_sup and the one-segment answer.
 
 The number of training objects is a set's own: to vary it, name sets that differ only in it
 (objects of a generated set depend on their id only, so `ogc-ref data synth-sapien OUT --n-train
@@ -145,6 +146,38 @@ def table(rows) -> str:
     return "\n".join(lines)
 
 
+def plot(rows, path):
+    """Grouped bars, one group per cell: OGC (round 2), OGC round 1, OGC_sup, one segment (F1 %);
+    OGC's and the truth's segments per cloud in the labels. Writes the PNG `path`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not rows:
+        raise ValueError("no cells to plot")
+    bars = (
+        ("OGC", lambda r: r["OGC"]["F1"]),
+        ("OGC round 1", lambda r: r.get("OGC_R1", {}).get("F1", np.nan)),  # none when one round ran
+        ("OGC_sup", lambda r: r["OGC_sup"]["F1"]),
+        ("one segment", lambda r: r["truth"]["one_segment_F1"]),
+    )
+    x = np.arange(len(rows))
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.2 * len(rows) + 2), 3.6))
+    for i, (name, value) in enumerate(bars):
+        ax.bar(x + (i - 1.5) * 0.2, [value(r) for r in rows], 0.2, label=name,
+               color=("C3", "C1", "C0", "0.6")[i])
+    ax.set_xticks(x)
+    ax.set_xticklabels([f"{r['set']}\np{r['points']} e{r['epochs']} {r['network']} s{r['seed']}\n"
+                        f"{r['OGC']['segments']:.1f} / {r['truth']['segments']:.1f} segments" for r in rows],
+                       fontsize=7)
+    ax.set_ylabel(f"{rows[0]['split']} F1 (%)")
+    ax.legend(fontsize=7, ncol=4, loc="upper center", bbox_to_anchor=(0.5, 1.15))
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--runs", required=True)
@@ -159,6 +192,7 @@ def main(argv=None):
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                     help="a further config change for both runs (train.* for OGC, sup.* for OGC_sup)")
     ap.add_argument("--tag", default="", help="a name for the --set changes in the cells' folder names")
+    ap.add_argument("--plot", default=None, metavar="PNG", help="also draw every cell's F1 into this file")
     a = ap.parse_args(argv)
     split = "test" if a.test else "val"
     if a.set and not a.tag:
@@ -189,6 +223,8 @@ def main(argv=None):
         (runs / "ceiling.json").write_text(json.dumps(rows, indent=1) + "\n")
         print(table(rows[-1:]).splitlines()[-1], file=sys.stderr, flush=True)
     print(table(rows))
+    if a.plot:
+        plot(rows, a.plot)
 
 
 if __name__ == "__main__":

@@ -69,3 +69,17 @@ def test_set_needs_a_tag(tmp_path, monkeypatch, capsys):
         ceiling.main(["--runs", str(tmp_path), "--sets", "sapien_tiny", "--set", "train.lr=0.001"])
     assert e.value.code == 2 and "--set needs --tag" in capsys.readouterr().err
     assert not calls and not any(tmp_path.iterdir())
+
+
+def test_plot_draws_every_cell(tmp_path):
+    def row(seed, with_r1=True):
+        r = {"set": "s", "points": 128, "epochs": 15, "network": "lite", "seed": seed, "split": "val",
+             "OGC": {"F1": 50.0, "segments": 2.5}, "OGC_sup": {"F1": 60.0},
+             "truth": {"segments": 3.0, "one_segment_F1": 47.0}}
+        return r | ({"OGC_R1": {"F1": 55.0}} if with_r1 else {})
+    out = tmp_path / "c.png"
+    ceiling.plot([row(0), row(1, with_r1=False)], out)
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="no cells"):
+        ceiling.plot([], tmp_path / "none.png")
+    assert not (tmp_path / "none.png").exists()

@@ -230,8 +230,8 @@ runs = {seed: algorithm_1(seed, TRAIN0, VAL0, tc, test_frames) for seed in SEEDS
 # Each round keeps one epoch of its network, chosen without labels from two numbers that every
 # epoch records on the validation pairs:
 #
-# * the **validation loss** $L_e$: the training objective of epoch $e$'s network on the
-#   validation pairs (eq. 1 and eq. 2 with the recipe's weights, and eq. 3 once it has joined);
+# * the **validation loss** $L_e$: eq. 1 and eq. 2 with the recipe's weights (the smoothness on
+#   from the first epoch) on the validation pairs, without augmented views, so without eq. 3;
 # * the **dynamic gain**, with $\hat{\boldsymbol O}_e$ the one-hot argmax of the masks and
 #   $\boldsymbol 1$ every point in one slot:
 #   $$g_e = 1 - \frac{\ell_{dynamic}(\hat{\boldsymbol O}_e)}{\ell_{dynamic}(\boldsymbol 1)},$$
@@ -240,7 +240,7 @@ runs = {seed: algorithm_1(seed, TRAIN0, VAL0, tc, test_frames) for seed in SEEDS
 #   with $g_e <$ `min_dynamic_gain` (0.05) is **degenerate**.
 #
 # The kept epoch is the one of lowest $L_e$ among the epochs that are not degenerate (a
-# degenerate one only if all are). When the invariance loss joins, $L_e$ changes meaning, so the
+# degenerate one only if all are). When the invariance loss joins the training loss, the
 # comparison starts afresh from that epoch (as the official script resets its best loss), except
 # that a kept epoch that is not degenerate stays kept over later epochs that are. In code, from
 # the epoch records, against the epoch `train.train_model` kept:
@@ -542,16 +542,15 @@ for n, r in t5.items():
 
 # %% [markdown]
 # **Table 5 at this scale.** As in the paper, the second round adds the most and the third
-# little: mean F1 up by several points from $R = 1$ to $R = 2$, and by less than a point from 2 to 3
-# (the paper: 62.3, 65.1, 65.4). And the flow sharpens round by round in the sense that matters
-# here: object-aware ICP raises the share of the parts' relative motion the flow carries (the
-# part contrast) after each round, while AccS stays below stage 0's (the base's alignment,
-# above). But every row
-# stays below the one-segment floor on all frames, and 15 or more points below the paper's row;
-# on the frames with at least three parts, where one segment is a poor answer, the third round
-# is the only one above it. $R = 1$, one round with the invariance loss, is below round 1 of the
-# two-round runs, trained alike without it (the table "What each round gives"): on the
-# estimator's flow alone the invariance loss does not help a single round here.
+# little: mean F1 up by several points from $R = 1$ to $R = 2$, and by less than a point from 2
+# to 3 (the paper: 62.3, 65.1, 65.4). And the flow sharpens round by round in the sense that
+# matters here: object-aware ICP raises the share of the parts' relative motion the flow carries
+# (the part contrast) after each round, while AccS stays below stage 0's (the base's alignment,
+# above). But every row stays below the one-segment floor on all frames, and 15 or more points
+# below the paper's row; on the frames with at least three parts, where one segment is a poor
+# answer, the third round is the only one above it. $R = 1$, one round with the invariance loss,
+# is below round 1 of the two-round runs, trained alike without it (the table "What each round
+# gives"): on the estimator's flow alone the invariance loss does not help a single round here.
 #
 # ## The ranking against the baselines
 #

@@ -268,6 +268,11 @@ for s in SEEDS:
         assert mine == lib
 
 # %% [markdown]
+# In the full run, seed 2's round 2 keeps an epoch from before the invariance loss joined: every
+# epoch after it is degenerate (its dynamic gain falls below 0.05 — a collapse towards one slot,
+# the figure below), so the guard keeps the last good network, one that never trained with the
+# invariance loss. The round-2 rows of seed 2, here and in Table 5 below, are that network.
+#
 # Test scores after each round, per seed; and what the network was selected on: the validation
 # loss of the kept epoch, its segments per cloud and its dynamic gain. The label-free choice among
 # the seeds takes the lowest validation loss of round 1, where every seed learns from the same
@@ -761,12 +766,19 @@ if not FAST:  # the claims of the text, on the full run
             assert oth["AccS"] > st1["AccS"] + 0.05 and oth["base"] < st1["base"]
             assert oth["EPE3D"] < st0["EPE3D"] and oth["EPE3D"] - st1["EPE3D"] < 0.002
     assert all(agree[s] > runs[s][1]["test"]["F1"] + 15 for s in SEEDS)  # round 2 learns round 1 back
+
+# %%
+if not FAST:  # the claims of the text on the ranking and Table 5, on the full run
+    ogc, ogc1 = table[f"OGC, round {R} (Algorithm 1)"], table["OGC, round 1"]
     # the ranking: round 2 ties TrajAffn on F1 and beats the other baselines; the per-frame metrics
     assert abs(ogc["F1"] - table["TrajAffn"]["F1"]) < 1 and ogc1["F1"] < table["TrajAffn"]["F1"]
     assert all(ogc["F1"] > table[k]["F1"] for k in ("WardLinkage", "DBSCAN", "SSC"))
     assert all(table[k]["mIoU"] > max(ogc["mIoU"], ogc1["mIoU"]) for k in ("TrajAffn", "WardLinkage", "SSC"))
     assert table["TrajAffn"]["RI"] > max(ogc["RI"], ogc1["RI"])
     assert segments[f"OGC, round {R} (Algorithm 1)"] < 2.2  # about two segments per frame
+    onset = loop.invariance_epoch(tc)  # seed 2's round 2: every epoch from the onset degenerate
+    before = [s for s in SEEDS if runs[s][-1]["res"].selected["epoch"] < onset]
+    assert before == [2] and all(h["degenerate"] for h in runs[2][-1]["res"].history[onset - 1:])
     one = table["one segment"]  # the floor: the highest F1, the lowest mIoU
     assert one["F1"] == max(t["F1"] for t in table.values())
     assert one["mIoU"] == min(t["mIoU"] for t in table.values())

@@ -48,6 +48,7 @@ def _check_schema(r, n_rounds):
     assert len(r["rounds"]) == n_rounds
     for rd in r["rounds"]:
         assert set(FLOW) <= set(rd["flow"]) and set(METRICS) <= set(rd["OGC"])
+        assert rd["invariance_from"] is None or 1 <= rd["invariance_from"]  # None: no epoch with it
     assert r["rounds"][-1]["OGC"] == r["methods"]["OGC"]
     assert r["methods"]["OneSegment"]["Pre"] in (0.0, 100.0) and r["baseline_params"]["OneSegment"] == {}
     assert {"flow", "ogc_round1", "ogc_sup", "baselines"} <= set(r["stage_seconds"])
@@ -158,3 +159,24 @@ def test_room_demo_miniature(tmp_path):
     md = (tmp_path / "r" / "results.md").read_text()
     assert "Table 2 (OGC-DR)" in md and "| 89.4 |" in md  # the paper's OGC F1 on OGC-DR
     assert (tmp_path / "r" / "segmentation.png").is_file()
+
+
+def test_a_kept_epoch_from_before_the_invariance_loss_is_said():
+    """results.md says when the last round keeps a network that never trained with the invariance
+    loss (every epoch with it degenerate), and says nothing otherwise."""
+    from ogc_ref.cli import demo
+
+    flow = {k: 0.5 for k in demo.FLOW_METRICS}
+    sel = {"epoch": 4, "segments": 2.0, "largest": 0.7, "dynamic_gain": 0.6, "degenerate": False}
+    rounds = [{"round": 1, "train_flow": "x", "flow": flow, "OGC": {"F1": 50.0, "AP": 40.0},
+               "selected": dict(sel, epoch=12), "invariance_from": None},
+              {"round": 2, "train_flow": "y", "flow": flow, "OGC": {"F1": 50.0, "AP": 40.0},
+               "selected": sel, "invariance_from": 11}]
+    md = "\n".join(demo._rounds_markdown({"flow": {"zero": flow, "estimated": flow}, "rounds": rounds},
+                                         "estimated"))
+    assert "Round 2 keeps epoch 4" in md and "before the invariance loss joined at epoch 11" in md
+    assert md.count("before the invariance loss") == 1  # round 1 has none
+    rounds[1]["selected"] = dict(sel, epoch=13)
+    md = "\n".join(demo._rounds_markdown({"flow": {"zero": flow, "estimated": flow}, "rounds": rounds},
+                                         "estimated"))
+    assert "before the invariance loss" not in md

@@ -216,6 +216,8 @@ def _results(args, cfg, out, jobs, spec, test, methods, flow_metrics, rounds, ba
                 ),
                 "skipped_steps": r["skipped_steps"],
                 "selected": r["selected"],
+                # the first epoch trained with the invariance loss (None: the round has none)
+                "invariance_from": next((h["epoch"] for h in r["history"] if h.get("invariance")), None),
             }
             for r in rounds
         ],
@@ -415,7 +417,8 @@ def _rounds_markdown(r, flow_note) -> list:
                 f"\nRound {rd['round']} keeps epoch {sel['epoch']} (label-free, on the validation pairs): "
                 f"{sel['segments']:.2f} segments per cloud, the largest holding {100 * sel['largest']:.0f} % "
                 f"of the points; its masks explain {100 * sel['dynamic_gain']:.0f} % of what one rigid "
-                "motion leaves of the flow" + (" -- COLLAPSED" if sel.get("degenerate") else "") + "."
+                "motion leaves of the flow" + (" -- COLLAPSED" if sel.get("degenerate") else "")
+                + _before_invariance(sel, rd.get("invariance_from")) + "."
             )
     for rd in r["rounds"]:
         for split, q in rd.get("icp", {}).items():
@@ -427,6 +430,16 @@ def _rounds_markdown(r, flow_note) -> list:
                    if "part_contrast" in q["before"] else "")
             )
     return lines
+
+
+def _before_invariance(sel, inv_from) -> str:
+    """The note for a kept epoch from before the invariance loss joined: the model selection keeps
+    it only when every epoch with the loss is degenerate, so the round's network never trained
+    with it (`loop.train_epochs`)."""
+    if inv_from is None or sel["epoch"] >= inv_from:
+        return ""
+    return (f" -- from before the invariance loss joined at epoch {inv_from}: every epoch with it "
+            "was degenerate (collapsed), so this network never trained with it")
 
 
 def _plot_training(path, rounds, sup_hist):

@@ -254,8 +254,9 @@ def run_ogc(ds, cfg: ExperimentConfig, out_dir, *, flow, flow_root=None, max_obj
         sel_tr, sel_va = subset(ds, "train", max_objects, ids), subset(ds, "val", max_objects, ids)
         train_pairs = flow_pairs(ds, "train", spec, flow_root, sel_tr, view_sel=tr_cfg.view_sels)
         val_pairs = flow_pairs(ds, "val", spec, flow_root, sel_va, view_sel=tr_cfg.view_sels)
-        info = {"round": r, "train_flow": spec, "invariance": inv, "flow": flow_quality(train_pairs)}
         inv_from = invariance_epoch(tr_cfg, inv)
+        info = {"round": r, "train_flow": spec, "invariance": inv, "invariance_from": inv_from,
+                "flow": flow_quality(train_pairs)}
         log(f"round {r}/{cfg.rounds}: training on flow {spec!r} (EPE3D {info['flow']['EPE3D']:.4f}), "
             f"invariance {'off' if inv_from is None else f'on from epoch {inv_from}'}")
         res = train_model(train_pairs, val_pairs or None, tr_cfg, out_dir=out_dir / f"R{r}", invariance=inv,

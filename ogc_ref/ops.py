@@ -380,6 +380,13 @@ def _use_knn_tree(kk: int, m: int) -> bool:
     return kk < m and kk * 16 <= m
 
 
+def _knn_limit(dt):
+    """The kernel's initial d^2, 1e40, in dtype dt: a d^2 not below it (inf, NaN) is never
+    inserted, its slot keeps +inf and index 0. (In float32 every finite d^2 is below 1e40, so
+    there the test is just "finite".)"""
+    return dt.type(_KNN_INIT) if float(onp.finfo(dt).max) > _KNN_INIT else dt.type(onp.inf)
+
+
 def _knn_raw(k: int, u, kn, method: str = "auto"):
     """kNN on raw arrays u (B, N, 3), kn (B, M, 3) of one dtype -> (dist2, idx) as the kernel."""
     b, n, _ = u.shape
@@ -395,10 +402,7 @@ def _knn_raw(k: int, u, kn, method: str = "auto"):
     for bi in range(b):
         d2[bi, :, :kk], idx[bi, :, :kk] = _SEARCH_CACHE.get(
             ("knn", kk, fn.__name__), (u[bi], kn[bi]), lambda bi=bi: fn(u[bi], kn[bi], kk))
-    # A d^2 not below the kernel's initial 1e40 (inf, NaN) is never inserted: +inf, index 0.
-    # (In float32 every finite d^2 is below 1e40, so there the test is just "finite".)
-    lim = dt.type(_KNN_INIT) if float(onp.finfo(dt).max) > _KNN_INIT else dt.type(onp.inf)
-    unfilled = ~(d2 < lim)
+    unfilled = ~(d2 < _knn_limit(dt))
     if unfilled.any():
         d2[unfilled] = onp.inf
         idx[unfilled] = 0
@@ -439,7 +443,7 @@ def knn_reference(k: int, unknown, known):
     (dist (B, N, k), idx (B, N, k) int64). Equals `knn`."""
     u, kn = onp.asarray(unknown), onp.asarray(known)
     dt = u.dtype
-    lim = dt.type(_KNN_INIT) if float(onp.finfo(dt).max) > _KNN_INIT else dt.type(onp.inf)
+    lim = _knn_limit(dt)
     b, n, _ = u.shape
     d2 = onp.full((b, n, k), onp.inf, dtype=dt)
     idx = onp.zeros((b, n, k), dtype=onp.int64)

@@ -167,7 +167,8 @@ def test_a_kept_epoch_from_before_the_invariance_loss_is_said():
     from ogc_ref.cli import demo
 
     flow = {k: 0.5 for k in demo.FLOW_METRICS}
-    sel = {"epoch": 4, "segments": 2.0, "largest": 0.7, "dynamic_gain": 0.6, "degenerate": False}
+    sel = {"epoch": 4, "segments": 2.0, "largest": 0.7, "dynamic_gain": 0.6, "degenerate": False,
+           "invariance": False}  # `train_model`'s record of the kept epoch
     rounds = [{"round": 1, "train_flow": "x", "flow": flow, "OGC": {"F1": 50.0, "AP": 40.0},
                "selected": dict(sel, epoch=12), "invariance_from": None},
               {"round": 2, "train_flow": "y", "flow": flow, "OGC": {"F1": 50.0, "AP": 40.0},
@@ -176,7 +177,7 @@ def test_a_kept_epoch_from_before_the_invariance_loss_is_said():
                                          "estimated"))
     assert "Round 2 keeps epoch 4" in md and "before the invariance loss joined at epoch 11" in md
     assert md.count("before the invariance loss") == 1  # round 1 has none
-    rounds[1]["selected"] = dict(sel, epoch=13)
+    rounds[1]["selected"] = dict(sel, epoch=13, invariance=True)
     md = "\n".join(demo._rounds_markdown({"flow": {"zero": flow, "estimated": flow}, "rounds": rounds},
                                          "estimated"))
     assert "before the invariance loss" not in md

@@ -216,8 +216,7 @@ def _results(args, cfg, out, jobs, spec, test, methods, flow_metrics, rounds, ba
                 ),
                 "skipped_steps": r["skipped_steps"],
                 "selected": r["selected"],
-                # the first epoch trained with the invariance loss (None: the round has none)
-                "invariance_from": next((h["epoch"] for h in r["history"] if h.get("invariance")), None),
+                "invariance_from": r["invariance_from"],  # first epoch with it (None: the round has none)
             }
             for r in rounds
         ],
@@ -433,10 +432,10 @@ def _rounds_markdown(r, flow_note) -> list:
 
 
 def _before_invariance(sel, inv_from) -> str:
-    """The note for a kept epoch from before the invariance loss joined: the model selection keeps
-    it only when every epoch with the loss is degenerate, so the round's network never trained
-    with it (`loop.train_epochs`)."""
-    if inv_from is None or sel["epoch"] >= inv_from:
+    """The note for a round with the invariance loss (from epoch inv_from) whose kept epoch was
+    trained without it (`sel["invariance"]`, as `train.train_model` warns): the model selection
+    keeps such an epoch only when every epoch with the loss is degenerate (`loop.train_epochs`)."""
+    if inv_from is None or sel.get("invariance", True):
         return ""
     return (f" -- from before the invariance loss joined at epoch {inv_from}: every epoch with it "
             "was degenerate (collapsed), so this network never trained with it")
